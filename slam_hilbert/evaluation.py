@@ -1,0 +1,59 @@
+"""Map-evaluation protocols shared by tests, benchmarks and experiments.
+
+The paper's protocol (section 5.1): train on scans at known poses, hold some data out,
+score the map by ROC AUC on the held-out beams' occupied / free samples.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .geometry import transform_points
+from .scan import BeamSamples, LaserScan, SamplingConfig, sample_beams
+
+
+def data_root() -> Path:
+    """Where the public logs live: ``$SLAM_HILBERT_DATA`` or ``../shared/data``."""
+    return Path(os.environ.get("SLAM_HILBERT_DATA", "../shared/data"))
+
+
+@dataclass
+class PosedScan:
+    """A scan with the map-frame pose of its laser."""
+
+    scan: LaserScan
+    sensor_pose: np.ndarray
+
+
+def holdout_blocks(n_scans: int, fraction: float, block: int, seed: int) -> np.ndarray:
+    """Boolean mask of held-out scans: whole blocks of ``block`` consecutive scans."""
+    if not 0 < fraction < 1:
+        raise InputError("fraction must be in (0, 1)")
+    n_blocks = int(np.ceil(n_scans / block))
+    k = max(1, int(round(fraction * n_scans / block)))
+    chosen = np.random.default_rng(seed).choice(n_blocks, k, replace=False)
+    mask = np.zeros(n_scans, bool)
+    for b in chosen:
+        mask[b * block : (b + 1) * block] = True
+    return mask
+
+
+def world_samples(
+    posed: PosedScan, config: SamplingConfig, rng: np.random.Generator,
+    beams: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, BeamSamples]:
+    """Samples of one scan in the map frame: points ``(N, 2)``, labels ``(N,)``, raw samples."""
+    s = sample_beams(posed.scan, config, rng, beams)
+    return transform_points(posed.sensor_pose, s.points), s.labels, s
+
+
+def split_beams(n_beams: int, removed: float, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+    """Random split of a scan's beam indices into (kept, removed) with the given fraction."""
+    perm = rng.permutation(n_beams)
+    k = int(round(removed * n_beams))
+    return np.sort(perm[k:]), np.sort(perm[:k])

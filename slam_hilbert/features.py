@@ -1,0 +1,643 @@
+"""Kernel feature maps Φ(x) for Hilbert maps (Ramos & Ott 2016, section 2).
+
+Three approximations, all taking points ``(N, D)`` in metres (D = 2 or 3):
+
+* ``FourierFeatures``  random Fourier features of the RBF kernel exp(-γ‖x−x'‖²) (eq. 7);
+* ``NystroemFeatures`` Nyström features on inducing points from k-means++ (eq. 8);
+* ``SparseFeatures``   the compactly supported Melkumyan–Ramos kernel (eqs. 10–11) centred on
+  a lazily allocated lattice (an unbounded map), or on given centres; CSR output.
+
+Each also maps a Gaussian input N(μ, Σ) to its expected feature vector (the mean map of
+eq. 18): ``transform_gaussian(means, covariances, method=...)`` with ``"exact"`` (closed
+form where one exists), ``"quadrature"`` (deterministic Gauss–Hermite product rule) and
+``"monte_carlo"`` (the paper's estimator with ``n_samples`` draws).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.polynomial.hermite_e import hermegauss
+from scipy.cluster.vq import kmeans2
+
+from ._jit import HAVE_NUMBA, jit
+from .errors import InputError, NotFittedError
+from .lattice import LatticeIndex, pack_block_key
+from .validation import as_covariances, as_points
+
+GAUSSIAN_METHODS = ("exact", "quadrature", "monte_carlo")
+
+
+@lru_cache(maxsize=16)
+def gauss_hermite_rule(dim: int, order: int) -> tuple[np.ndarray, np.ndarray]:
+    """Tensor-product Gauss–Hermite nodes ``(Q, D)`` and weights ``(Q,)`` for N(0, I)."""
+    x, w = hermegauss(order)
+    w = w / w.sum()
+    grids = np.meshgrid(*([x] * dim), indexing="ij")
+    wgrids = np.meshgrid(*([w] * dim), indexing="ij")
+    nodes = np.stack([g.ravel() for g in grids], axis=1)
+    weights = np.prod(np.stack([g.ravel() for g in wgrids], axis=1), axis=1)
+    return nodes, weights
+
+
+def covariance_factors(covs: np.ndarray) -> np.ndarray:
+    """Square-root factors L with L Lᵀ = Σ for ``(N, D, D)`` PSD matrices (eigen-based, robust)."""
+    sym = 0.5 * (covs + np.swapaxes(covs, 1, 2))
+    evals, evecs = np.linalg.eigh(sym)
+    return evecs * np.sqrt(np.clip(evals, 0.0, None))[:, None, :]
+
+
+class Features(ABC):
+    """Common interface: ``fit``, ``transform``, ``transform_gaussian``, ``gradient_dot``."""
+
+    kind: str = ""
+    sparse_output: bool = False
+    dim_: int
+
+    def fit(self, X: np.ndarray) -> Features:
+        """Prepare the feature map from sample points ``(N, D)``; returns ``self``."""
+        X = as_points(X)
+        self.dim_ = X.shape[1]
+        self._fit(X)
+        return self
+
+    def _fit(self, X: np.ndarray) -> None:  # noqa: B027 - optional hook
+        pass
+
+    @property
+    def is_fitted(self) -> bool:
+        return hasattr(self, "dim_")
+
+    def _check(self, X: np.ndarray, name: str = "X") -> np.ndarray:
+        if not self.is_fitted:
+            raise NotFittedError(f"{type(self).__name__} is not fitted; call fit(X) first")
+        return as_points(X, self.dim_, name)
+
+    @property
+    @abstractmethod
+    def n_features_(self) -> int:
+        """Current length of the feature vector (may grow for lazily allocated lattices)."""
+
+    def transform(self, X: np.ndarray) -> np.ndarray | sp.csr_matrix:
+        """Feature matrix ``(N, n_features_)`` of points ``X`` ``(N, D)``."""
+        return self._transform(self._check(X), allocate=False)
+
+    def transform_fit(self, X: np.ndarray) -> np.ndarray | sp.csr_matrix:
+        """Like ``transform``, but lazily allocated features may grow to cover ``X``."""
+        return self._transform(self._check(X), allocate=True)
+
+    @abstractmethod
+    def _transform(self, X: np.ndarray, allocate: bool) -> np.ndarray | sp.csr_matrix: ...
+
+    @abstractmethod
+    def gradient_dot(self, X: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """Σ_j w_j ∂Φ_j(x)/∂x for each point: ``(N, D)``; ``w`` is ``(n_features_,)``."""
+
+    # ---- features of Gaussian inputs -------------------------------------------------
+    def transform_gaussian(
+        self,
+        means: np.ndarray,
+        covariances: np.ndarray,
+        method: str = "exact",
+        n_samples: int = 50,
+        quadrature_order: int | None = None,
+        random_state: int | np.random.Generator | None = None,
+        allocate: bool = False,
+    ) -> np.ndarray | sp.csr_matrix:
+        """Expected features E[Φ(x)], x ~ N(mean, cov), per row: ``(N, n_features_)``.
+
+        ``exact`` is the closed form (Fourier, Nyström) and falls back to ``quadrature``
+        where none exists (sparse kernel); ``monte_carlo`` averages ``n_samples`` draws.
+        """
+        means = self._check(means, "means")
+        covs = as_covariances(covariances, means.shape[0], self.dim_)
+        if method not in GAUSSIAN_METHODS:
+            raise InputError(f"method must be one of {GAUSSIAN_METHODS}, got {method!r}")
+        if method == "exact" and self._has_exact_gaussian():
+            return self._transform_gaussian_exact(means, covs)
+        if method == "monte_carlo":
+            if n_samples < 1:
+                raise InputError("n_samples must be >= 1")
+            rng = np.random.default_rng(random_state)
+            nodes = rng.standard_normal((means.shape[0], n_samples, self.dim_))
+            weights = np.full(n_samples, 1.0 / n_samples)
+            offsets = np.einsum("nij,nqj->nqi", covariance_factors(covs), nodes)
+        else:
+            order = quadrature_order or (5 if self.dim_ == 2 else 3)
+            nodes, weights = gauss_hermite_rule(self.dim_, order)
+            offsets = np.einsum("nij,qj->nqi", covariance_factors(covs), nodes)
+        q = len(weights)
+        pts = (means[:, None, :] + offsets).reshape(-1, self.dim_)
+        phi = self._transform(pts, allocate=allocate)
+        n = means.shape[0]
+        if sp.issparse(phi):
+            rows = np.repeat(np.arange(n), q)
+            avg = sp.csr_matrix((np.tile(weights, n), (rows, np.arange(n * q))), shape=(n, n * q))
+            out = (avg @ phi).tocsr()
+            out.sum_duplicates()
+            return out
+        return np.einsum("nqf,q->nf", phi.reshape(n, q, -1), weights)
+
+    def _has_exact_gaussian(self) -> bool:
+        return False
+
+    def _transform_gaussian_exact(self, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    # ---- persistence -------------------------------------------------------------------
+    @abstractmethod
+    def state(self) -> dict[str, Any]:
+        """Parameters and learned arrays as a flat dict of NumPy arrays / scalars."""
+
+    @classmethod
+    @abstractmethod
+    def from_state(cls, state: dict[str, Any]) -> Features: ...
+
+
+class FourierFeatures(Features):
+    """Random Fourier features φ_j(x) = √(2/m) cos(s_jᵀx + b_j), s ~ N(0, 2γI), b ~ U[−π, π].
+
+    Their inner products approximate the RBF kernel k(x, x') = exp(−γ‖x − x'‖²) (eq. 7).
+    """
+
+    kind = "fourier"
+
+    def __init__(
+        self, n_components: int = 10000, gamma: float = 1.0, random_state: int | None = 0
+    ) -> None:
+        if n_components < 1 or gamma <= 0:
+            raise InputError("FourierFeatures needs n_components >= 1 and gamma > 0")
+        self.n_components = int(n_components)
+        self.gamma = float(gamma)
+        self.random_state = random_state
+
+    def _fit(self, X: np.ndarray) -> None:
+        rng = np.random.default_rng(self.random_state)
+        self.frequencies_ = rng.normal(
+            0.0, np.sqrt(2.0 * self.gamma), (self.dim_, self.n_components)
+        )
+        self.phases_ = rng.uniform(-np.pi, np.pi, self.n_components)
+        self.scale_ = np.sqrt(2.0 / self.n_components)
+
+    @property
+    def n_features_(self) -> int:
+        return self.n_components
+
+    def _transform(self, X: np.ndarray, allocate: bool) -> np.ndarray:
+        return self.scale_ * np.cos(X @ self.frequencies_ + self.phases_)
+
+    def _has_exact_gaussian(self) -> bool:
+        return True
+
+    def _transform_gaussian_exact(self, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
+        s = self.frequencies_
+        damp = np.exp(-0.5 * np.einsum("im,nij,jm->nm", s, covs, s))
+        return self.scale_ * damp * np.cos(means @ s + self.phases_)
+
+    def gradient_dot(self, X: np.ndarray, w: np.ndarray) -> np.ndarray:
+        X = self._check(X)
+        sin = np.sin(X @ self.frequencies_ + self.phases_)
+        return -self.scale_ * (sin * w) @ self.frequencies_.T
+
+    def state(self) -> dict[str, Any]:
+        return {
+            "n_components": self.n_components,
+            "gamma": self.gamma,
+            "dim": self.dim_,
+            "frequencies": self.frequencies_,
+            "phases": self.phases_,
+        }
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> FourierFeatures:
+        obj = cls(int(state["n_components"]), float(state["gamma"]), None)
+        obj.dim_ = int(state["dim"])
+        obj.frequencies_ = np.asarray(state["frequencies"], dtype=np.float64)
+        obj.phases_ = np.asarray(state["phases"], dtype=np.float64)
+        obj.scale_ = np.sqrt(2.0 / obj.n_components)
+        return obj
+
+
+def rbf(X: np.ndarray, C: np.ndarray, gamma: float) -> np.ndarray:
+    """RBF kernel matrix exp(−γ‖x − c‖²), ``(N, M)``."""
+    d2 = (X**2).sum(1)[:, None] + (C**2).sum(1)[None, :] - 2.0 * X @ C.T
+    return np.exp(-gamma * np.clip(d2, 0.0, None))
+
+
+class NystroemFeatures(Features):
+    """Nyström features Φ(x) = D^{-1/2} Vᵀ k(x, C) of the RBF kernel exp(−γ‖x − c‖²) (eq. 8).
+
+    Inducing points ``C`` come from k-means++ on (a subsample of) the fitted data unless
+    ``centers`` is given; eigenvalues below ``rank_tol`` × the largest are truncated.
+    """
+
+    kind = "nystroem"
+
+    def __init__(
+        self,
+        n_components: int = 1000,
+        gamma: float = 1.0,
+        random_state: int | None = 0,
+        centers: np.ndarray | None = None,
+        rank_tol: float = 1e-8,
+        max_fit_samples: int = 20000,
+    ) -> None:
+        if n_components < 1 or gamma <= 0:
+            raise InputError("NystroemFeatures needs n_components >= 1 and gamma > 0")
+        self.n_components = int(n_components)
+        self.gamma = float(gamma)
+        self.random_state = random_state
+        self.centers = None if centers is None else as_points(centers, name="centers")
+        self.rank_tol = float(rank_tol)
+        self.max_fit_samples = int(max_fit_samples)
+
+    def _fit(self, X: np.ndarray) -> None:
+        rng = np.random.default_rng(self.random_state)
+        if self.centers is not None:
+            centers = self.centers
+        else:
+            uniq = np.unique(X, axis=0)
+            if len(uniq) > self.max_fit_samples:
+                uniq = uniq[rng.choice(len(uniq), self.max_fit_samples, replace=False)]
+            k = min(self.n_components, len(uniq))
+            centers, _ = kmeans2(uniq, k, iter=10, minit="++", seed=rng)
+        self._set_centers(np.asarray(centers, dtype=np.float64))
+
+    def _set_centers(self, centers: np.ndarray) -> None:
+        self.centers_ = centers
+        evals, evecs = np.linalg.eigh(rbf(centers, centers, self.gamma))
+        keep = evals > self.rank_tol * evals.max()
+        evals, evecs = evals[keep][::-1], evecs[:, keep][:, ::-1]
+        self.projection_ = (evecs / np.sqrt(evals)).T  # (r, m)
+
+    @property
+    def n_features_(self) -> int:
+        return self.projection_.shape[0]
+
+    def _transform(self, X: np.ndarray, allocate: bool) -> np.ndarray:
+        return rbf(X, self.centers_, self.gamma) @ self.projection_.T
+
+    def _has_exact_gaussian(self) -> bool:
+        return True
+
+    def _transform_gaussian_exact(self, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
+        d = self.dim_
+        a = np.eye(d) + 2.0 * self.gamma * covs  # (N, D, D)
+        ainv = np.linalg.inv(a)
+        norm = 1.0 / np.sqrt(np.linalg.det(a))
+        diff = means[:, None, :] - self.centers_[None, :, :]  # (N, M, D)
+        quad = np.einsum("nmi,nij,nmj->nm", diff, ainv, diff)
+        return (norm[:, None] * np.exp(-self.gamma * quad)) @ self.projection_.T
+
+    def gradient_dot(self, X: np.ndarray, w: np.ndarray) -> np.ndarray:
+        X = self._check(X)
+        u = self.projection_.T @ w  # weights on the kernel columns
+        ku = rbf(X, self.centers_, self.gamma) * u
+        return -2.0 * self.gamma * (ku.sum(1)[:, None] * X - ku @ self.centers_)
+
+    def state(self) -> dict[str, Any]:
+        return {
+            "n_components": self.n_components,
+            "gamma": self.gamma,
+            "dim": self.dim_,
+            "centers": self.centers_,
+            "rank_tol": self.rank_tol,
+        }
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> NystroemFeatures:
+        obj = cls(int(state["n_components"]), float(state["gamma"]), None)
+        obj.rank_tol = float(state["rank_tol"])
+        obj.dim_ = int(state["dim"])
+        obj._set_centers(np.asarray(state["centers"], dtype=np.float64))
+        return obj
+
+
+def sparse_kernel(r: np.ndarray) -> np.ndarray:
+    """Melkumyan–Ramos kernel of normalised distance r (eq. 10); zero for r ≥ 1."""
+    r = np.minimum(r, 1.0)
+    t = 2.0 * np.pi * r
+    return (2.0 + np.cos(t)) / 3.0 * (1.0 - r) + np.sin(t) / (2.0 * np.pi)
+
+
+_TABLE_SIZE = 1 << 16
+_KERNEL_TABLE = sparse_kernel(np.sqrt(np.linspace(0.0, 1.0, _TABLE_SIZE + 1)))
+
+
+@jit
+def sparse_kernel_of_r2(r2: float, table: np.ndarray) -> float:
+    """The sparse kernel as a function of r², by linear interpolation in a 65,537-entry
+    table (max abs error ~1e-9 against ``sparse_kernel``; ~10x cheaper than sin/cos)."""
+    if r2 >= 1.0:
+        return 0.0
+    u = r2 * (table.shape[0] - 1)
+    i = int(u)
+    f = u - i
+    return table[i] + f * (table[i + 1] - table[i])
+
+
+def sparse_kernel_dr_over_r(r: np.ndarray) -> np.ndarray:
+    """(dk/dr) / r of the sparse kernel, finite at r = 0 (limit −4π²/3), zero for r ≥ 1."""
+    r = np.minimum(r, 1.0)
+    t = 2.0 * np.pi * r
+    dk = (2.0 / 3.0) * (np.cos(t) - 1.0) - (2.0 * np.pi / 3.0) * np.sin(t) * (1.0 - r)
+    small = r < 1e-6
+    out = np.where(small, -4.0 * np.pi**2 / 3.0, dk / np.where(small, 1.0, r))
+    return np.where(r >= 1.0, 0.0, out)
+
+
+class SparseFeatures(Features):
+    """Sparse kernel features on an unbounded lattice (default) or on given centres.
+
+    r = √((x − c)ᵀ Ω (x − c)) with Ω = I / radius² unless ``omega`` is given; a point touches
+    only centres with r < 1. Lattice centres sit at integer multiples of ``spacing`` metres
+    (default ``spacing_ratio`` × radius) and are allocated lazily as training data arrives,
+    so a replay needs no map extent. Output is CSR.
+    """
+
+    kind = "sparse"
+    sparse_output = True
+
+    def __init__(
+        self,
+        radius: float = 0.5,
+        spacing: float | None = None,
+        spacing_ratio: float = 0.5,
+        omega: np.ndarray | None = None,
+        centers: np.ndarray | None = None,
+        block: int = 16,
+    ) -> None:
+        if radius <= 0 or spacing_ratio <= 0 or (spacing is not None and spacing <= 0):
+            raise InputError("SparseFeatures needs radius > 0 and spacing > 0")
+        if block < 1 or block & (block - 1):
+            raise InputError("block must be a power of two")
+        self.radius = float(radius)
+        self.spacing_ratio = float(spacing_ratio)
+        self.spacing = float(spacing) if spacing is not None else self.radius * self.spacing_ratio
+        self.omega = None if omega is None else np.asarray(omega, dtype=np.float64)
+        self.centers = None if centers is None else as_points(centers, name="centers")
+        self.block = int(block)
+
+    # ---- set-up ------------------------------------------------------------------------
+    def _fit(self, X: np.ndarray) -> None:
+        self._setup(X.shape[1])
+        if self.centers is None:
+            self._transform(X, allocate=True)
+
+    def _setup(self, dim: int) -> None:
+        if hasattr(self, "omega_"):
+            if dim != self.dim_:
+                raise InputError(f"points have {dim} columns, features were built for {self.dim_}")
+            return
+        self.dim_ = dim
+        omega = self.omega if self.omega is not None else np.eye(dim) / self.radius**2
+        if omega.shape != (dim, dim) or np.linalg.eigvalsh(omega).min() <= 0:
+            raise InputError(f"omega must be a positive definite {dim}x{dim} matrix")
+        self.omega_ = omega
+        # half-widths of the support ellipse's bounding box, in metres
+        self.half_width_ = np.sqrt(np.diag(np.linalg.inv(omega)))
+        if self.centers is not None:
+            if self.centers.shape[1] != dim:
+                raise InputError("centers and points differ in dimension")
+            self._build_center_hash(self.centers)
+        else:
+            self.lattice_ = LatticeIndex(dim, self.block)
+            self._shift = int(np.log2(self.block))
+            self.stencil_ = self._lattice_stencil()
+
+    def transform_fit(self, X: np.ndarray) -> sp.csr_matrix:
+        X = as_points(X)
+        self._setup(X.shape[1])
+        return self._transform(as_points(X, self.dim_), allocate=True)
+
+    def _lattice_stencil(self) -> np.ndarray:
+        """Integer offsets from the nearest lattice node that can lie inside the support."""
+        k = np.ceil(self.half_width_ / self.spacing + 0.5).astype(int)
+        axes = [np.arange(-kd, kd + 1) for kd in k]
+        offs = np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")], axis=1)
+        d = offs * self.spacing
+        r = np.sqrt(np.einsum("ni,ij,nj->n", d, self.omega_, d))
+        # a point lies within half a spacing of its nearest node along each axis, so by the
+        # triangle inequality (Ω-norm) only offsets with r < 1 + max r(δ) can be in reach
+        slack = np.sqrt(np.linalg.eigvalsh(self.omega_).max() * self.dim_) * 0.5 * self.spacing
+        return offs[r < 1.0 + slack]
+
+    def _build_center_hash(self, centers: np.ndarray) -> None:
+        self.centers_ = centers
+        cell = 2.0 * self.half_width_
+        self.hash_cell_ = cell
+        keys = np.floor(centers / cell).astype(np.int64)
+        self._hash_index = LatticeIndex(self.dim_, 1)
+        slots = self._hash_index.lookup(keys, allocate=True)
+        order = np.argsort(slots, kind="stable")
+        self._hash_sorted_slots = slots[order]
+        self._hash_order = order
+        axes = [np.arange(-1, 2)] * self.dim_
+        self._hash_stencil = np.stack(
+            [g.ravel() for g in np.meshgrid(*axes, indexing="ij")], axis=1
+        )
+
+    @property
+    def n_features_(self) -> int:
+        if not hasattr(self, "omega_"):
+            return 0
+        if self.centers is not None:
+            return len(self.centers_)
+        return self.lattice_.n_cells
+
+    def center_positions(self, indices: np.ndarray) -> np.ndarray:
+        """Positions (metres) of feature ``indices``."""
+        if self.centers is not None:
+            return self.centers_[indices]
+        return self.lattice_.cell_coords(indices) * self.spacing
+
+    # ---- neighbour search ----------------------------------------------------------------
+    def _candidates(self, X: np.ndarray, allocate: bool) -> tuple[np.ndarray, ...]:
+        """(row, feature index, x − c, r²) for every centre within the support of each row."""
+        if self.centers is not None:
+            return self._candidates_given(X)
+        if HAVE_NUMBA:
+            rows, _, cols, diff, r2, _ = self._lattice_kernel(X, allocate)
+        else:
+            base = np.floor(X / self.spacing + 0.5).astype(np.int64)
+            s = len(self.stencil_)
+            cells = (base[:, None, :] + self.stencil_[None, :, :]).reshape(-1, self.dim_)
+            diff = np.repeat(X, s, axis=0) - cells * self.spacing
+            r2 = np.einsum("ni,ij,nj->n", diff, self.omega_, diff)
+            inside = r2 < 1.0
+            rows, diff, r2 = np.repeat(np.arange(len(X)), s)[inside], diff[inside], r2[inside]
+            cols = self.lattice_.lookup(cells[inside], allocate=allocate)
+        keep = cols >= 0
+        return rows[keep], cols[keep], diff[keep], r2[keep]
+
+    def _lattice_kernel(self, X: np.ndarray, allocate: bool) -> tuple[np.ndarray, ...]:
+        lat = self.lattice_
+        out = _lattice_candidates(X, self.spacing, self.stencil_, self.omega_, self._shift,
+                                  lat._sorted_keys, lat._sorted_ids, _KERNEL_TABLE)
+        cols = out[2]
+        if allocate:
+            missing = cols < 0
+            if missing.any():
+                cols[missing] = lat.lookup_keys(out[1][missing], -1 - cols[missing], True)
+        return out
+
+    def _csr_rows(self, X: np.ndarray, allocate: bool) -> tuple[np.ndarray, ...]:
+        """(values, columns, indptr) of the feature rows of ``X`` (one neighbour batch)."""
+        if self.centers is None and HAVE_NUMBA:
+            rows, _, cols, _, _, vals = self._lattice_kernel(X, allocate)
+            if not allocate:
+                keep = cols >= 0
+                rows, cols, vals = rows[keep], cols[keep], vals[keep]
+        else:
+            rows, cols, _, r2 = self._candidates(X, allocate)
+            vals = np.interp(r2, np.linspace(0.0, 1.0, _TABLE_SIZE + 1), _KERNEL_TABLE)
+        indptr = np.zeros(len(X) + 1, dtype=np.int64)
+        np.cumsum(np.bincount(rows, minlength=len(X)), out=indptr[1:])
+        return vals, cols, indptr
+
+    def _candidates_given(self, X: np.ndarray) -> tuple[np.ndarray, ...]:
+        keys = np.floor(X / self.hash_cell_).astype(np.int64)
+        ns = len(self._hash_stencil)
+        nb = (keys[:, None, :] + self._hash_stencil[None]).reshape(-1, self.dim_)
+        slots = self._hash_index.lookup(nb)
+        lo = np.searchsorted(self._hash_sorted_slots, slots, side="left")
+        hi = np.searchsorted(self._hash_sorted_slots, slots, side="right")
+        hi = np.where(slots < 0, lo, hi)
+        counts = hi - lo
+        pair_rows = np.repeat(np.arange(len(X)), ns)
+        rows = np.repeat(pair_rows, counts)
+        starts = np.repeat(lo - np.cumsum(counts) + counts, counts)
+        pos = np.arange(counts.sum()) + starts
+        cols = self._hash_order[pos]
+        diff = X[rows] - self.centers_[cols]
+        r2 = np.einsum("ni,ij,nj->n", diff, self.omega_, diff)
+        inside = r2 < 1.0
+        order = np.argsort(rows[inside], kind="stable")
+        return rows[inside][order], cols[inside][order], diff[inside][order], r2[inside][order]
+
+    def _transform(self, X: np.ndarray, allocate: bool) -> sp.csr_matrix:
+        if not hasattr(self, "omega_"):
+            self._setup(X.shape[1])
+        parts = [self._csr_rows(X[s : s + _CHUNK], allocate)
+                 for s in range(0, max(len(X), 1), _CHUNK)]
+        n = self.n_features_
+        if len(parts) == 1:
+            return sp.csr_matrix(parts[0], shape=(len(X), n))
+        return sp.vstack([sp.csr_matrix(p, shape=(len(p[2]) - 1, n)) for p in parts], "csr")
+
+    def gradient_dot(self, X: np.ndarray, w: np.ndarray) -> np.ndarray:
+        X = self._check(X)
+        rows, cols, diff, r2 = self._candidates(X, allocate=False)
+        coef = sparse_kernel_dr_over_r(np.sqrt(r2)) * w[cols]
+        grad_terms = coef[:, None] * (diff @ self.omega_)  # Ω symmetric
+        out = np.zeros_like(X)
+        for d in range(self.dim_):
+            out[:, d] = np.bincount(rows, weights=grad_terms[:, d], minlength=len(X))
+        return out
+
+    # ---- persistence ---------------------------------------------------------------------
+    def state(self) -> dict[str, Any]:
+        st: dict[str, Any] = {
+            "radius": self.radius,
+            "spacing": self.spacing,
+            "spacing_ratio": self.spacing_ratio,
+            "block": self.block,
+            "dim": getattr(self, "dim_", 0),
+            "omega": self.omega if self.omega is not None else np.zeros((0, 0)),
+        }
+        if self.centers is not None:
+            st["centers"] = self.centers
+        elif hasattr(self, "lattice_"):
+            st["lattice_block_coords"] = self.lattice_.block_coords
+        return st
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> SparseFeatures:
+        omega = np.asarray(state["omega"])
+        obj = cls(
+            radius=float(state["radius"]),
+            spacing=float(state["spacing"]),
+            spacing_ratio=float(state["spacing_ratio"]),
+            omega=omega if omega.size else None,
+            centers=state.get("centers"),
+            block=int(state["block"]),
+        )
+        dim = int(state["dim"])
+        if dim:
+            obj._setup(dim)
+            if "lattice_block_coords" in state:
+                obj.lattice_ = LatticeIndex.from_state(
+                    dim, {"block": obj.block, "block_coords": state["lattice_block_coords"]}
+                )
+        return obj
+
+
+_CHUNK = 65536  # rows per neighbour-search batch: bounds temporary memory
+
+
+@jit
+def _lattice_candidates(X, spacing, stencil, omega, shift, sorted_keys, sorted_ids, table):
+    """Lattice nodes within the support of each point (the nearest node plus a precomputed
+    stencil covers them all). Returns per candidate: row, packed block key, feature index
+    (−1 − offset-in-block while its block is unallocated), x − c, r², kernel value. Blocks are 2**shift
+    cells wide; consecutive candidates mostly share a block, so its id is cached."""
+    n, dim = X.shape
+    ns = stencil.shape[0]
+    cap = n * ns
+    block = np.int64(1) << shift
+    mask = block - 1
+    cpb = block**dim
+    rows = np.empty(cap, np.int64)
+    keys = np.empty(cap, np.int64)
+    cols = np.empty(cap, np.int64)
+    diffs = np.empty((cap, dim))
+    r2s = np.empty(cap)
+    vals = np.empty(cap)
+    base = np.empty(dim, np.int64)
+    cell = np.empty(dim, np.int64)
+    bc = np.empty(dim, np.int64)
+    d = np.empty(dim)
+    last_key = np.int64(-1)
+    last_id = np.int64(-1)
+    nk = sorted_keys.shape[0]
+    k = 0
+    for i in range(n):
+        for a in range(dim):
+            base[a] = np.int64(np.floor(X[i, a] / spacing + 0.5))
+        for s in range(ns):
+            r2 = 0.0
+            for a in range(dim):
+                cell[a] = base[a] + stencil[s, a]
+                d[a] = X[i, a] - cell[a] * spacing
+            for a in range(dim):
+                for b in range(dim):
+                    r2 += d[a] * omega[a, b] * d[b]
+            if r2 >= 1.0:
+                continue
+            lin = np.int64(0)
+            for a in range(dim):
+                bc[a] = cell[a] >> shift
+                lin = lin * block + (cell[a] & mask)
+            key = pack_block_key(bc)
+            if key != last_key:
+                last_key = key
+                j = np.searchsorted(sorted_keys, key)
+                last_id = sorted_ids[j] if j < nk and sorted_keys[j] == key else -1
+            rows[k] = i
+            keys[k] = key
+            cols[k] = last_id * cpb + lin if last_id >= 0 else -1 - lin
+            for a in range(dim):
+                diffs[k, a] = d[a]
+            r2s[k] = r2
+            vals[k] = sparse_kernel_of_r2(r2, table)
+            k += 1
+    return rows[:k], keys[:k], cols[:k], diffs[:k], r2s[:k], vals[:k]
+
+
+FEATURE_CLASSES: dict[str, type[Features]] = {
+    cls.kind: cls for cls in (FourierFeatures, NystroemFeatures, SparseFeatures)
+}

@@ -1,0 +1,77 @@
+"""SE(2) in batch: composing poses, moving points between frames, interpolating.
+
+Poses are ``(x, y, θ)`` arrays (metres, radians); ``(N, 3)`` for batches.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
+    """Angle(s) wrapped to [−π, π)."""
+    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a ⊕ b for poses ``(..., 3)`` (b expressed in a's frame)."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    x = a[..., 0] + c * b[..., 0] - s * b[..., 1]
+    y = a[..., 1] + s * b[..., 0] + c * b[..., 1]
+    return np.stack([x, y, wrap_angle(a[..., 2] + b[..., 2])], axis=-1)
+
+
+def inverse(a: np.ndarray) -> np.ndarray:
+    """⊖a for poses ``(..., 3)``."""
+    a = np.asarray(a, dtype=np.float64)
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    x = -c * a[..., 0] - s * a[..., 1]
+    y = s * a[..., 0] - c * a[..., 1]
+    return np.stack([x, y, wrap_angle(-a[..., 2])], axis=-1)
+
+
+def between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a⁻¹ ⊕ b: the pose of b in a's frame."""
+    return compose(inverse(a), b)
+
+
+def transform_points(pose: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Points ``(N, 2)`` from the frame of ``pose`` (3,) into the parent frame."""
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    out = np.empty_like(pts, dtype=np.float64)
+    out[:, 0] = pose[0] + c * pts[:, 0] - s * pts[:, 1]
+    out[:, 1] = pose[1] + s * pts[:, 0] + c * pts[:, 1]
+    return out
+
+
+def interpolate_poses(t: np.ndarray, times: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """SE(2) interpolation of a pose track (``times`` increasing) at stamps ``t``.
+
+    Translation is linear; heading is interpolated along the shortest arc. Stamps outside
+    the track are clamped to its ends (callers decide whether to skip them).
+    """
+    t = np.asarray(t, dtype=np.float64)
+    i = np.clip(np.searchsorted(times, t, side="right") - 1, 0, len(times) - 2)
+    if len(times) == 1:
+        return np.repeat(poses[:1], len(t), axis=0)
+    dt = times[i + 1] - times[i]
+    u = np.clip(np.where(dt > 0, (t - times[i]) / np.where(dt > 0, dt, 1.0), 0.0), 0.0, 1.0)
+    p0, p1 = poses[i], poses[i + 1]
+    out = np.empty((len(t), 3))
+    out[:, :2] = p0[:, :2] + u[:, None] * (p1[:, :2] - p0[:, :2])
+    out[:, 2] = wrap_angle(p0[:, 2] + u * wrap_angle(p1[:, 2] - p0[:, 2]))
+    return out
+
+
+def yaw_to_quaternion(yaw: np.ndarray) -> np.ndarray:
+    """Yaw-only quaternions ``(N, 4)`` as (qx, qy, qz, qw)."""
+    yaw = np.asarray(yaw, dtype=np.float64)
+    z = np.zeros_like(yaw)
+    return np.stack([z, z, np.sin(0.5 * yaw), np.cos(0.5 * yaw)], axis=-1)
+
+
+def quaternion_to_yaw(qx: float, qy: float, qz: float, qw: float) -> float:
+    """Heading of a quaternion (rotation about z; roll and pitch ignored)."""
+    return float(np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz)))

@@ -1,0 +1,376 @@
+"""The Hilbert map estimator: p(occupied | x) = σ(wᵀΦ(x) + b), trained by SGD.
+
+Follows the scikit-learn estimator contract: ``__init__`` stores hyper-parameters, learned
+state ends in ``_``, ``fit`` / ``partial_fit`` return ``self``. Points are metres in the
+map frame, ``(N, 2)`` or ``(N, 3)``; labels are 1 (occupied) and 0 (free).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+
+from ._jit import warn_if_interpreted
+from .errors import InputError, NotFittedError, SlamHilbertError
+from .features import FEATURE_CLASSES, Features, SparseFeatures
+from .sgd import logistic_objective, sgd_csr_pass, sgd_dense_pass
+from .validation import as_covariances, as_labels, as_points, as_weights
+
+log = logging.getLogger(__name__)
+
+MAP_FORMAT_VERSION = 1
+_ETA0_GRID = (0.03, 0.1, 0.3, 1.0, 3.0, 10.0)
+
+
+class HilbertMap:
+    """Continuous occupancy map: logistic regression on kernel features, learned by SGD.
+
+    Parameters
+    ----------
+    features:
+        A ``Features`` instance (default: ``SparseFeatures()``, an unbounded lattice).
+    alpha, l1_ratio:
+        Elastic-net strength and mix: λ₁ = α(1 − ρ) on ½‖w‖², λ₂ = αρ on ‖w‖₁. ``alpha``
+        defaults to the paper's 1e-3 for sparse features and 1e-4 for dense ones.
+    schedule:
+        ``"local"`` (a learning-rate clock per weight), ``"global"`` (the paper's shared
+        clock) or ``"auto"`` (local for sparse features, global for dense ones).
+    average:
+        Averaged SGD; queries then use the averaged weights.
+    fit_intercept:
+        Learn a bias b. Off by default: with it, space with no data nearby would answer
+        σ(b) (biased towards the majority class, usually free) instead of 0.5.
+    t0:
+        Learning-rate offset; ``None`` calibrates it on a small sample of the first batch
+        (Bottou 2012).
+    """
+
+    def __init__(
+        self,
+        features: Features | None = None,
+        alpha: float | None = None,
+        l1_ratio: float = 0.15,
+        schedule: str = "auto",
+        average: bool = False,
+        average_start: float = 0.0,
+        fit_intercept: bool = False,
+        t0: float | None = None,
+        calibration_samples: int = 2000,
+        random_state: int | None = 0,
+        query_batch: int = 65536,
+    ) -> None:
+        self.features = features if features is not None else SparseFeatures()
+        self.alpha = alpha
+        self.l1_ratio = l1_ratio
+        self.schedule = schedule
+        self.average = average
+        self.average_start = average_start
+        self.fit_intercept = fit_intercept
+        self.t0 = t0
+        self.calibration_samples = calibration_samples
+        self.random_state = random_state
+        self.query_batch = query_batch
+
+    # ---- hyper-parameters resolved ---------------------------------------------------------
+    @property
+    def alpha_(self) -> float:
+        if self.alpha is not None:
+            return float(self.alpha)
+        return 1e-3 if self.features.sparse_output else 1e-4
+
+    @property
+    def local_clock_(self) -> bool:
+        if self.schedule == "auto":
+            return bool(self.features.sparse_output)
+        return self.schedule == "local"
+
+    def _validate_params(self) -> None:
+        if self.alpha_ <= 0:
+            raise InputError("alpha must be > 0 (it sets the learning rate 1/(alpha(t0+t)))")
+        if not 0.0 <= self.l1_ratio <= 1.0:
+            raise InputError("l1_ratio must be in [0, 1]")
+        if self.schedule not in ("auto", "local", "global"):
+            raise InputError("schedule must be 'auto', 'local' or 'global'")
+        if self.schedule == "local" and not self.features.sparse_output:
+            raise InputError("schedule='local' needs sparse features")
+
+    # ---- state ---------------------------------------------------------------------------
+    @property
+    def is_fitted(self) -> bool:
+        return hasattr(self, "weights_")
+
+    def reset(self) -> HilbertMap:
+        """Forget all learned weights (keeps the features and t0)."""
+        for name in ("weights_", "avg_", "clock_", "l1_total_", "l1_applied_", "state_"):
+            self.__dict__.pop(name, None)
+        return self
+
+    def _ensure_state(self, n_features: int) -> None:
+        if not self.is_fitted:
+            self.weights_ = np.zeros(n_features)
+            self.avg_ = np.zeros(n_features)
+            self.clock_ = np.zeros(n_features)
+            self.l1_total_ = np.zeros(n_features)
+            self.l1_applied_ = np.zeros(n_features)
+            self.state_ = np.zeros(3)  # global t, intercept, cumulative global L1
+            self._rng = np.random.default_rng(self.random_state)
+            return
+        grow = n_features - len(self.weights_)
+        if grow > 0:
+            for name in ("weights_", "avg_", "clock_", "l1_total_", "l1_applied_"):
+                setattr(self, name, np.concatenate([getattr(self, name), np.zeros(grow)]))
+
+    @property
+    def coef_(self) -> np.ndarray:
+        """The weights queries use (averaged when ``average``)."""
+        if not self.is_fitted:
+            raise NotFittedError("HilbertMap is not fitted; call partial_fit or fit first")
+        return self.avg_ if self.average else self.weights_
+
+    @property
+    def intercept_(self) -> float:
+        return float(self.state_[1]) if self.is_fitted else 0.0
+
+    @property
+    def n_updates_(self) -> int:
+        """Number of SGD steps taken (samples processed, all passes)."""
+        return int(self.state_[0]) if self.is_fitted else 0
+
+    # ---- training ------------------------------------------------------------------------
+    def featurize(
+        self,
+        X: np.ndarray,
+        covariances: np.ndarray | None = None,
+        gaussian_method: str = "exact",
+        allocate: bool = True,
+    ) -> np.ndarray | sp.csr_matrix:
+        """Features of training points (or of Gaussian inputs when ``covariances`` given)."""
+        X = as_points(X, self.features.dim_ if self.features.is_fitted else None)
+        if not self.features.is_fitted:
+            self.features.fit(X)
+        if covariances is not None:
+            covs = as_covariances(covariances, len(X), X.shape[1])
+            return self.features.transform_gaussian(
+                X, covs, method=gaussian_method, allocate=allocate,
+                random_state=self._feature_rng(),
+            )
+        return self.features.transform_fit(X) if allocate else self.features.transform(X)
+
+    def _feature_rng(self) -> np.random.Generator:
+        if not hasattr(self, "_frng"):
+            self._frng = np.random.default_rng(
+                None if self.random_state is None else self.random_state + 1
+            )
+        return self._frng
+
+    def partial_fit(
+        self,
+        X: np.ndarray,
+        y: np.ndarray,
+        sample_weight: np.ndarray | None = None,
+        covariances: np.ndarray | None = None,
+        gaussian_method: str = "exact",
+    ) -> HilbertMap:
+        """One SGD pass over this batch (e.g. one scan's samples), in a shuffled order.
+
+        With ``covariances`` ``(N, D, D)`` each point is a Gaussian and its expected features
+        are used (``gaussian_method``: exact | quadrature | monte_carlo).
+        """
+        X = as_points(X, self.features.dim_ if self.features.is_fitted else None)
+        y = as_labels(y, len(X))
+        sw = as_weights(sample_weight, len(X))
+        if len(X) == 0:
+            raise InputError("partial_fit got an empty batch")
+        phi = self.featurize(X, covariances, gaussian_method)
+        return self.partial_fit_features(phi, y, sw)
+
+    def partial_fit_features(
+        self, phi: np.ndarray | sp.csr_matrix, y: np.ndarray, sample_weight: np.ndarray,
+        passes: int = 1,
+    ) -> HilbertMap:
+        """SGD passes over precomputed feature rows (``featurize`` output) — the hot loop."""
+        self._validate_params()
+        warn_if_interpreted("Hilbert map SGD")
+        n = phi.shape[0]
+        if n == 0:
+            raise InputError("partial_fit got an empty batch")
+        self._ensure_state(phi.shape[1])
+        if self.t0_ is None:
+            self._calibrate_t0(phi, y, sample_weight)
+        for _ in range(passes):
+            order = self._rng.permutation(n).astype(np.int64)
+            self._run(phi, y, sample_weight, order)
+        return self
+
+    @property
+    def t0_(self) -> float | None:
+        return self.t0 if self.t0 is not None else getattr(self, "_t0_calibrated", None)
+
+    def _run(self, phi, y, sw, order, arrays: dict[str, np.ndarray] | None = None,
+             t0: float | None = None) -> None:
+        a = arrays if arrays is not None else self.__dict__
+        t0v = float(t0 if t0 is not None else self.t0_)
+        if sp.issparse(phi):
+            phi = phi.tocsr()
+            sgd_csr_pass(
+                phi.indptr.astype(np.int64), phi.indices.astype(np.int64), phi.data, y, sw,
+                order, a["weights_"], a["avg_"], a["clock_"], a["l1_total_"],
+                a["l1_applied_"], a["state_"], self.alpha_, float(self.l1_ratio), t0v,
+                self.local_clock_, bool(self.average), float(self.average_start),
+                bool(self.fit_intercept),
+            )
+        else:
+            sgd_dense_pass(
+                np.ascontiguousarray(phi, dtype=np.float64), y, sw, order, a["weights_"],
+                a["avg_"], a["l1_applied_"], a["state_"], self.alpha_,
+                float(self.l1_ratio), t0v, bool(self.average), float(self.average_start),
+                bool(self.fit_intercept),
+            )
+
+    def _calibrate_t0(self, phi, y, sw) -> None:
+        """Pick η₀ from a grid by one pass on a small sample (Bottou 2012); t₀ = 1/(α η₀)."""
+        n = phi.shape[0]
+        k = min(n, self.calibration_samples)
+        idx = np.sort(self._rng.choice(n, k, replace=False))
+        sub, ys, ws = phi[idx], y[idx], sw[idx]
+        best = (np.inf, _ETA0_GRID[0])
+        for eta0 in _ETA0_GRID:
+            arrays = {name: getattr(self, name).copy() for name in
+                      ("weights_", "avg_", "clock_", "l1_total_", "l1_applied_", "state_")}
+            t0 = 1.0 / (self.alpha_ * eta0)
+            self._run(sub, ys, ws, np.arange(k, dtype=np.int64), arrays, t0)
+            wq = arrays["avg_"] if self.average else arrays["weights_"]
+            f = np.asarray(sub @ wq).ravel() + arrays["state_"][1]
+            obj = logistic_objective(f, ys, wq, self.alpha_, self.l1_ratio)
+            if obj < best[0]:
+                best = (obj, eta0)
+        self._t0_calibrated = 1.0 / (self.alpha_ * best[1])
+        log.debug("calibrated eta0=%g (t0=%g) on %d samples", best[1], self._t0_calibrated, k)
+
+    def fit(
+        self,
+        X: np.ndarray,
+        y: np.ndarray,
+        epochs: int = 5,
+        sample_weight: np.ndarray | None = None,
+        covariances: np.ndarray | None = None,
+        gaussian_method: str = "exact",
+    ) -> HilbertMap:
+        """Multi-pass ("batch") SGD from scratch: ``epochs`` shuffled passes over all data."""
+        if epochs < 1:
+            raise InputError("epochs must be >= 1")
+        X = as_points(X)
+        y = as_labels(y, len(X))
+        sw = as_weights(sample_weight, len(X))
+        if len(X) == 0:
+            raise InputError("fit got an empty batch")
+        self.reset()
+        phi = self.featurize(X, covariances, gaussian_method)
+        return self.partial_fit_features(phi, y, sw, passes=epochs)
+
+    # ---- queries -------------------------------------------------------------------------
+    def log_odds(self, X: np.ndarray) -> np.ndarray:
+        """wᵀΦ(x) + b for each query point: ``(N,)``. Zero (p = 0.5) far from any data."""
+        w = self.coef_
+        X = as_points(X, self.features.dim_)
+        out = np.empty(len(X))
+        for s in range(0, len(X), self.query_batch):
+            phi = self.features.transform(X[s : s + self.query_batch])
+            out[s : s + self.query_batch] = np.asarray(phi @ w[: phi.shape[1]]).ravel()
+        return out + self.intercept_
+
+    decision_function = log_odds
+
+    def occupancy(self, X: np.ndarray) -> np.ndarray:
+        """Probability that each point is occupied: ``(N,)``."""
+        return _sigmoid(self.log_odds(X))
+
+    def predict_proba(self, X: np.ndarray) -> np.ndarray:
+        """Columns (free, occupied), as scikit-learn classifiers: ``(N, 2)``."""
+        p = self.occupancy(X)
+        return np.column_stack([1.0 - p, p])
+
+    def gradient(self, X: np.ndarray) -> np.ndarray:
+        """∂p/∂x, the spatial gradient of the occupancy probability: ``(N, D)`` per metre."""
+        w = self.coef_
+        X = as_points(X, self.features.dim_)
+        out = np.empty_like(X)
+        for s in range(0, len(X), self.query_batch):
+            xb = X[s : s + self.query_batch]
+            p = self.occupancy(xb)
+            ww = w[: self.features.n_features_]
+            out[s : s + self.query_batch] = (p * (1 - p))[:, None] * self.features.gradient_dot(
+                xb, ww
+            )
+        return out
+
+    def objective(self, X: np.ndarray, y: np.ndarray) -> float:
+        """Mean regularised negative log-likelihood (eq. 20 / N) on the given data."""
+        return logistic_objective(self.log_odds(X), as_labels(y, len(X)), self.coef_,
+                                  self.alpha_, self.l1_ratio)
+
+    # ---- persistence ---------------------------------------------------------------------
+    def hyper_parameters(self) -> dict[str, Any]:
+        return {
+            "alpha": self.alpha, "l1_ratio": self.l1_ratio, "schedule": self.schedule,
+            "average": self.average, "average_start": self.average_start,
+            "fit_intercept": self.fit_intercept, "t0": self.t0,
+            "calibration_samples": self.calibration_samples,
+            "random_state": self.random_state, "query_batch": self.query_batch,
+        }
+
+    def save(self, path: str | Path, extra: dict[str, Any] | None = None) -> None:
+        """Write everything needed to query (and keep training) the map to an ``.npz``."""
+        if not self.is_fitted:
+            raise NotFittedError("cannot save an unfitted HilbertMap")
+        arrays: dict[str, Any] = {
+            f"features.{k}": np.asarray(v) for k, v in self.features.state().items()
+        }
+        for name in ("weights_", "avg_", "clock_", "l1_total_", "l1_applied_", "state_"):
+            arrays[f"sgd.{name}"] = getattr(self, name)
+        meta = {
+            "format_version": MAP_FORMAT_VERSION,
+            "feature_kind": self.features.kind,
+            "hyper_parameters": self.hyper_parameters(),
+            "t0": self.t0_,
+            "extra": extra or {},
+        }
+        arrays["meta"] = np.array(json.dumps(meta))
+        with open(path, "wb") as fh:
+            np.savez_compressed(fh, **arrays)
+
+
+def load_map(path: str | Path) -> HilbertMap:
+    """Read a map written by ``HilbertMap.save``; queries answer bit-identically."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+        meta = json.loads(str(data["meta"]))
+    except (OSError, ValueError, KeyError) as exc:
+        raise SlamHilbertError(f"{path}: not a slam_hilbert map file ({exc})") from exc
+    if meta.get("format_version") != MAP_FORMAT_VERSION:
+        raise SlamHilbertError(f"{path}: unsupported map format {meta.get('format_version')}")
+    fstate = {k.split(".", 1)[1]: v for k, v in data.items() if k.startswith("features.")}
+    features = FEATURE_CLASSES[meta["feature_kind"]].from_state(fstate)
+    hmap = HilbertMap(features, **meta["hyper_parameters"])
+    for name in ("weights_", "avg_", "clock_", "l1_total_", "l1_applied_", "state_"):
+        setattr(hmap, name, np.array(data[f"sgd.{name}"], dtype=np.float64))
+    hmap._rng = np.random.default_rng(hmap.random_state)
+    if meta.get("t0") is not None:
+        hmap._t0_calibrated = float(meta["t0"])
+    hmap.map_metadata_ = meta.get("extra", {})
+    return hmap
+
+
+def _sigmoid(f: np.ndarray) -> np.ndarray:
+    out = np.empty_like(f)
+    pos = f >= 0
+    out[pos] = 1.0 / (1.0 + np.exp(-f[pos]))
+    e = np.exp(f[~pos])
+    out[~pos] = e / (1.0 + e)
+    return out

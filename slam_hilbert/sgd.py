@@ -1,0 +1,133 @@
+"""Stochastic gradient descent for elastic-net logistic regression on feature vectors.
+
+Loss per sample: log(1 + exp(−y' f)), y' = ±1, f = wᵀφ (+ b); regulariser
+α[(1 − ρ)/2 ‖w‖² + ρ‖w‖₁] (sklearn's alpha / l1_ratio form of the paper's eq. 21).
+Learning rate η = 1 / (α (t₀ + t)) (Bottou 2012). The L1 part uses the cumulative penalty
+of Tsuruoka et al. (2009), so weights become exactly zero; the regulariser is applied to
+the weights a sample touches, which for dense features is the ordinary per-sample SGD step.
+
+Two clocks for t:
+* ``global``: t counts samples (the paper's schedule);
+* ``local``: every weight has its own clock t_j, advanced by the feature value it sees
+  (a diagonal preconditioner A_t in eq. 23). With compactly supported features this keeps
+  a region mapped late in a long log learning as fast as the first room did.
+
+Averaging (ASGD) keeps a running mean of each weight after ``average_start`` units of its
+clock. Kernels are written once and compiled with numba when available (``_jit``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._jit import jit
+
+
+@jit
+def _sigmoid_grad(f: float, y: float) -> float:
+    """d/df of the logistic loss for a {0, 1} label: σ(f) − y, computed stably."""
+    if f >= 0.0:
+        p = 1.0 / (1.0 + np.exp(-f))
+    else:
+        e = np.exp(f)
+        p = e / (1.0 + e)
+    return p - y
+
+
+@jit
+def sgd_csr_pass(
+    indptr, indices, data, y, sw, order, w, avg, clock, l1_total, l1_applied, state,
+    alpha, l1_ratio, t0, local_clock, average, average_start, fit_intercept,
+):  # pragma: no cover - compiled
+    """One pass over CSR rows in ``order``; updates ``w``, ``avg``, ``clock`` … in place.
+
+    ``state`` = [global t, intercept, cumulative global L1 penalty].
+    """
+    lam2 = alpha * (1.0 - l1_ratio)
+    lam1 = alpha * l1_ratio
+    for i in order:
+        s = indptr[i]
+        e = indptr[i + 1]
+        f = state[1]
+        for k in range(s, e):
+            f += w[indices[k]] * data[k]
+        g = _sigmoid_grad(f, y[i]) * sw[i]
+        t = state[0]
+        for k in range(s, e):
+            j = indices[k]
+            phi = data[k]
+            if local_clock:
+                eta = 1.0 / (alpha * (t0 + clock[j]))
+                clock[j] += abs(phi)
+            else:
+                eta = 1.0 / (alpha * (t0 + t))
+                clock[j] += 1.0
+            wj = w[j] * (1.0 - eta * lam2) - eta * g * phi
+            l1_total[j] += eta * lam1
+            z = wj
+            if wj > 0.0:
+                wj = max(0.0, wj - (l1_total[j] + l1_applied[j]))
+            elif wj < 0.0:
+                wj = min(0.0, wj + (l1_total[j] - l1_applied[j]))
+            l1_applied[j] += wj - z
+            w[j] = wj
+            if average:
+                n = clock[j] - average_start
+                if n <= 0.0:
+                    avg[j] = wj
+                else:
+                    step = abs(phi) if local_clock else 1.0
+                    avg[j] += min(1.0, step / n) * (wj - avg[j])
+        if fit_intercept:
+            state[1] -= g / (alpha * (t0 + t))
+        state[0] = t + 1.0
+
+
+@jit
+def sgd_dense_pass(
+    phi_rows, y, sw, order, w, avg, l1_applied, state,
+    alpha, l1_ratio, t0, average, average_start, fit_intercept,
+):  # pragma: no cover - compiled
+    """One pass over dense feature rows (global clock); ``state`` as in ``sgd_csr_pass``."""
+    lam2 = alpha * (1.0 - l1_ratio)
+    lam1 = alpha * l1_ratio
+    m = w.shape[0]
+    nf = phi_rows.shape[1]
+    for i in order:
+        row = phi_rows[i]
+        f = state[1]
+        for j in range(nf):
+            f += w[j] * row[j]
+        g = _sigmoid_grad(f, y[i]) * sw[i]
+        t = state[0]
+        eta = 1.0 / (alpha * (t0 + t))
+        state[2] += eta * lam1
+        u = state[2]
+        decay = 1.0 - eta * lam2
+        n = t + 1.0 - average_start
+        for j in range(m):
+            wj = w[j] * decay - eta * g * row[j]
+            z = wj
+            if wj > 0.0:
+                wj = max(0.0, wj - (u + l1_applied[j]))
+            elif wj < 0.0:
+                wj = min(0.0, wj + (u - l1_applied[j]))
+            l1_applied[j] += wj - z
+            w[j] = wj
+            if average:
+                if n <= 0.0:
+                    avg[j] = wj
+                else:
+                    avg[j] += (wj - avg[j]) / n
+        if fit_intercept:
+            state[1] -= eta * g
+        state[0] = t + 1.0
+
+
+def logistic_objective(
+    f: np.ndarray, y: np.ndarray, w: np.ndarray, alpha: float, l1_ratio: float
+) -> float:
+    """Mean logistic loss of scores ``f`` for {0,1} labels plus the elastic-net penalty."""
+    ys = 2.0 * y - 1.0
+    loss = np.logaddexp(0.0, -ys * f).mean()
+    return float(loss + alpha * (0.5 * (1 - l1_ratio) * w @ w + l1_ratio * np.abs(w).sum()))
