@@ -39,5 +39,5 @@ def jit(func: F) -> F:
 def warn_if_interpreted(what: str) -> None:
     """Log once per process that a hot loop runs interpreted (correct but slow)."""
     if not HAVE_NUMBA and not getattr(warn_if_interpreted, "_done", False):
-        log.warning("numba not installed: %s runs interpreted (pip install slam_hilbert[fast])", what)
+        log.warning("numba not installed: %s runs interpreted (install the 'fast' extra)", what)
         warn_if_interpreted._done = True  # type: ignore[attr-defined]

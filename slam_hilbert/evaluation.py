@@ -35,7 +35,7 @@ def holdout_blocks(n_scans: int, fraction: float, block: int, seed: int) -> np.n
     if not 0 < fraction < 1:
         raise InputError("fraction must be in (0, 1)")
     n_blocks = int(np.ceil(n_scans / block))
-    k = max(1, int(round(fraction * n_scans / block)))
+    k = max(1, round(fraction * n_scans / block))
     chosen = np.random.default_rng(seed).choice(n_blocks, k, replace=False)
     mask = np.zeros(n_scans, bool)
     for b in chosen:
@@ -44,7 +44,9 @@ def holdout_blocks(n_scans: int, fraction: float, block: int, seed: int) -> np.n
 
 
 def world_samples(
-    posed: PosedScan, config: SamplingConfig, rng: np.random.Generator,
+    posed: PosedScan,
+    config: SamplingConfig,
+    rng: np.random.Generator,
     beams: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, BeamSamples]:
     """Samples of one scan in the map frame: points ``(N, 2)``, labels ``(N,)``, raw samples."""
@@ -55,5 +57,5 @@ def world_samples(
 def split_beams(n_beams: int, removed: float, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
     """Random split of a scan's beam indices into (kept, removed) with the given fraction."""
     perm = rng.permutation(n_beams)
-    k = int(round(removed * n_beams))
+    k = round(removed * n_beams)
     return np.sort(perm[k:]), np.sort(perm[:k])

@@ -126,14 +126,43 @@ class Features(ABC):
             nodes = rng.standard_normal((means.shape[0], n_samples, self.dim_))
             weights = np.full(n_samples, 1.0 / n_samples)
             offsets = np.einsum("nij,nqj->nqi", covariance_factors(covs), nodes)
-        else:
-            order = quadrature_order or (5 if self.dim_ == 2 else 3)
-            nodes, weights = gauss_hermite_rule(self.dim_, order)
-            offsets = np.einsum("nij,qj->nqi", covariance_factors(covs), nodes)
-        q = len(weights)
+            return self._average_rows(means, offsets, weights, allocate)
+        orders = (
+            np.full(len(means), quadrature_order)
+            if quadrature_order
+            else self.auto_quadrature_order(covs)
+        )
+        parts, rows = [], []
+        for order in np.unique(orders):
+            sel = np.flatnonzero(orders == order)
+            nodes, weights = gauss_hermite_rule(self.dim_, int(order))
+            offsets = np.einsum("nij,qj->nqi", covariance_factors(covs[sel]), nodes)
+            parts.append(self._average_rows(means[sel], offsets, weights, allocate))
+            rows.append(sel)
+        if len(parts) == 1:
+            return parts[0]
+        inv = np.argsort(np.concatenate(rows))
+        if sp.issparse(parts[0]):
+            n = self.n_features_
+            stacked = sp.vstack([sp.csr_matrix(p, shape=(p.shape[0], n)) for p in parts], "csr")
+            return stacked[inv]
+        return np.vstack(parts)[inv]
+
+    def auto_quadrature_order(self, covs: np.ndarray) -> np.ndarray:
+        """Gauss–Hermite order per input from its spread in kernel units (σ_max / width):
+        3 nodes per axis up to 0.1, then 2 more per 0.1, at most 15 (error ≲ 0.3% to 0.4)."""
+        sig = np.sqrt(np.clip(np.linalg.eigvalsh(covs)[:, -1], 0.0, None)) * self._kernel_scale()
+        return np.clip(2 * np.ceil(10.0 * sig) + 1, 3, 15).astype(np.int64)
+
+    def _kernel_scale(self) -> float:
+        """Inverse length scale of the kernel (1/m), used to size quadrature rules."""
+        return 1.0
+
+    def _average_rows(self, means, offsets, weights, allocate):
+        """Weighted average of features at ``means + offsets`` ``(N, Q, D)`` per input."""
+        n, q = offsets.shape[0], len(weights)
         pts = (means[:, None, :] + offsets).reshape(-1, self.dim_)
         phi = self._transform(pts, allocate=allocate)
-        n = means.shape[0]
         if sp.issparse(phi):
             rows = np.repeat(np.arange(n), q)
             avg = sp.csr_matrix((np.tile(weights, n), (rows, np.arange(n * q))), shape=(n, n * q))
@@ -192,6 +221,9 @@ class FourierFeatures(Features):
 
     def _has_exact_gaussian(self) -> bool:
         return True
+
+    def _kernel_scale(self) -> float:
+        return float(np.sqrt(2.0 * self.gamma))
 
     def _transform_gaussian_exact(self, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
         s = self.frequencies_
@@ -283,6 +315,9 @@ class NystroemFeatures(Features):
 
     def _has_exact_gaussian(self) -> bool:
         return True
+
+    def _kernel_scale(self) -> float:
+        return float(np.sqrt(2.0 * self.gamma))
 
     def _transform_gaussian_exact(self, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
         d = self.dim_
@@ -455,6 +490,9 @@ class SparseFeatures(Features):
             return self.centers_[indices]
         return self.lattice_.cell_coords(indices) * self.spacing
 
+    def _kernel_scale(self) -> float:
+        return float(np.sqrt(np.linalg.eigvalsh(self.omega_).max()))
+
     # ---- neighbour search ----------------------------------------------------------------
     def _candidates(self, X: np.ndarray, allocate: bool) -> tuple[np.ndarray, ...]:
         """(row, feature index, x − c, r²) for every centre within the support of each row."""
@@ -476,8 +514,16 @@ class SparseFeatures(Features):
 
     def _lattice_kernel(self, X: np.ndarray, allocate: bool) -> tuple[np.ndarray, ...]:
         lat = self.lattice_
-        out = _lattice_candidates(X, self.spacing, self.stencil_, self.omega_, self._shift,
-                                  lat._sorted_keys, lat._sorted_ids, _KERNEL_TABLE)
+        out = _lattice_candidates(
+            X,
+            self.spacing,
+            self.stencil_,
+            self.omega_,
+            self._shift,
+            lat._sorted_keys,
+            lat._sorted_ids,
+            _KERNEL_TABLE,
+        )
         cols = out[2]
         if allocate:
             missing = cols < 0
@@ -522,8 +568,9 @@ class SparseFeatures(Features):
     def _transform(self, X: np.ndarray, allocate: bool) -> sp.csr_matrix:
         if not hasattr(self, "omega_"):
             self._setup(X.shape[1])
-        parts = [self._csr_rows(X[s : s + _CHUNK], allocate)
-                 for s in range(0, max(len(X), 1), _CHUNK)]
+        parts = [
+            self._csr_rows(X[s : s + _CHUNK], allocate) for s in range(0, max(len(X), 1), _CHUNK)
+        ]
         n = self.n_features_
         if len(parts) == 1:
             return sp.csr_matrix(parts[0], shape=(len(X), n))
@@ -583,8 +630,9 @@ _CHUNK = 65536  # rows per neighbour-search batch: bounds temporary memory
 def _lattice_candidates(X, spacing, stencil, omega, shift, sorted_keys, sorted_ids, table):
     """Lattice nodes within the support of each point (the nearest node plus a precomputed
     stencil covers them all). Returns per candidate: row, packed block key, feature index
-    (−1 − offset-in-block while its block is unallocated), x − c, r², kernel value. Blocks are 2**shift
-    cells wide; consecutive candidates mostly share a block, so its id is cached."""
+    (−1 − offset-in-block while its block is unallocated), x − c, r², kernel value.
+    Blocks are 2**shift cells wide; consecutive candidates mostly share a block, so its id
+    is cached."""
     n, dim = X.shape
     ns = stencil.shape[0]
     cap = n * ns

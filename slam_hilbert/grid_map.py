@@ -49,8 +49,9 @@ class OccupancyGrid:
             self.hits_ = np.concatenate([self.hits_, np.zeros(extra)])
             self.misses_ = np.concatenate([self.misses_, np.zeros(extra)])
 
-    def integrate_scan(self, origin: np.ndarray, endpoints: np.ndarray,
-                       is_return: np.ndarray | None = None) -> OccupancyGrid:
+    def integrate_scan(
+        self, origin: np.ndarray, endpoints: np.ndarray, is_return: np.ndarray | None = None
+    ) -> OccupancyGrid:
         """Cast rays from ``origin`` (2,) to ``endpoints`` (N, 2), map frame.
 
         Cells crossed get a miss; the end cell of a beam with a return (``is_return``,

@@ -156,7 +156,10 @@ class HilbertMap:
         if covariances is not None:
             covs = as_covariances(covariances, len(X), X.shape[1])
             return self.features.transform_gaussian(
-                X, covs, method=gaussian_method, allocate=allocate,
+                X,
+                covs,
+                method=gaussian_method,
+                allocate=allocate,
                 random_state=self._feature_rng(),
             )
         return self.features.transform_fit(X) if allocate else self.features.transform(X)
@@ -190,7 +193,10 @@ class HilbertMap:
         return self.partial_fit_features(phi, y, sw)
 
     def partial_fit_features(
-        self, phi: np.ndarray | sp.csr_matrix, y: np.ndarray, sample_weight: np.ndarray,
+        self,
+        phi: np.ndarray | sp.csr_matrix,
+        y: np.ndarray,
+        sample_weight: np.ndarray,
         passes: int = 1,
     ) -> HilbertMap:
         """SGD passes over precomputed feature rows (``featurize`` output) — the hot loop."""
@@ -211,24 +217,55 @@ class HilbertMap:
     def t0_(self) -> float | None:
         return self.t0 if self.t0 is not None else getattr(self, "_t0_calibrated", None)
 
-    def _run(self, phi, y, sw, order, arrays: dict[str, np.ndarray] | None = None,
-             t0: float | None = None) -> None:
+    def _run(
+        self,
+        phi,
+        y,
+        sw,
+        order,
+        arrays: dict[str, np.ndarray] | None = None,
+        t0: float | None = None,
+    ) -> None:
         a = arrays if arrays is not None else self.__dict__
         t0v = float(t0 if t0 is not None else self.t0_)
         if sp.issparse(phi):
             phi = phi.tocsr()
             sgd_csr_pass(
-                phi.indptr.astype(np.int64), phi.indices.astype(np.int64), phi.data, y, sw,
-                order, a["weights_"], a["avg_"], a["clock_"], a["l1_total_"],
-                a["l1_applied_"], a["state_"], self.alpha_, float(self.l1_ratio), t0v,
-                self.local_clock_, bool(self.average), float(self.average_start),
+                phi.indptr.astype(np.int64),
+                phi.indices.astype(np.int64),
+                phi.data,
+                y,
+                sw,
+                order,
+                a["weights_"],
+                a["avg_"],
+                a["clock_"],
+                a["l1_total_"],
+                a["l1_applied_"],
+                a["state_"],
+                self.alpha_,
+                float(self.l1_ratio),
+                t0v,
+                self.local_clock_,
+                bool(self.average),
+                float(self.average_start),
                 bool(self.fit_intercept),
             )
         else:
             sgd_dense_pass(
-                np.ascontiguousarray(phi, dtype=np.float64), y, sw, order, a["weights_"],
-                a["avg_"], a["l1_applied_"], a["state_"], self.alpha_,
-                float(self.l1_ratio), t0v, bool(self.average), float(self.average_start),
+                np.ascontiguousarray(phi, dtype=np.float64),
+                y,
+                sw,
+                order,
+                a["weights_"],
+                a["avg_"],
+                a["l1_applied_"],
+                a["state_"],
+                self.alpha_,
+                float(self.l1_ratio),
+                t0v,
+                bool(self.average),
+                float(self.average_start),
                 bool(self.fit_intercept),
             )
 
@@ -240,13 +277,20 @@ class HilbertMap:
         sub, ys, ws = phi[idx], y[idx], sw[idx]
         best = (np.inf, _ETA0_GRID[0])
         for eta0 in _ETA0_GRID:
-            arrays = {name: getattr(self, name).copy() for name in
-                      ("weights_", "avg_", "clock_", "l1_total_", "l1_applied_", "state_")}
+            arrays = {
+                name: getattr(self, name).copy()
+                for name in ("weights_", "avg_", "clock_", "l1_total_", "l1_applied_", "state_")
+            }
             t0 = 1.0 / (self.alpha_ * eta0)
             self._run(sub, ys, ws, np.arange(k, dtype=np.int64), arrays, t0)
             wq = arrays["avg_"] if self.average else arrays["weights_"]
             f = np.asarray(sub @ wq).ravel() + arrays["state_"][1]
-            obj = logistic_objective(f, ys, wq, self.alpha_, self.l1_ratio)
+            touch = (
+                np.bincount(sub.indices, minlength=sub.shape[1]) / k
+                if sp.issparse(sub)
+                else np.ones(sub.shape[1])
+            )
+            obj = logistic_objective(f, ys, wq[: sub.shape[1]], self.alpha_, self.l1_ratio, touch)
             if obj < best[0]:
                 best = (obj, eta0)
         self._t0_calibrated = 1.0 / (self.alpha_ * best[1])
@@ -310,18 +354,36 @@ class HilbertMap:
         return out
 
     def objective(self, X: np.ndarray, y: np.ndarray) -> float:
-        """Mean regularised negative log-likelihood (eq. 20 / N) on the given data."""
-        return logistic_objective(self.log_odds(X), as_labels(y, len(X)), self.coef_,
-                                  self.alpha_, self.l1_ratio)
+        """The objective SGD minimises, per sample, on the given data (eq. 20 / N).
+
+        The regulariser is charged once per sample that touches a weight, as the SGD step
+        applies it: for dense features that is the usual α R(w); for sparse features each
+        weight's penalty is weighted by the fraction of samples in its support.
+        """
+        X = as_points(X, self.features.dim_)
+        y = as_labels(y, len(X))
+        w = self.coef_
+        phi = self.features.transform(X)
+        f = np.asarray(phi @ w[: phi.shape[1]]).ravel() + self.intercept_
+        if sp.issparse(phi):
+            touch = np.bincount(phi.indices, minlength=phi.shape[1]) / len(X)
+        else:
+            touch = np.ones(phi.shape[1])
+        return logistic_objective(f, y, w[: phi.shape[1]], self.alpha_, self.l1_ratio, touch)
 
     # ---- persistence ---------------------------------------------------------------------
     def hyper_parameters(self) -> dict[str, Any]:
         return {
-            "alpha": self.alpha, "l1_ratio": self.l1_ratio, "schedule": self.schedule,
-            "average": self.average, "average_start": self.average_start,
-            "fit_intercept": self.fit_intercept, "t0": self.t0,
+            "alpha": self.alpha,
+            "l1_ratio": self.l1_ratio,
+            "schedule": self.schedule,
+            "average": self.average,
+            "average_start": self.average_start,
+            "fit_intercept": self.fit_intercept,
+            "t0": self.t0,
             "calibration_samples": self.calibration_samples,
-            "random_state": self.random_state, "query_batch": self.query_batch,
+            "random_state": self.random_state,
+            "query_batch": self.query_batch,
         }
 
     def save(self, path: str | Path, extra: dict[str, Any] | None = None) -> None:
@@ -338,6 +400,7 @@ class HilbertMap:
             "feature_kind": self.features.kind,
             "hyper_parameters": self.hyper_parameters(),
             "t0": self.t0_,
+            "rng_state": self._rng.bit_generator.state,
             "extra": extra or {},
         }
         arrays["meta"] = np.array(json.dumps(meta))
@@ -361,6 +424,8 @@ def load_map(path: str | Path) -> HilbertMap:
     for name in ("weights_", "avg_", "clock_", "l1_total_", "l1_applied_", "state_"):
         setattr(hmap, name, np.array(data[f"sgd.{name}"], dtype=np.float64))
     hmap._rng = np.random.default_rng(hmap.random_state)
+    if "rng_state" in meta:
+        hmap._rng.bit_generator.state = meta["rng_state"]
     if meta.get("t0") is not None:
         hmap._t0_calibrated = float(meta["t0"])
     hmap.map_metadata_ = meta.get("extra", {})

@@ -73,15 +73,15 @@ class BeamSamples:
 
     @property
     def points(self) -> np.ndarray:
-        return np.column_stack([self.range * np.cos(self.bearing),
-                                self.range * np.sin(self.bearing)])
+        return np.column_stack(
+            [self.range * np.cos(self.bearing), self.range * np.sin(self.bearing)]
+        )
 
     def __len__(self) -> int:
         return len(self.labels)
 
     def select(self, mask: np.ndarray) -> BeamSamples:
-        return BeamSamples(self.range[mask], self.bearing[mask], self.labels[mask],
-                           self.beam[mask])
+        return BeamSamples(self.range[mask], self.bearing[mask], self.labels[mask], self.beam[mask])
 
 
 def sample_beams(
@@ -99,8 +99,11 @@ def sample_beams(
     ang = scan.angle_min + scan.angle_increment * idx
     with np.errstate(invalid="ignore"):
         hit = np.isfinite(r) & (r >= scan.range_min) & (r <= scan.range_max)
-    free_len = np.where(hit, np.maximum(np.where(hit, r, 0.0) - cfg.hit_margin, 0.0),
-                        min(cfg.no_return_length, scan.range_max))
+    free_len = np.where(
+        hit,
+        np.maximum(np.where(hit, r, 0.0) - cfg.hit_margin, 0.0),
+        min(cfg.no_return_length, scan.range_max),
+    )
     n_free = np.floor(free_len * cfg.free_per_metre + rng.random(len(r))).astype(np.int64)
     beam_free = np.repeat(np.arange(len(r)), n_free)
     dist_free = rng.random(len(beam_free)) * free_len[beam_free]

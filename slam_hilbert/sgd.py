@@ -36,8 +36,25 @@ def _sigmoid_grad(f: float, y: float) -> float:
 
 @jit
 def sgd_csr_pass(
-    indptr, indices, data, y, sw, order, w, avg, clock, l1_total, l1_applied, state,
-    alpha, l1_ratio, t0, local_clock, average, average_start, fit_intercept,
+    indptr,
+    indices,
+    data,
+    y,
+    sw,
+    order,
+    w,
+    avg,
+    clock,
+    l1_total,
+    l1_applied,
+    state,
+    alpha,
+    l1_ratio,
+    t0,
+    local_clock,
+    average,
+    average_start,
+    fit_intercept,
 ):  # pragma: no cover - compiled
     """One pass over CSR rows in ``order``; updates ``w``, ``avg``, ``clock`` … in place.
 
@@ -85,8 +102,20 @@ def sgd_csr_pass(
 
 @jit
 def sgd_dense_pass(
-    phi_rows, y, sw, order, w, avg, l1_applied, state,
-    alpha, l1_ratio, t0, average, average_start, fit_intercept,
+    phi_rows,
+    y,
+    sw,
+    order,
+    w,
+    avg,
+    l1_applied,
+    state,
+    alpha,
+    l1_ratio,
+    t0,
+    average,
+    average_start,
+    fit_intercept,
 ):  # pragma: no cover - compiled
     """One pass over dense feature rows (global clock); ``state`` as in ``sgd_csr_pass``."""
     lam2 = alpha * (1.0 - l1_ratio)
@@ -125,9 +154,17 @@ def sgd_dense_pass(
 
 
 def logistic_objective(
-    f: np.ndarray, y: np.ndarray, w: np.ndarray, alpha: float, l1_ratio: float
+    f: np.ndarray,
+    y: np.ndarray,
+    w: np.ndarray,
+    alpha: float,
+    l1_ratio: float,
+    touch: np.ndarray | None = None,
 ) -> float:
-    """Mean logistic loss of scores ``f`` for {0,1} labels plus the elastic-net penalty."""
+    """Mean logistic loss of scores ``f`` for {0,1} labels plus the elastic-net penalty,
+    each weight's penalty scaled by ``touch`` (fraction of samples that update it)."""
     ys = 2.0 * y - 1.0
     loss = np.logaddexp(0.0, -ys * f).mean()
-    return float(loss + alpha * (0.5 * (1 - l1_ratio) * w @ w + l1_ratio * np.abs(w).sum()))
+    t = np.ones_like(w) if touch is None else touch
+    pen = 0.5 * (1 - l1_ratio) * (t * w * w).sum() + l1_ratio * (t * np.abs(w)).sum()
+    return float(loss + alpha * pen)

@@ -165,8 +165,17 @@ def _parse_robotlaser(tok: list[str], path: str, lineno: int) -> CarmenScan:
     ranges = np.asarray(_floats(tok[9 : 9 + n], path, lineno, "ROBOTLASER1"))
     tail = _floats(tok[base : base + 12], path, lineno, "ROBOTLASER1")
     start, _fov, res, max_range = head[0], head[1], head[2], head[3]
-    return CarmenScan(tail[11], ranges, start, res, max_range, np.array(tail[0:3]),
-                      np.array(tail[3:6]), lineno, "ROBOTLASER1")
+    return CarmenScan(
+        tail[11],
+        ranges,
+        start,
+        res,
+        max_range,
+        np.array(tail[0:3]),
+        np.array(tail[3:6]),
+        lineno,
+        "ROBOTLASER1",
+    )
 
 
 def read_relations(path: str | Path) -> np.ndarray:

@@ -1,0 +1,146 @@
+"""Feature maps against their defining kernels, brute force and Monte Carlo."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from slam_hilbert import FourierFeatures, NystroemFeatures, SparseFeatures
+from slam_hilbert.errors import InputError, NotFittedError
+from slam_hilbert.features import covariance_factors, rbf, sparse_kernel
+
+
+def _dense(phi):
+    return phi.toarray() if sp.issparse(phi) else phi
+
+
+def test_fourier_inner_products_approximate_rbf():
+    rng = np.random.default_rng(1)
+    X = rng.uniform(-2, 2, (40, 2))
+    f = FourierFeatures(n_components=20000, gamma=0.7, random_state=3).fit(X)
+    phi = f.transform(X)
+    err = np.abs(phi @ phi.T - rbf(X, X, 0.7))
+    assert err.max() < 0.05  # O(1/sqrt(m)) with m = 20000
+
+
+def test_nystroem_is_exact_on_inducing_points():
+    rng = np.random.default_rng(2)
+    C = rng.uniform(-3, 3, (60, 3))
+    f = NystroemFeatures(gamma=0.5, centers=C).fit(C)
+    phi = f.transform(C)
+    np.testing.assert_allclose(phi @ phi.T, rbf(C, C, 0.5), atol=1e-6)
+
+
+def test_nystroem_kmeans_centres_cover_the_data():
+    rng = np.random.default_rng(3)
+    X = rng.uniform(0, 10, (3000, 2))
+    f = NystroemFeatures(n_components=100, gamma=1.0, random_state=0).fit(X)
+    assert f.centers_.shape == (100, 2)
+    # every data point has a centre within ~1.5 m (10 x 10 m / 100 centres)
+    d = np.sqrt(((X[:, None, :] - f.centers_[None]) ** 2).sum(-1)).min(1)
+    assert d.max() < 1.5
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_sparse_lattice_matches_brute_force_over_all_centres(dim):
+    rng = np.random.default_rng(4)
+    X = rng.uniform(-3, 3, (300, dim))
+    f = SparseFeatures(radius=0.7, spacing=0.3)
+    f.fit(X)
+    phi = f.transform(X).toarray()
+    centres = f.center_positions(np.arange(f.n_features_))
+    r = np.sqrt(((X[:, None, :] - centres[None]) ** 2).sum(-1)) / 0.7
+    np.testing.assert_allclose(phi, sparse_kernel(r), atol=1e-8)
+    assert (phi > 0).sum(1).max() < 0.2 * f.n_features_  # genuinely sparse
+
+
+def test_sparse_anisotropic_omega_and_given_centres_match_brute_force():
+    rng = np.random.default_rng(5)
+    omega = np.array([[4.0, 1.0], [1.0, 2.0]])
+    C = rng.uniform(-3, 3, (400, 2))
+    X = rng.uniform(-3, 3, (200, 2))
+    f = SparseFeatures(omega=omega, centers=C).fit(X)
+    phi = f.transform(X).toarray()
+    d = X[:, None, :] - C[None]
+    r = np.sqrt(np.einsum("nmi,ij,nmj->nm", d, omega, d))
+    np.testing.assert_allclose(phi, sparse_kernel(r), atol=1e-8)
+    lat = SparseFeatures(omega=omega, spacing=0.25).fit(X)
+    cl = lat.center_positions(np.arange(lat.n_features_))
+    d = X[:, None, :] - cl[None]
+    r = np.sqrt(np.einsum("nmi,ij,nmj->nm", d, omega, d))
+    np.testing.assert_allclose(lat.transform(X).toarray(), sparse_kernel(r), atol=1e-8)
+
+
+def test_sparse_lattice_grows_with_explored_area_only():
+    f = SparseFeatures(radius=0.5)
+    f.transform_fit(np.array([[0.0, 0.0]]))
+    small = f.n_features_
+    f.transform_fit(np.array([[0.1, 0.1]]))
+    assert f.n_features_ == small  # same neighbourhood: nothing new
+    f.transform_fit(np.array([[1000.0, -2000.0]]))  # far away: a new block, no extent needed
+    assert small < f.n_features_ <= 4 * small
+    assert f.transform(np.array([[500.0, 500.0]])).nnz == 0  # unexplored: no features
+
+
+def test_unfitted_and_bad_inputs():
+    with pytest.raises(NotFittedError):
+        FourierFeatures().transform(np.zeros((1, 2)))
+    f = FourierFeatures(n_components=10).fit(np.zeros((1, 2)))
+    with pytest.raises(InputError):
+        f.transform(np.zeros((3, 3)))
+    with pytest.raises(InputError):
+        f.transform(np.array([[np.nan, 0.0]]))
+    with pytest.raises(InputError):
+        f.transform_gaussian(np.zeros((2, 2)), np.zeros((3, 2, 2)))
+    with pytest.raises(InputError):
+        SparseFeatures(radius=-1)
+
+
+def _mc_expected(features, mean, cov, n=400_000, seed=0):
+    rng = np.random.default_rng(seed)
+    pts = rng.multivariate_normal(mean, cov, n)
+    phi = features.transform(pts)
+    return np.asarray(phi.mean(axis=0)).ravel()
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: FourierFeatures(n_components=300, gamma=1.0, random_state=0),
+        lambda: NystroemFeatures(n_components=80, gamma=1.0, random_state=0),
+        lambda: SparseFeatures(radius=0.8, spacing=0.4),
+    ],
+    ids=["fourier", "nystroem", "sparse"],
+)
+def test_gaussian_features_match_brute_force_monte_carlo(make):
+    rng = np.random.default_rng(6)
+    X = rng.uniform(-2, 2, (2000, 2))
+    f = make().fit(X)
+    mean = np.array([0.3, -0.2])
+    cov = np.array([[0.09, 0.03], [0.03, 0.04]])
+    truth = _mc_expected(f, mean, cov)
+    mc_se = 3.0 / np.sqrt(400_000)  # features are bounded by ~1: 3 standard errors
+    exact = _dense(f.transform_gaussian(mean[None], cov[None], method="exact")).ravel()
+    quad = _dense(f.transform_gaussian(mean[None], cov[None], method="quadrature")).ravel()
+    mc = _dense(
+        f.transform_gaussian(
+            mean[None], cov[None], method="monte_carlo", n_samples=20000, random_state=1
+        )
+    ).ravel()
+    scale = max(np.abs(truth).max(), 1e-12)
+    assert np.abs(exact - truth).max() < mc_se * scale + 2e-3 * scale
+    assert np.abs(quad - truth).max() < mc_se * scale + 1e-2 * scale
+    assert np.abs(mc - truth).max() < 0.05 * scale
+    # zero covariance gives back the point features
+    pt = _dense(f.transform(mean[None])).ravel()
+    zero = _dense(f.transform_gaussian(mean[None], np.zeros((1, 2, 2)))).ravel()
+    np.testing.assert_allclose(zero, pt, atol=1e-9)
+
+
+def test_covariance_factors_reproduce_covariances():
+    rng = np.random.default_rng(7)
+    a = rng.normal(size=(5, 3, 3))
+    covs = a @ np.swapaxes(a, 1, 2)
+    L = covariance_factors(covs)
+    np.testing.assert_allclose(L @ np.swapaxes(L, 1, 2), covs, atol=1e-10)

@@ -1,0 +1,146 @@
+"""The Hilbert-map estimator: learning, queries, gradients, persistence, errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from worlds import disc_world
+
+from slam_hilbert import (
+    FourierFeatures,
+    HilbertMap,
+    InputError,
+    NotFittedError,
+    NystroemFeatures,
+    SparseFeatures,
+    load_map,
+    roc_auc,
+)
+from slam_hilbert.sgd import sgd_csr_pass
+
+MAKERS = {
+    "sparse": lambda: SparseFeatures(radius=1.0),
+    "fourier": lambda: FourierFeatures(n_components=500, gamma=1.0, random_state=0),
+    "nystroem": lambda: NystroemFeatures(n_components=200, gamma=1.0, random_state=0),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(MAKERS))
+def test_learns_a_disc_obstacle_against_ground_truth(kind):
+    X, y = disc_world(20000, seed=1)
+    m = HilbertMap(MAKERS[kind]())
+    for s in range(0, len(X), 500):  # one pass, scan-sized batches
+        m.partial_fit(X[s : s + 500], y[s : s + 500])
+    Xt, yt = disc_world(5000, seed=2)
+    assert roc_auc(yt, m.occupancy(Xt)) > 0.97
+
+
+def test_multi_pass_fit_lowers_the_objective():
+    X, y = disc_world(5000, seed=3)
+    one = HilbertMap(SparseFeatures(radius=1.0)).fit(X, y, epochs=1)
+    five = HilbertMap(SparseFeatures(radius=1.0)).fit(X, y, epochs=5)
+    assert five.objective(X, y) < one.objective(X, y)
+
+
+def test_unexplored_space_answers_one_half():
+    X, y = disc_world(2000, seed=4)
+    for kind in ("sparse", "nystroem"):
+        m = HilbertMap(MAKERS[kind]()).fit(X, y, epochs=1)
+        far = np.array([[200.0, 200.0], [-150.0, 80.0]])
+        np.testing.assert_allclose(m.occupancy(far), 0.5, atol=1e-9)
+
+
+def test_l1_makes_weights_exactly_zero():
+    X, y = disc_world(5000, seed=5)
+    dense_l2 = HilbertMap(SparseFeatures(radius=1.0), l1_ratio=0.0).fit(X, y, epochs=2)
+    sparse_l1 = HilbertMap(SparseFeatures(radius=1.0), l1_ratio=0.9, alpha=1e-2).fit(X, y, epochs=2)
+    assert (sparse_l1.coef_ == 0).sum() > (dense_l2.coef_ == 0).sum() + 10
+
+
+@pytest.mark.parametrize("kind", sorted(MAKERS))
+def test_gradient_matches_finite_differences(kind):
+    X, y = disc_world(4000, seed=6)
+    m = HilbertMap(MAKERS[kind]()).fit(X, y, epochs=1)
+    q = np.random.default_rng(0).uniform(-3, 3, (50, 2))
+    g = m.gradient(q)
+    h = 1e-5
+    fd = np.column_stack(
+        [(m.occupancy(q + h * e) - m.occupancy(q - h * e)) / (2 * h) for e in np.eye(2)]
+    )
+    np.testing.assert_allclose(g, fd, atol=1e-5 * max(1.0, np.abs(fd).max()))
+
+
+@pytest.mark.parametrize("kind", sorted(MAKERS))
+def test_save_load_round_trip_is_bit_exact(kind, tmp_path):
+    X, y = disc_world(3000, seed=7)
+    m = HilbertMap(MAKERS[kind](), average=True).fit(X, y, epochs=1)
+    m.save(tmp_path / "m.npz")
+    m2 = load_map(tmp_path / "m.npz")
+    q = np.random.default_rng(1).uniform(-6, 6, (500, 2))
+    assert np.array_equal(m.log_odds(q), m2.log_odds(q))
+    # training continues identically after loading
+    m.partial_fit(X[:300], y[:300])
+    m2.partial_fit(X[:300], y[:300])
+    assert np.array_equal(m.log_odds(q), m2.log_odds(q))
+
+
+def test_large_query_grid_is_batched():
+    X, y = disc_world(2000, seed=8)
+    m = HilbertMap(SparseFeatures(radius=1.0), query_batch=10000).fit(X, y, epochs=1)
+    g = np.stack(np.meshgrid(np.linspace(-5, 5, 300), np.linspace(-5, 5, 300)), -1)
+    p = m.occupancy(g.reshape(-1, 2))
+    assert p.shape == (90000,) and np.isfinite(p).all()
+
+
+def test_bad_input_raises_clear_errors():
+    m = HilbertMap(SparseFeatures())
+    with pytest.raises(NotFittedError):
+        m.occupancy(np.zeros((1, 2)))
+    with pytest.raises(InputError, match="NaN"):
+        m.partial_fit(np.array([[np.nan, 1.0]]), np.array([1]))
+    with pytest.raises(InputError, match="shape"):
+        m.partial_fit(np.zeros((3, 4)), np.zeros(3))
+    with pytest.raises(InputError, match="only 0"):
+        m.partial_fit(np.zeros((2, 2)), np.array([0, 2]))
+    with pytest.raises(InputError, match="empty"):
+        m.partial_fit(np.zeros((0, 2)), np.zeros(0))
+    with pytest.raises(InputError, match="sample_weight"):
+        m.partial_fit(np.zeros((2, 2)), np.zeros(2), sample_weight=[-1, 1])
+    with pytest.raises(InputError, match="alpha"):
+        HilbertMap(SparseFeatures(), alpha=0).partial_fit(np.zeros((2, 2)), np.zeros(2))
+    with pytest.raises(NotFittedError):
+        m.save("never.npz")
+
+
+def test_compiled_and_interpreted_sgd_agree():
+    X, y = disc_world(1000, seed=9)
+    m = HilbertMap(SparseFeatures(radius=1.0), average=True)
+    phi = m.featurize(X)
+    results = []
+    for fn in (sgd_csr_pass, sgd_csr_pass.py_func):
+        n = phi.shape[1]
+        arrays = [np.zeros(n) for _ in range(5)] + [np.zeros(3)]
+        fn(
+            phi.indptr.astype(np.int64),
+            phi.indices.astype(np.int64),
+            phi.data,
+            y,
+            np.ones(len(y)),
+            np.arange(len(y), dtype=np.int64),
+            *arrays,
+            1e-3,
+            0.15,
+            100.0,
+            True,
+            True,
+            0.0,
+            False,
+        )
+        results.append(arrays[0])
+    np.testing.assert_allclose(results[0], results[1], rtol=1e-12, atol=1e-14)
+
+
+def test_sample_weights_scale_the_update():
+    X, y = disc_world(200, seed=10)
+    a = HilbertMap(SparseFeatures(radius=1.0), t0=1e4).partial_fit(X, y, sample_weight=0 * y)
+    assert np.all(a.coef_ == 0)
