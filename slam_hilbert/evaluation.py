@@ -59,3 +59,31 @@ def split_beams(n_beams: int, removed: float, rng: np.random.Generator) -> tuple
     perm = rng.permutation(n_beams)
     k = round(removed * n_beams)
     return np.sort(perm[k:]), np.sort(perm[:k])
+
+
+def world_auc(occupancy, world, scans, gt_times: np.ndarray, gt_poses: np.ndarray,
+              every: int = 5, seed: int = 0, occupied_within: float = 0.1,
+              free_beyond: float = 0.25) -> float:
+    """AUC of a map against a simulated world's true occupancy.
+
+    Test points are drawn along the beams of every ``every``-th scan cast from its
+    ground-truth pose; a point is occupied if within ``occupied_within`` m of a wall, free
+    if farther than ``free_beyond`` m (the band between is left out as ambiguous).
+    """
+    from .geometry import compose, interpolate_poses
+
+    rng = np.random.default_rng(seed)
+    cfg = SamplingConfig(free_per_metre=2.0, hit_margin=0.0, no_return_length=2.0)
+    pts = []
+    for rec in scans[::every]:
+        gt = interpolate_poses(np.array([rec.scan.stamp]), gt_times, gt_poses)[0]
+        s = sample_beams(rec.scan, cfg, rng)
+        pts.append(transform_points(compose(gt, rec.mount), s.points))
+    if not pts:
+        raise InputError("no scans to evaluate")
+    P = np.vstack(pts)
+    d = world.distance(P)
+    keep = (d <= occupied_within) | (d > free_beyond)
+    from .metrics import roc_auc
+
+    return roc_auc((d[keep] <= occupied_within).astype(float), occupancy(P[keep]))

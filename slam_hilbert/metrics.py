@@ -28,3 +28,40 @@ def mean_nll(y_true: np.ndarray, prob: np.ndarray, eps: float = 1e-12) -> float:
     p = np.clip(np.asarray(prob, dtype=np.float64), eps, 1 - eps)
     y = as_labels(np.asarray(y_true).ravel(), len(p))
     return float(-(y * np.log(p) + (1 - y) * np.log(1 - p)).mean())
+
+
+def relations_error(times: np.ndarray, poses: np.ndarray, relations: np.ndarray,
+                    max_stamp_gap: float = 0.5) -> dict:
+    """Kümmerle et al. (2009) relations metric of a trajectory.
+
+    ``relations`` ``(K, 5)``: t1, t2, and the true pose of t2 in t1's frame. Poses at the
+    stamps are interpolated (SE(2)); relations whose stamps lie outside the trajectory or
+    farther than ``max_stamp_gap`` s from any trajectory stamp are left out and counted.
+    Returns mean/std of translational (m) and rotational (deg) error and the count.
+    """
+    from .geometry import between, interpolate_poses
+
+    t = np.asarray(times, dtype=np.float64)
+    rel = np.asarray(relations, dtype=np.float64)
+    if len(t) < 2:
+        raise InputError("the trajectory needs at least two poses")
+
+    def near(ts):
+        i = np.clip(np.searchsorted(t, ts), 1, len(t) - 1)
+        gap = np.minimum(np.abs(t[i] - ts), np.abs(t[i - 1] - ts))
+        return (ts >= t[0]) & (ts <= t[-1]) & (gap <= max_stamp_gap)
+
+    ok = near(rel[:, 0]) & near(rel[:, 1])
+    if not ok.any():
+        raise InputError("no relation falls inside the trajectory's time span")
+    r = rel[ok]
+    p1 = interpolate_poses(r[:, 0], t, poses)
+    p2 = interpolate_poses(r[:, 1], t, poses)
+    err = between(r[:, 2:5], between(p1, p2))
+    trans = np.hypot(err[:, 0], err[:, 1])
+    rot = np.degrees(np.abs(err[:, 2]))
+    return {"trans_mean_m": float(trans.mean()), "trans_std_m": float(trans.std()),
+            "rot_mean_deg": float(rot.mean()), "rot_std_deg": float(rot.std()),
+            "trans_sq_mean_m2": float((trans**2).mean()),
+            "rot_sq_mean_deg2": float((rot**2).mean()),
+            "count": int(ok.sum()), "left_out": int((~ok).sum())}

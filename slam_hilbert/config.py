@@ -1,0 +1,127 @@
+"""Run configuration: plain dataclasses with working defaults, overridable from TOML.
+
+Every run writes the configuration it used (``config.toml``) next to its outputs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .errors import ConfigError
+
+
+@dataclass
+class FeatureConfig:
+    """Feature map of the Hilbert map (kind: sparse | fourier | nystroem)."""
+
+    kind: str = "sparse"
+    radius: float = 0.5  # sparse: support radius (m)
+    spacing_ratio: float = 0.5  # sparse: lattice spacing / radius
+    n_components: int = 1000  # fourier / nystroem
+    gamma: float = 1.0  # fourier / nystroem: RBF exp(-gamma |x - x'|^2), 1/m^2
+
+
+@dataclass
+class MapConfig:
+    """SGD and sampling parameters of the map."""
+
+    alpha: float | None = None
+    l1_ratio: float = 0.15
+    average: bool = False
+    free_per_metre: float = 1.0
+    hit_margin: float = 0.1
+    no_return_length: float = 2.0
+    render_resolution: float = 0.05  # m per pixel of map.png / the Foxglove grid
+    seed: int = 0
+
+
+@dataclass
+class KeyframeConfig:
+    """When a scan becomes a keyframe (whichever comes first)."""
+
+    distance: float = 0.3  # m travelled
+    rotation: float = 0.35  # rad turned
+    interval: float = 10.0  # s elapsed
+
+
+@dataclass
+class InputConfig:
+    scan_topic: str | None = None
+    odom_topic: str | None = None
+    reorder_window: int = 256
+    max_odom_gap: float = 1.0
+
+
+@dataclass
+class RunConfig:
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    map: MapConfig = field(default_factory=MapConfig)
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    input: InputConfig = field(default_factory=InputConfig)
+    poses: str = "given"
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _apply(obj: Any, values: dict[str, Any], where: str) -> None:
+    fields = {f.name: f for f in dataclasses.fields(obj)}
+    for key, val in values.items():
+        if key not in fields:
+            raise ConfigError(f"{where}: unknown field {key!r} (known: {sorted(fields)})")
+        cur = getattr(obj, key)
+        if dataclasses.is_dataclass(cur):
+            if not isinstance(val, dict):
+                raise ConfigError(f"{where}.{key}: expected a table")
+            _apply(cur, val, f"{where}.{key}")
+            continue
+        if cur is not None and not isinstance(val, type(cur)) and not (
+            isinstance(cur, float) and isinstance(val, int)
+        ):
+            raise ConfigError(f"{where}.{key}: expected {type(cur).__name__}, got {val!r}")
+        setattr(obj, key, float(val) if isinstance(cur, float) else val)
+
+
+def load_config(path: str | Path | None = None) -> RunConfig:
+    """Defaults, overridden by the TOML file at ``path`` if given."""
+    cfg = RunConfig()
+    if path is None:
+        return cfg
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: invalid TOML ({exc})") from exc
+    _apply(cfg, data, str(path))
+    return cfg
+
+
+def to_toml(data: dict[str, Any]) -> str:
+    """Serialise a nested dict of scalars as TOML (``None`` values are omitted)."""
+    lines: list[str] = []
+    tables: list[tuple[str, dict]] = []
+    for k, v in data.items():
+        if isinstance(v, dict):
+            tables.append((k, v))
+        elif v is not None:
+            lines.append(f"{k} = {_toml_value(v)}")
+    for name, table in tables:
+        lines.append(f"\n[{name}]")
+        for k, v in table.items():
+            if v is not None:
+                lines.append(f"{k} = {_toml_value(v)}")
+    return "\n".join(lines) + "\n"
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    return '"' + str(v).replace("\\", "\\\\").replace('"', '\\"') + '"'

@@ -1,0 +1,60 @@
+"""CARMEN → MCAP conversion into the project's input layout."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..geometry import compose, inverse
+from .carmen import CarmenLog, read_carmen
+from .mcap_log import LogWriter
+
+log = logging.getLogger(__name__)
+
+RANGE_MIN = 0.01  # CARMEN has no minimum range; zero readings are not returns
+
+
+def carmen_to_mcap(src: str | Path, out: str | Path, pose_source: str = "auto",
+                   scan_period: float = 0.1) -> dict:
+    """Convert a CARMEN log. ``pose_source``: ``odom`` (the ODOM track), ``laser`` (the
+    laser messages' own, possibly corrected, poses minus the mounting) or ``auto`` (laser
+    poses when they differ from odometry, i.e. a corrected log). Logs without usable
+    stamps (all zero) get evenly spaced ones, ``scan_period`` apart."""
+    lg = read_carmen(src)
+    if not lg.scans:
+        raise InputError(f"{src}: no laser messages (FLASER / RLASER / ROBOTLASER1)")
+    if pose_source == "auto":
+        pose_source = "laser" if lg.corrected_poses_differ() else "odom"
+    if pose_source not in ("odom", "laser"):
+        raise InputError("pose_source must be auto, odom or laser")
+    stamps = np.array([s.stamp for s in lg.scans])
+    synthetic = bool(np.all(stamps == stamps[0]))
+    if synthetic:
+        log.warning("%s: scans carry no timestamps; using %.3f s spacing", src, scan_period)
+        stamps = np.arange(len(stamps)) * scan_period
+        pose_source = "laser"
+    if pose_source == "odom" and len(lg.odom_times) == 0:
+        pose_source = "laser"
+    mount = lg.laser_offset
+    unmount = inverse(mount)
+    with LogWriter(out) as w:
+        w.write_mount(float(stamps.min()), mount)
+        w.write_metadata("slam_hilbert.carmen", {"source": str(src), "pose_source": pose_source})
+        if pose_source == "odom":
+            for t, p in zip(lg.odom_times, lg.odom_poses, strict=True):
+                w.write_odometry(float(t), p)
+        for s, t in zip(lg.scans, stamps, strict=True):
+            if pose_source == "laser":
+                w.write_odometry(float(t), compose(s.laser_pose, unmount))
+            w.write_scan(float(t), s.ranges, s.angle_min, s.angle_increment, RANGE_MIN,
+                         s.max_range)
+    return {"scans": len(lg.scans), "odometry": pose_source, "synthetic_stamps": synthetic,
+            "skipped_lines": dict(lg.skipped)}
+
+
+def carmen_scan_records(lg: CarmenLog):
+    """(stamp, ranges, angle_min, angle_increment, max_range) of each scan, for checks."""
+    return [(s.stamp, s.ranges, s.angle_min, s.angle_increment, s.max_range) for s in lg.scans]

@@ -1,0 +1,139 @@
+"""``map.mcap`` for Foxglove: the map as ``foxglove.Grid``, the trajectory as
+``foxglove.PosesInFrame``, scans as ``foxglove.LaserScan`` placed by ``foxglove.FrameTransform``.
+
+JSON-encoded channels with JSON-schema schemas named exactly as Foxglove's.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+from pathlib import Path
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from ..geometry import yaw_to_quaternion
+from ..render import Raster
+
+FLOAT32 = 7  # foxglove.NumericType
+
+_TIME = {"type": "object", "properties": {"sec": {"type": "integer"},
+                                          "nsec": {"type": "integer"}}}
+_VEC = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
+_QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
+_POSE = {"type": "object", "properties": {"position": _VEC, "orientation": _QUAT}}
+
+SCHEMAS = {
+    "foxglove.Grid": {
+        "title": "foxglove.Grid", "type": "object",
+        "properties": {
+            "timestamp": _TIME, "frame_id": {"type": "string"}, "pose": _POSE,
+            "column_count": {"type": "integer"},
+            "cell_size": {"type": "object", "properties": {"x": {"type": "number"},
+                                                           "y": {"type": "number"}}},
+            "row_stride": {"type": "integer"}, "cell_stride": {"type": "integer"},
+            "fields": {"type": "array", "items": {"type": "object", "properties": {
+                "name": {"type": "string"}, "offset": {"type": "integer"},
+                "type": {"type": "integer"}}}},
+            "data": {"type": "string", "contentEncoding": "base64"},
+        },
+    },
+    "foxglove.PosesInFrame": {
+        "title": "foxglove.PosesInFrame", "type": "object",
+        "properties": {"timestamp": _TIME, "frame_id": {"type": "string"},
+                       "poses": {"type": "array", "items": _POSE}},
+    },
+    "foxglove.FrameTransform": {
+        "title": "foxglove.FrameTransform", "type": "object",
+        "properties": {"timestamp": _TIME, "parent_frame_id": {"type": "string"},
+                       "child_frame_id": {"type": "string"}, "translation": _VEC,
+                       "rotation": _QUAT},
+    },
+    "foxglove.LaserScan": {
+        "title": "foxglove.LaserScan", "type": "object",
+        "properties": {"timestamp": _TIME, "frame_id": {"type": "string"}, "pose": _POSE,
+                       "start_angle": {"type": "number"}, "end_angle": {"type": "number"},
+                       "ranges": {"type": "array", "items": {"type": "number"}},
+                       "intensities": {"type": "array", "items": {"type": "number"}}},
+    },
+}
+
+
+def _time(t: float) -> dict:
+    ns = int(round(t * 1e9))
+    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+
+def _pose(p: np.ndarray) -> dict:
+    q = yaw_to_quaternion(np.array([p[2]]))[0]
+    return {"position": {"x": float(p[0]), "y": float(p[1]), "z": 0.0},
+            "orientation": {"x": float(q[0]), "y": float(q[1]), "z": float(q[2]),
+                            "w": float(q[3])}}
+
+
+class FoxgloveWriter:
+    """Writes JSON Foxglove messages; one channel per topic."""
+
+    def __init__(self, path: str | Path) -> None:
+        self._fh = open(path, "wb")
+        self._w = Writer(self._fh, compression=CompressionType.ZSTD)
+        self._w.start(profile="", library="slam_hilbert")
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+
+    def write(self, topic: str, schema: str, t: float, msg: dict) -> None:
+        if topic not in self._channels:
+            if schema not in self._schemas:
+                self._schemas[schema] = self._w.register_schema(
+                    schema, "jsonschema", json.dumps(SCHEMAS[schema]).encode())
+            self._channels[topic] = self._w.register_channel(topic, "json", self._schemas[schema])
+        ns = int(round(t * 1e9))
+        self._w.add_message(self._channels[topic], log_time=ns, publish_time=ns,
+                            data=json.dumps(msg).encode())
+
+    def grid(self, t: float, raster: Raster, topic: str = "/map", frame: str = "map") -> None:
+        """Occupancy as float32 cells, row-major from the bottom-left cell."""
+        h, w = raster.prob.shape
+        data = np.ascontiguousarray(raster.prob, dtype="<f4").tobytes()
+        self.write(topic, "foxglove.Grid", t, {
+            "timestamp": _time(t), "frame_id": frame,
+            "pose": _pose(np.array([raster.origin[0], raster.origin[1], 0.0])),
+            "column_count": w, "cell_size": {"x": raster.resolution, "y": raster.resolution},
+            "row_stride": 4 * w, "cell_stride": 4,
+            "fields": [{"name": "occupancy", "offset": 0, "type": FLOAT32}],
+            "data": base64.b64encode(data).decode(),
+        })
+
+    def poses(self, t: float, poses: np.ndarray, topic: str = "/trajectory",
+              frame: str = "map") -> None:
+        self.write(topic, "foxglove.PosesInFrame", t, {
+            "timestamp": _time(t), "frame_id": frame, "poses": [_pose(p) for p in poses]})
+
+    def transform(self, t: float, parent: str, child: str, pose: np.ndarray) -> None:
+        q = yaw_to_quaternion(np.array([pose[2]]))[0]
+        self.write("/tf", "foxglove.FrameTransform", t, {
+            "timestamp": _time(t), "parent_frame_id": parent, "child_frame_id": child,
+            "translation": {"x": float(pose[0]), "y": float(pose[1]), "z": 0.0},
+            "rotation": {"x": float(q[0]), "y": float(q[1]), "z": float(q[2]),
+                         "w": float(q[3])}})
+
+    def scan(self, t: float, ranges: np.ndarray, angle_min: float, angle_increment: float,
+             frame: str = "laser", topic: str = "/scan") -> None:
+        r = np.where(np.isfinite(ranges), ranges, 0.0)
+        self.write(topic, "foxglove.LaserScan", t, {
+            "timestamp": _time(t), "frame_id": frame, "pose": _pose(np.zeros(3)),
+            "start_angle": float(angle_min),
+            "end_angle": float(angle_min + angle_increment * (len(r) - 1)),
+            "ranges": [float(x) for x in r], "intensities": []})
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._w.finish()
+            self._fh.close()
+
+    def __enter__(self) -> FoxgloveWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,373 @@
+"""Robot logs in MCAP: the project's input layout (ROS 2 CDR) in and out.
+
+Input layout (see CONTRACT.md): ``sensor_msgs/msg/LaserScan`` scans, ``nav_msgs/msg/Odometry``
+(or ``/tf`` odom→base_link) odometry, ``/tf_static`` base_link→laser mounting, optional
+``/ground_truth`` Odometry. ``read_log`` streams scans in stamp order through a bounded
+reorder window, interpolating odometry (SE(2)) at each scan's stamp. Files cut short are
+read up to the damage with a warning; every skipped message is counted by reason.
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import logging
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from ..errors import LogFormatError, TopicError
+from ..geometry import interpolate_poses
+from ..scan import LaserScan
+from .ros2_msgs import (
+    LASER_SCAN,
+    MSGDEFS,
+    ODOMETRY,
+    TF_MESSAGE,
+    decode_laser_scan,
+    decode_odometry,
+    decode_tf,
+    encode_laser_scan,
+    encode_odometry,
+    encode_tf,
+)
+
+log = logging.getLogger(__name__)
+
+GROUND_TRUTH_TOPIC = "/ground_truth"
+WORLD_ATTACHMENT = "world.json"
+
+
+# ---------------------------------------------------------------------------------------
+# writing
+class LogWriter:
+    """Writes an MCAP log in the input layout; use as a context manager."""
+
+    def __init__(self, path: str | Path, chunk_size: int = 1 << 20) -> None:
+        self.path = Path(path)
+        self._fh = open(self.path, "wb")
+        self._w = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w.start(profile="ros2", library="slam_hilbert")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._seq: Counter = Counter()
+
+    def _channel(self, topic: str, datatype: str) -> int:
+        if topic not in self._channels:
+            if datatype not in self._schemas:
+                self._schemas[datatype] = self._w.register_schema(
+                    datatype, "ros2msg", MSGDEFS[datatype].encode()
+                )
+            self._channels[topic] = self._w.register_channel(topic, "cdr",
+                                                             self._schemas[datatype])
+        return self._channels[topic]
+
+    def _add(self, topic: str, datatype: str, stamp: float, data: bytes) -> None:
+        ch = self._channel(topic, datatype)
+        t = int(round(stamp * 1e9))
+        self._w.add_message(ch, log_time=t, data=data, publish_time=t, sequence=self._seq[topic])
+        self._seq[topic] += 1
+
+    def write_scan(self, stamp: float, ranges: np.ndarray, angle_min: float,
+                   angle_increment: float, range_min: float, range_max: float,
+                   frame_id: str = "laser", topic: str = "/scan") -> None:
+        self._add(topic, LASER_SCAN, stamp, encode_laser_scan(
+            stamp, frame_id, angle_min, angle_increment, range_min, range_max, ranges))
+
+    def write_odometry(self, stamp: float, pose: np.ndarray, topic: str = "/odom",
+                       frame_id: str = "odom", child_frame_id: str = "base_link",
+                       velocity: tuple[float, float] = (0.0, 0.0)) -> None:
+        self._add(topic, ODOMETRY, stamp,
+                  encode_odometry(stamp, frame_id, child_frame_id, pose, velocity))
+
+    def write_tf(self, stamp: float, parent: str, child: str, pose: np.ndarray,
+                 topic: str = "/tf") -> None:
+        self._add(topic, TF_MESSAGE, stamp, encode_tf([(stamp, parent, child, pose)]))
+
+    def write_mount(self, stamp: float, mount: np.ndarray, laser_frame: str = "laser") -> None:
+        """Static base_link → laser transform on ``/tf_static``."""
+        self.write_tf(stamp, "base_link", laser_frame, mount, topic="/tf_static")
+
+    def write_attachment(self, name: str, data: bytes, media_type: str = "application/json",
+                         stamp: float = 0.0) -> None:
+        t = int(round(stamp * 1e9))
+        self._w.add_attachment(t, t, name, media_type, data)
+
+    def write_metadata(self, name: str, data: dict[str, str]) -> None:
+        self._w.add_metadata(name, data)
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._w.finish()
+            self._fh.close()
+
+    def __enter__(self) -> LogWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ---------------------------------------------------------------------------------------
+# reading
+@dataclass
+class ScanRecord:
+    """One scan with the odometry pose of base_link at its stamp and the laser mounting."""
+
+    scan: LaserScan
+    odom_pose: np.ndarray
+    mount: np.ndarray
+
+
+@dataclass
+class ReadStats:
+    """What a read yielded and skipped (by reason)."""
+
+    scans: int = 0
+    skipped: Counter = field(default_factory=Counter)
+    truncated: bool = False
+
+    def summary(self) -> str:
+        parts = [f"{self.scans} scans"]
+        parts += [f"{n} skipped ({why})" for why, n in sorted(self.skipped.items())]
+        if self.truncated:
+            parts.append("file ends early")
+        return ", ".join(parts)
+
+
+def _records(path: Path, stats: ReadStats | None) -> Iterator:
+    """All records of an MCAP file in file order; a damaged tail ends the stream."""
+    try:
+        fh = open(path, "rb")
+    except OSError as exc:
+        raise LogFormatError(f"{path}: cannot open ({exc.strerror})") from exc
+    with fh:
+        try:
+            yield from StreamReader(fh).records
+        except (McapError, EOFError, ValueError, AssertionError, OSError, KeyError) as exc:
+            if stats is not None:
+                if not stats.truncated:
+                    log.warning("%s: stopped reading at a damaged or truncated record (%s)",
+                                path, exc)
+                stats.truncated = True
+            else:
+                raise LogFormatError(f"{path}: not a readable MCAP file ({exc})") from exc
+
+
+def list_channels(path: str | Path) -> dict[str, str]:
+    """Topic → schema name for every channel in the file."""
+    path = Path(path)
+    with open(path, "rb") as fh:
+        if fh.read(8) != b"\x89MCAP0\r\n":
+            raise LogFormatError(f"{path}: not an MCAP file (bad magic)")
+    try:
+        with open(path, "rb") as fh:
+            summary = make_reader(fh).get_summary()
+        if summary is not None and summary.channels:
+            return {c.topic: summary.schemas[c.schema_id].name if c.schema_id else ""
+                    for c in summary.channels.values()}
+    except (McapError, EOFError, ValueError, AssertionError, KeyError):
+        pass
+    schemas: dict[int, str] = {}
+    topics: dict[str, str] = {}
+    for rec in _records(path, ReadStats()):
+        if isinstance(rec, Schema):
+            schemas[rec.id] = rec.name
+        elif isinstance(rec, Channel):
+            topics[rec.topic] = schemas.get(rec.schema_id, "")
+    return topics
+
+
+def pick_topic(channels: dict[str, str], schema: str, preferred: str, override: str | None,
+               path: Path, exclude: tuple[str, ...] = ()) -> str | None:
+    """The contract's topic choice: override, else ``preferred`` if present, else the only
+    channel with ``schema``; several candidates is an error listing them."""
+    if override:
+        if override not in channels:
+            raise TopicError(f"{path}: topic {override} not found; topics: {_listing(channels)}")
+        return override
+    if preferred in channels and channels[preferred] == schema:
+        return preferred
+    cands = sorted(t for t, s in channels.items() if s == schema and t not in exclude)
+    if len(cands) > 1:
+        raise TopicError(f"{path}: several {schema} topics {cands}; choose one with an override")
+    return cands[0] if cands else None
+
+
+def _listing(channels: dict[str, str]) -> str:
+    return ", ".join(f"{t} [{s}]" for t, s in sorted(channels.items())) or "(none)"
+
+
+@dataclass
+class LogIndex:
+    """Topics chosen for a log, its odometry track, mounting and optional ground truth."""
+
+    path: Path
+    scan_topic: str
+    odom_source: str
+    odom_times: np.ndarray
+    odom_poses: np.ndarray
+    mount: np.ndarray
+    laser_frame: str
+    ground_truth_times: np.ndarray
+    ground_truth_poses: np.ndarray
+    attachments: dict[str, bytes]
+
+
+def index_log(path: str | Path, scan_topic: str | None = None,
+              odom_topic: str | None = None, stats: ReadStats | None = None) -> LogIndex:
+    """First pass: choose topics and load the (small) odometry, TF and ground-truth tracks."""
+    path = Path(path)
+    stats = stats if stats is not None else ReadStats()
+    channels = list_channels(path)
+    scan_t = pick_topic(channels, LASER_SCAN, "/scan", scan_topic, path)
+    if scan_t is None:
+        raise TopicError(f"{path}: no {LASER_SCAN} channel; topics: {_listing(channels)}")
+    odom_t = pick_topic(channels, ODOMETRY, "/odom", odom_topic, path,
+                        exclude=(GROUND_TRUTH_TOPIC,))
+    if odom_t is None and "/tf" not in channels:
+        raise TopicError(f"{path}: no {ODOMETRY} channel and no /tf; topics: "
+                         f"{_listing(channels)}")
+    ch_topic: dict[int, str] = {}
+    odom, gt, tf = [], [], []
+    mount = np.zeros(3)
+    laser_frame = "laser"
+    attachments: dict[str, bytes] = {}
+    for rec in _records(path, stats):
+        if isinstance(rec, Channel):
+            ch_topic[rec.id] = rec.topic
+        elif isinstance(rec, Message):
+            topic = ch_topic.get(rec.channel_id)
+            try:
+                if topic in (odom_t, GROUND_TRUTH_TOPIC):
+                    t, _, _, pose = decode_odometry(rec.data, f"{path} {topic}")
+                    if topic == odom_t:
+                        odom.append((t, *pose))
+                    if topic == GROUND_TRUTH_TOPIC:
+                        gt.append((t, *pose))
+                elif topic == "/tf_static":
+                    for _t, parent, child, pose in decode_tf(rec.data, f"{path} {topic}"):
+                        if parent == "base_link":
+                            mount, laser_frame = pose, child
+                elif topic == "/tf" and odom_t is None:
+                    for t, parent, child, pose in decode_tf(rec.data, f"{path} {topic}"):
+                        if parent == "odom" and child == "base_link":
+                            tf.append((t, *pose))
+            except LogFormatError as exc:
+                stats.skipped["undecodable odometry/tf"] += 1
+                log.debug("%s", exc)
+        elif type(rec).__name__ == "Attachment":
+            attachments[rec.name] = bytes(rec.data)
+    track = np.asarray(odom if odom_t else tf, dtype=np.float64).reshape(-1, 4)
+    if len(track) == 0:
+        raise TopicError(f"{path}: no odometry messages on {odom_t or '/tf odom→base_link'}")
+    times, poses = _sorted_track(track, stats, "odometry")
+    gtrack = np.asarray(gt, dtype=np.float64).reshape(-1, 4)
+    gtimes, gposes = _sorted_track(gtrack, stats, "ground truth")
+    return LogIndex(path, scan_t, odom_t or "/tf", times, poses, np.asarray(mount, float),
+                    laser_frame, gtimes, gposes, attachments)
+
+
+def _sorted_track(track: np.ndarray, stats: ReadStats, what: str):
+    order = np.argsort(track[:, 0], kind="stable")
+    track = track[order]
+    keep = np.ones(len(track), bool)
+    keep[1:] = np.diff(track[:, 0]) > 0
+    if (~keep).any():
+        stats.skipped[f"duplicate {what} stamps"] += int((~keep).sum())
+    return track[keep, 0], track[keep, 1:]
+
+
+def read_log(path: str | Path, scan_topic: str | None = None, odom_topic: str | None = None,
+             reorder_window: int = 256, max_odom_gap: float = 1.0,
+             stats: ReadStats | None = None, index: LogIndex | None = None,
+             ) -> Iterator[ScanRecord]:
+    """Stream the scans of an MCAP log in stamp order with their odometry poses.
+
+    Scans outside the odometry track, inside an odometry gap longer than ``max_odom_gap``
+    seconds, older than the reorder window allows, or malformed are skipped and counted
+    in ``stats.skipped``.
+    """
+    path = Path(path)
+    stats = stats if stats is not None else ReadStats()
+    idx = index or index_log(path, scan_topic, odom_topic, stats)
+    heap: list[tuple[float, int, object]] = []
+    last = -np.inf
+    ch_topic: dict[int, str] = {}
+    counter = 0
+
+    def emit(msg) -> Iterator[ScanRecord]:
+        nonlocal last
+        if msg.stamp < last:
+            stats.skipped["out of order beyond the reorder window"] += 1
+            return
+        last = msg.stamp
+        rec = _to_record(msg, idx, stats, max_odom_gap)
+        if rec is not None:
+            stats.scans += 1
+            yield rec
+
+    for rec in _records(path, stats):
+        if isinstance(rec, Channel):
+            ch_topic[rec.id] = rec.topic
+            continue
+        if not isinstance(rec, Message) or ch_topic.get(rec.channel_id) != idx.scan_topic:
+            continue
+        try:
+            msg = decode_laser_scan(rec.data, f"{path} {idx.scan_topic}")
+        except LogFormatError:
+            stats.skipped["undecodable scan"] += 1
+            continue
+        heapq.heappush(heap, (msg.stamp, counter, msg))
+        counter += 1
+        if len(heap) > reorder_window:
+            yield from emit(heapq.heappop(heap)[2])
+    while heap:
+        yield from emit(heapq.heappop(heap)[2])
+
+
+def _to_record(msg, idx: LogIndex, stats: ReadStats, max_gap: float) -> ScanRecord | None:
+    n = len(msg.ranges)
+    if n == 0:
+        stats.skipped["empty scan"] += 1
+        return None
+    if not (np.isfinite(msg.angle_increment) and msg.angle_increment != 0
+            and np.isfinite(msg.angle_min)):
+        stats.skipped["bad angle increment"] += 1
+        return None
+    expected_max = msg.angle_min + msg.angle_increment * (n - 1)
+    if abs(expected_max - msg.angle_max) > abs(msg.angle_increment) * 0.5 + 1e-5:
+        stats.skipped["beam count does not match the angles"] += 1
+        return None
+    ranges = msg.ranges.astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        if not (np.isfinite(ranges) & (ranges >= msg.range_min) & (ranges <= msg.range_max)).any():
+            stats.skipped["no valid range"] += 1
+            return None
+    t = msg.stamp
+    ot = idx.odom_times
+    if t < ot[0] or t > ot[-1]:
+        stats.skipped["outside the odometry time span"] += 1
+        return None
+    i = np.searchsorted(ot, t)
+    if 0 < i < len(ot) and ot[i] - ot[i - 1] > max_gap:
+        stats.skipped["inside an odometry gap"] += 1
+        return None
+    pose = interpolate_poses(np.array([t]), ot, idx.odom_poses)[0]
+    scan = LaserScan(t, ranges, float(msg.angle_min), float(msg.angle_increment),
+                     float(msg.range_min), float(msg.range_max), msg.frame_id)
+    return ScanRecord(scan, pose, idx.mount)
+
+
+def read_world(index: LogIndex) -> dict | None:
+    """The simulator's world description, if the log carries one."""
+    data = index.attachments.get(WORLD_ATTACHMENT)
+    return None if data is None else json.loads(data.decode())

@@ -1,0 +1,38 @@
+"""TUM trajectory files: ``t x y z qx qy qz qw`` per line (planar: z = 0, yaw-only)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import LogFormatError
+from ..geometry import quaternion_to_yaw, yaw_to_quaternion
+
+
+def write_tum(path: str | Path, times: np.ndarray, poses: np.ndarray) -> None:
+    """Write stamps (s) and poses ``(N, 3)``; stamps with 6 decimals (microseconds)."""
+    q = yaw_to_quaternion(poses[:, 2])
+    with open(path, "w") as fh:
+        for t, p, qq in zip(times, poses, q, strict=True):
+            fh.write(f"{t:.6f} {p[0]:.6f} {p[1]:.6f} 0.000000 "
+                     f"{qq[0]:.9f} {qq[1]:.9f} {qq[2]:.9f} {qq[3]:.9f}\n")
+
+
+def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Stamps ``(N,)`` and planar poses ``(N, 3)`` of a TUM file."""
+    times, poses = [], []
+    with open(path) as fh:
+        for lineno, line in enumerate(fh, 1):
+            tok = line.split()
+            if not tok or tok[0].startswith("#"):
+                continue
+            if len(tok) != 8:
+                raise LogFormatError(f"{path}:{lineno}: expected 8 fields, got {len(tok)}")
+            try:
+                v = [float(x) for x in tok]
+            except ValueError as exc:
+                raise LogFormatError(f"{path}:{lineno}: {exc}") from exc
+            times.append(v[0])
+            poses.append((v[1], v[2], quaternion_to_yaw(*v[4:8])))
+    return np.asarray(times), np.asarray(poses).reshape(-1, 3)

@@ -1,0 +1,236 @@
+"""A 2D simulator: worlds of wall segments, a robot driving loops, a laser, drifting odometry.
+
+It makes the bundled demo log and gives tests an independent truth: the exact geometry
+(``World.occupied``) and the true trajectory (``/ground_truth``). Ray casting is exact
+against the segments and vectorised over beams × segments.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .geometry import compose, wrap_angle
+
+WALL_HALF_THICKNESS = 0.05  # metres: a point this close to a wall is occupied
+
+
+@dataclass
+class World:
+    """Wall segments ``(M, 4)`` as x0 y0 x1 y1 (metres) and a closed driving route."""
+
+    name: str
+    segments: np.ndarray
+    route: np.ndarray  # (K, 2) waypoints of one lap, closed implicitly
+
+    def to_json(self) -> str:
+        return json.dumps({"name": self.name, "segments": self.segments.tolist(),
+                           "route": self.route.tolist(),
+                           "wall_half_thickness": WALL_HALF_THICKNESS})
+
+    @classmethod
+    def from_json(cls, text: str | dict) -> World:
+        d = json.loads(text) if isinstance(text, str) else text
+        return cls(d["name"], np.asarray(d["segments"], float), np.asarray(d["route"], float))
+
+    def distance(self, pts: np.ndarray) -> np.ndarray:
+        """Distance (m) from each point ``(N, 2)`` to the nearest wall."""
+        p0, p1 = self.segments[:, :2], self.segments[:, 2:]
+        d = p1 - p0
+        out = np.full(len(pts), np.inf)
+        for s in range(0, len(pts), 4096):
+            q = pts[s : s + 4096, None, :] - p0[None]
+            u = np.clip((q * d).sum(-1) / np.maximum((d * d).sum(-1), 1e-12), 0, 1)
+            out[s : s + 4096] = np.linalg.norm(q - u[..., None] * d, axis=-1).min(1)
+        return out
+
+    def occupied(self, pts: np.ndarray, half_thickness: float = WALL_HALF_THICKNESS):
+        """True occupancy of points ``(N, 2)``: within ``half_thickness`` of a wall."""
+        return self.distance(pts) <= half_thickness
+
+    def raycast(self, origin: np.ndarray, angles: np.ndarray, max_range: float) -> np.ndarray:
+        """Exact range to the first wall along each world-frame angle (inf if none)."""
+        d = np.column_stack([np.cos(angles), np.sin(angles)])  # (B, 2)
+        p0, p1 = self.segments[:, :2], self.segments[:, 2:]
+        e = p1 - p0  # (M, 2)
+        w = p0 - origin[:2]  # (M, 2)
+        den = d[:, None, 0] * e[None, :, 1] - d[:, None, 1] * e[None, :, 0]  # (B, M)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (w[None, :, 0] * e[None, :, 1] - w[None, :, 1] * e[None, :, 0]) / den
+            u = (w[None, :, 0] * d[:, None, 1] - w[None, :, 1] * d[:, None, 0]) / den
+        ok = (np.abs(den) > 1e-12) & (t > 1e-9) & (u >= 0) & (u <= 1)
+        r = np.where(ok, t, np.inf).min(axis=1)
+        return np.where(r <= max_range, r, np.inf)
+
+
+def _box(x0, y0, x1, y1) -> list[list[float]]:
+    return [[x0, y0, x1, y0], [x1, y0, x1, y1], [x1, y1, x0, y1], [x0, y1, x0, y0]]
+
+
+def _wall_with_door(x0, y0, x1, y1, at: float, width: float = 1.0) -> list[list[float]]:
+    """A straight wall with a door gap centred at fraction ``at`` of its length."""
+    p, q = np.array([x0, y0], float), np.array([x1, y1], float)
+    L = np.linalg.norm(q - p)
+    u = (q - p) / L
+    a, b = p + u * (at * L - width / 2), p + u * (at * L + width / 2)
+    return [[*p, *a], [*b, *q]]
+
+
+def office_world() -> World:
+    """A 24 × 16 m office floor: a ring corridor around a central block, rooms off it."""
+    segs: list[list[float]] = []
+    segs += _box(0, 0, 24, 16)  # outer walls
+    # central block (corridor ring around it) with doors at x = 8 south and north
+    segs += _wall_with_door(4, 4, 20, 4, 0.25)
+    segs += _wall_with_door(4, 12, 20, 12, 0.25)
+    segs += [[4, 4, 4, 12], [20, 4, 20, 12]]
+    # four rooms inside it; the left pair shares a door on x = 8
+    segs += _wall_with_door(4, 8, 12, 8, 0.5)
+    segs += [[12, 4, 12, 12]]
+    segs += _wall_with_door(12, 8, 20, 8, 0.3)
+    # furniture and pillars in the corridor ring (structure for scan matching)
+    for cx, cy in [(1, 1), (23, 1), (23, 15), (1, 15), (12, 0.7), (12, 15.3)]:
+        segs += _box(cx - 0.3, cy - 0.3, cx + 0.3, cy + 0.3)
+    segs += [[0, 6, 1.5, 6], [22.5, 10, 24, 10], [8, 16, 8, 15], [16, 0, 16, 1]]
+    # a figure of eight: the east ring, down through the rooms, the west ring, down again
+    route = np.array([[8, 2], [19, 2], [22, 4.5], [22, 11.5], [19, 14], [8, 14], [8, 8],
+                      [8, 2], [5, 2], [2, 4.5], [2, 11.5], [5, 14], [8, 14], [8, 8]], float)
+    return World("office", np.asarray(segs, float), route)
+
+
+def campus_world() -> World:
+    """A 60 × 40 m outdoor-like world: sparse buildings and short walls along a loop road."""
+    segs: list[list[float]] = []
+    for x0, y0, x1, y1 in [(8, 8, 20, 16), (28, 6, 34, 14), (42, 10, 52, 18), (10, 24, 18, 32),
+                           (26, 24, 36, 34), (44, 26, 50, 32)]:
+        segs += _box(x0, y0, x1, y1)
+    segs += [[0, 0, 60, 0], [0, 40, 60, 40], [0, 0, 0, 40], [60, 0, 60, 40]]
+    route = np.array([[4, 4], [4, 20], [4, 36], [22, 36], [40, 36], [56, 36], [56, 20],
+                      [56, 4], [38, 4], [22, 4]], float)
+    road = World("road", np.hstack([route, np.roll(route, -1, axis=0)]), route)
+    rng = np.random.default_rng(11)
+    trees = rng.uniform([2, 2], [58, 38], (60, 2))
+    trees = trees[road.distance(trees) > 2.0][:25]  # trees and posts off the road
+    for c in trees:
+        segs += _box(c[0] - 0.2, c[1] - 0.2, c[0] + 0.2, c[1] + 0.2)
+    return World("campus", np.asarray(segs, float), route)
+
+
+WORLDS = {"office": office_world, "campus": campus_world}
+
+
+@dataclass
+class SimConfig:
+    """Robot, laser and odometry-noise parameters (SI units, radians)."""
+
+    world: str = "office"
+    duration: float = 180.0
+    speed: float = 0.8
+    scan_rate: float = 10.0
+    odom_rate: float = 20.0
+    beams: int = 180
+    fov: float = 1.5 * np.pi
+    max_range: float = 15.0
+    range_noise: float = 0.01
+    dropout: float = 0.01
+    odom_trans_noise: float = 0.02  # std per metre travelled (fraction)
+    odom_rot_noise: float = 0.02  # rad std per rad turned
+    odom_rot_per_metre: float = 0.005  # rad std per metre travelled
+    heading_bias: float = 0.0015  # rad per metre, systematic
+    mount: tuple[float, float, float] = (0.1, 0.0, 0.0)
+    seed: int = 0
+    smoothing: float = 1.0  # metres: corner rounding of the route
+    extra: dict = field(default_factory=dict)
+
+
+def route_poses(world: World, cfg: SimConfig, times: np.ndarray) -> np.ndarray:
+    """True base_link poses along the smoothed, closed route at constant speed."""
+    pts = np.vstack([world.route, world.route[:1]])
+    seg = np.diff(pts, axis=0)
+    seglen = np.linalg.norm(seg, axis=1)
+    dense_s = np.arange(0, seglen.sum(), 0.02)
+    cum = np.concatenate([[0], np.cumsum(seglen)])
+    i = np.clip(np.searchsorted(cum, dense_s, side="right") - 1, 0, len(seg) - 1)
+    dense = pts[i] + seg[i] * ((dense_s - cum[i]) / seglen[i])[:, None]
+    k = max(1, int(cfg.smoothing / 0.02))
+    kernel = np.ones(2 * k + 1) / (2 * k + 1)
+    wrapped = np.vstack([dense[-k:], dense, dense[:k]])
+    smooth = np.column_stack([np.convolve(wrapped[:, j], kernel, "valid") for j in range(2)])
+    step = np.linalg.norm(np.diff(np.vstack([smooth, smooth[:1]]), axis=0), axis=1)
+    arc = np.concatenate([[0], np.cumsum(step)])
+    lap = arc[-1]
+    s = (cfg.speed * times) % lap
+    j = np.clip(np.searchsorted(arc, s, side="right") - 1, 0, len(smooth) - 1)
+    nxt = (j + 1) % len(smooth)
+    f = ((s - arc[j]) / np.maximum(step[j], 1e-12))[:, None]
+    xy = smooth[j] + (smooth[nxt] - smooth[j]) * f
+    ahead = smooth[(j + 10) % len(smooth)] - smooth[(j - 10) % len(smooth)]
+    return np.column_stack([xy, np.arctan2(ahead[:, 1], ahead[:, 0])])
+
+
+def drifting_odometry(truth: np.ndarray, cfg: SimConfig, rng: np.random.Generator):
+    """Odometry integrating noisy increments of the true path (noise ∝ motion, plus bias)."""
+    odo = np.empty_like(truth)
+    odo[0] = truth[0]
+    for k in range(1, len(truth)):
+        c, s = np.cos(truth[k - 1, 2]), np.sin(truth[k - 1, 2])
+        dx, dy = truth[k, :2] - truth[k - 1, :2]
+        local = np.array([c * dx + s * dy, -s * dx + c * dy,
+                          wrap_angle(truth[k, 2] - truth[k - 1, 2])])
+        dist = np.hypot(local[0], local[1])
+        noisy = local + np.array([
+            rng.normal(0, cfg.odom_trans_noise * dist),
+            rng.normal(0, cfg.odom_trans_noise * dist * 0.5),
+            rng.normal(0, cfg.odom_rot_noise * abs(local[2]) + cfg.odom_rot_per_metre * dist)
+            + cfg.heading_bias * dist,
+        ])
+        odo[k] = compose(odo[k - 1], noisy)
+    return odo
+
+
+def laser_ranges(world: World, sensor_pose: np.ndarray, cfg: SimConfig,
+                 rng: np.random.Generator) -> np.ndarray:
+    """One scan from ``sensor_pose``: noisy ranges, inf without a return, NaN dropouts."""
+    angles = -0.5 * cfg.fov + cfg.fov / (cfg.beams - 1) * np.arange(cfg.beams)
+    r = world.raycast(sensor_pose, sensor_pose[2] + angles, cfg.max_range)
+    r = r + rng.normal(0, cfg.range_noise, r.shape)
+    r[rng.random(r.shape) < cfg.dropout] = np.nan
+    return r
+
+
+def simulate(out: str | Path, cfg: SimConfig | None = None) -> dict:
+    """Drive the robot and write an MCAP log in the input layout; returns a summary."""
+    from .io.mcap_log import WORLD_ATTACHMENT, LogWriter
+
+    cfg = cfg or SimConfig()
+    if cfg.world not in WORLDS:
+        raise InputError(f"unknown world {cfg.world!r}; choose one of {sorted(WORLDS)}")
+    if cfg.duration <= 0 or cfg.beams < 2:
+        raise InputError("duration must be > 0 and beams >= 2")
+    world = WORLDS[cfg.world]()
+    rng = np.random.default_rng(cfg.seed)
+    t_odom = np.arange(0, cfg.duration, 1.0 / cfg.odom_rate)
+    truth = route_poses(world, cfg, t_odom)
+    odom = drifting_odometry(truth, cfg, rng)
+    per = int(round(cfg.odom_rate / cfg.scan_rate))
+    mount = np.asarray(cfg.mount, float)
+    inc = cfg.fov / (cfg.beams - 1)
+    t0 = 1000.0  # stamps start at 1000 s, so no message sits at the zero time
+    with LogWriter(out) as w:
+        w.write_mount(t0, mount)
+        meta = {k: str(v) for k, v in asdict(cfg).items() if k != "extra"}
+        w.write_metadata("slam_hilbert.sim", meta)
+        w.write_attachment(WORLD_ATTACHMENT, world.to_json().encode(), stamp=t0)
+        for k, t in enumerate(t_odom):
+            w.write_odometry(t0 + t, odom[k])
+            if k % per == 0:
+                w.write_odometry(t0 + t, truth[k], topic="/ground_truth", frame_id="map")
+                sensor = compose(truth[k], mount)
+                ranges = laser_ranges(world, sensor, cfg, rng)
+                w.write_scan(t0 + t, ranges, -0.5 * cfg.fov, inc, 0.05, cfg.max_range)
+    return {"scans": len(range(0, len(t_odom), per)), "world": world.name,
+            "duration_s": cfg.duration}
