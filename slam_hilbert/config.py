@@ -53,7 +53,7 @@ class InputConfig:
     scan_topic: str | None = None
     odom_topic: str | None = None
     reorder_window: int = 256
-    max_odom_gap: float = 1.0
+    max_odom_gap: float = 5.0
 
 
 @dataclass

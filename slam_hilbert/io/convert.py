@@ -31,7 +31,7 @@ def carmen_to_mcap(src: str | Path, out: str | Path, pose_source: str = "auto",
     if pose_source not in ("odom", "laser"):
         raise InputError("pose_source must be auto, odom or laser")
     stamps = np.array([s.stamp for s in lg.scans])
-    synthetic = bool(np.all(stamps == stamps[0]))
+    synthetic = len(stamps) > 1 and bool(np.all(stamps == stamps[0]))
     if synthetic:
         log.warning("%s: scans carry no timestamps; using %.3f s spacing", src, scan_period)
         stamps = np.arange(len(stamps)) * scan_period

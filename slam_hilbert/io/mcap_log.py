@@ -18,7 +18,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
@@ -152,7 +151,7 @@ def _records(path: Path, stats: ReadStats | None) -> Iterator:
     with fh:
         try:
             yield from StreamReader(fh).records
-        except (McapError, EOFError, ValueError, AssertionError, OSError, KeyError) as exc:
+        except Exception as exc:  # damaged bytes surface as many types (struct, zstd, …)
             if stats is not None:
                 if not stats.truncated:
                     log.warning("%s: stopped reading at a damaged or truncated record (%s)",
@@ -165,16 +164,20 @@ def _records(path: Path, stats: ReadStats | None) -> Iterator:
 def list_channels(path: str | Path) -> dict[str, str]:
     """Topic → schema name for every channel in the file."""
     path = Path(path)
-    with open(path, "rb") as fh:
-        if fh.read(8) != b"\x89MCAP0\r\n":
-            raise LogFormatError(f"{path}: not an MCAP file (bad magic)")
+    try:
+        with open(path, "rb") as fh:
+            magic = fh.read(8)
+    except OSError as exc:
+        raise LogFormatError(f"{path}: cannot open ({exc.strerror})") from exc
+    if magic != b"\x89MCAP0\r\n":
+        raise LogFormatError(f"{path}: not an MCAP file (bad magic)")
     try:
         with open(path, "rb") as fh:
             summary = make_reader(fh).get_summary()
         if summary is not None and summary.channels:
             return {c.topic: summary.schemas[c.schema_id].name if c.schema_id else ""
                     for c in summary.channels.values()}
-    except (McapError, EOFError, ValueError, AssertionError, KeyError):
+    except Exception:  # no usable summary (e.g. cut short): scan the records instead
         pass
     schemas: dict[int, str] = {}
     topics: dict[str, str] = {}
@@ -287,7 +290,7 @@ def _sorted_track(track: np.ndarray, stats: ReadStats, what: str):
 
 
 def read_log(path: str | Path, scan_topic: str | None = None, odom_topic: str | None = None,
-             reorder_window: int = 256, max_odom_gap: float = 1.0,
+             reorder_window: int = 256, max_odom_gap: float = 5.0,
              stats: ReadStats | None = None, index: LogIndex | None = None,
              ) -> Iterator[ScanRecord]:
     """Stream the scans of an MCAP log in stamp order with their odometry poses.
