@@ -79,11 +79,13 @@ def _apply(obj: Any, values: dict[str, Any], where: str) -> None:
                 raise ConfigError(f"{where}.{key}: expected a table")
             _apply(cur, val, f"{where}.{key}")
             continue
-        if cur is not None and not isinstance(val, type(cur)) and not (
-            isinstance(cur, float) and isinstance(val, int)
-        ):
-            raise ConfigError(f"{where}.{key}: expected {type(cur).__name__}, got {val!r}")
-        setattr(obj, key, float(val) if isinstance(cur, float) else val)
+        allowed = {t.strip() for t in str(fields[key].type).split("|")}
+        kind = {bool: "bool", int: "int", float: "float", str: "str"}.get(type(val))
+        if kind == "int" and "float" in allowed and "int" not in allowed:
+            val, kind = float(val), "float"
+        if kind not in allowed:
+            raise ConfigError(f"{where}.{key}: expected {fields[key].type}, got {val!r}")
+        setattr(obj, key, val)
 
 
 def load_config(path: str | Path | None = None) -> RunConfig:

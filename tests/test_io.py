@@ -135,11 +135,11 @@ def test_truncated_corrupt_empty_and_scanless_files(tmp_path):
         assert st.truncated and len(got) < 80
     garbage = tmp_path / "garbage.mcap"
     garbage.write_bytes(b"hello, not an mcap file")
-    with pytest.raises(LogFormatError, match="garbage.mcap"):
+    with pytest.raises(LogFormatError, match=r"garbage\.mcap"):
         list(read_log(garbage))
     empty = tmp_path / "empty.mcap"
     empty.write_bytes(b"")
-    with pytest.raises(LogFormatError, match="empty.mcap"):
+    with pytest.raises(LogFormatError, match=r"empty\.mcap"):
         list(read_log(empty))
     noscan = tmp_path / "noscan.mcap"
     with LogWriter(noscan) as w:

@@ -61,7 +61,7 @@ SCHEMAS = {
 
 
 def _time(t: float) -> dict:
-    ns = int(round(t * 1e9))
+    ns = round(t * 1e9)
     return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
 
 
@@ -88,13 +88,13 @@ class FoxgloveWriter:
                 self._schemas[schema] = self._w.register_schema(
                     schema, "jsonschema", json.dumps(SCHEMAS[schema]).encode())
             self._channels[topic] = self._w.register_channel(topic, "json", self._schemas[schema])
-        ns = int(round(t * 1e9))
+        ns = round(t * 1e9)
         self._w.add_message(self._channels[topic], log_time=ns, publish_time=ns,
                             data=json.dumps(msg).encode())
 
     def grid(self, t: float, raster: Raster, topic: str = "/map", frame: str = "map") -> None:
         """Occupancy as float32 cells, row-major from the bottom-left cell."""
-        h, w = raster.prob.shape
+        _h, w = raster.prob.shape
         data = np.ascontiguousarray(raster.prob, dtype="<f4").tobytes()
         self.write(topic, "foxglove.Grid", t, {
             "timestamp": _time(t), "frame_id": frame,

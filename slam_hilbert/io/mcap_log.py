@@ -24,7 +24,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from ..errors import LogFormatError, TopicError
-from ..geometry import interpolate_poses
+from ..geometry import wrap_angle
 from ..scan import LaserScan
 from .ros2_msgs import (
     LASER_SCAN,
@@ -71,7 +71,7 @@ class LogWriter:
 
     def _add(self, topic: str, datatype: str, stamp: float, data: bytes) -> None:
         ch = self._channel(topic, datatype)
-        t = int(round(stamp * 1e9))
+        t = round(stamp * 1e9)
         self._w.add_message(ch, log_time=t, data=data, publish_time=t, sequence=self._seq[topic])
         self._seq[topic] += 1
 
@@ -97,7 +97,7 @@ class LogWriter:
 
     def write_attachment(self, name: str, data: bytes, media_type: str = "application/json",
                          stamp: float = 0.0) -> None:
-        t = int(round(stamp * 1e9))
+        t = round(stamp * 1e9)
         self._w.add_attachment(t, t, name, media_type, data)
 
     def write_metadata(self, name: str, data: dict[str, str]) -> None:
@@ -159,6 +159,33 @@ def _records(path: Path, stats: ReadStats | None) -> Iterator:
                 stats.truncated = True
             else:
                 raise LogFormatError(f"{path}: not a readable MCAP file ({exc})") from exc
+
+
+def _messages(path: Path, topics: set[str], stats: ReadStats) -> Iterator[tuple[str, bytes]]:
+    """(topic, payload) of the messages on ``topics``, in file order.
+
+    Uses the file's index when it is intact (only the chunks needed are decompressed);
+    a file without a usable summary is streamed record by record up to any damage.
+    """
+    try:
+        with open(path, "rb") as fh:
+            reader = make_reader(fh)
+            summary = reader.get_summary()
+            if summary is not None and summary.chunk_indexes:
+                for _schema, channel, message in reader.iter_messages(
+                        topics=sorted(topics), log_time_order=False):
+                    yield channel.topic, message.data
+                return
+    except Exception:  # damaged index: fall back to streaming below
+        log.debug("%s: no usable index, streaming records", path)
+    ch_topic: dict[int, str] = {}
+    for rec in _records(path, stats):
+        if isinstance(rec, Channel):
+            ch_topic[rec.id] = rec.topic
+        elif isinstance(rec, Message):
+            topic = ch_topic.get(rec.channel_id)
+            if topic in topics:
+                yield topic, rec.data
 
 
 def list_channels(path: str | Path) -> dict[str, str]:
@@ -239,36 +266,32 @@ def index_log(path: str | Path, scan_topic: str | None = None,
     if odom_t is None and "/tf" not in channels:
         raise TopicError(f"{path}: no {ODOMETRY} channel and no /tf; topics: "
                          f"{_listing(channels)}")
-    ch_topic: dict[int, str] = {}
     odom, gt, tf = [], [], []
     mount = np.zeros(3)
     laser_frame = "laser"
-    attachments: dict[str, bytes] = {}
-    for rec in _records(path, stats):
-        if isinstance(rec, Channel):
-            ch_topic[rec.id] = rec.topic
-        elif isinstance(rec, Message):
-            topic = ch_topic.get(rec.channel_id)
-            try:
-                if topic in (odom_t, GROUND_TRUTH_TOPIC):
-                    t, _, _, pose = decode_odometry(rec.data, f"{path} {topic}")
-                    if topic == odom_t:
-                        odom.append((t, *pose))
-                    if topic == GROUND_TRUTH_TOPIC:
-                        gt.append((t, *pose))
-                elif topic == "/tf_static":
-                    for _t, parent, child, pose in decode_tf(rec.data, f"{path} {topic}"):
-                        if parent == "base_link":
-                            mount, laser_frame = pose, child
-                elif topic == "/tf" and odom_t is None:
-                    for t, parent, child, pose in decode_tf(rec.data, f"{path} {topic}"):
-                        if parent == "odom" and child == "base_link":
-                            tf.append((t, *pose))
-            except LogFormatError as exc:
-                stats.skipped["undecodable odometry/tf"] += 1
-                log.debug("%s", exc)
-        elif type(rec).__name__ == "Attachment":
-            attachments[rec.name] = bytes(rec.data)
+    wanted = {t for t in (odom_t, GROUND_TRUTH_TOPIC, "/tf_static") if t}
+    if odom_t is None:
+        wanted.add("/tf")
+    for topic, data in _messages(path, wanted, stats):
+        try:
+            if topic in (odom_t, GROUND_TRUTH_TOPIC):
+                t, _, _, pose = decode_odometry(data, f"{path} {topic}")
+                if topic == odom_t:
+                    odom.append((t, *pose))
+                if topic == GROUND_TRUTH_TOPIC:
+                    gt.append((t, *pose))
+            elif topic == "/tf_static":
+                for _t, parent, child, pose in decode_tf(data, f"{path} {topic}"):
+                    if parent == "base_link":
+                        mount, laser_frame = pose, child
+            elif topic == "/tf":
+                for t, parent, child, pose in decode_tf(data, f"{path} {topic}"):
+                    if parent == "odom" and child == "base_link":
+                        tf.append((t, *pose))
+        except LogFormatError as exc:
+            stats.skipped["undecodable odometry/tf"] += 1
+            log.debug("%s", exc)
+    attachments = _attachments(path)
     track = np.asarray(odom if odom_t else tf, dtype=np.float64).reshape(-1, 4)
     if len(track) == 0:
         raise TopicError(f"{path}: no odometry messages on {odom_t or '/tf odom→base_link'}")
@@ -277,6 +300,19 @@ def index_log(path: str | Path, scan_topic: str | None = None,
     gtimes, gposes = _sorted_track(gtrack, stats, "ground truth")
     return LogIndex(path, scan_t, odom_t or "/tf", times, poses, np.asarray(mount, float),
                     laser_frame, gtimes, gposes, attachments)
+
+
+def _attachments(path: Path) -> dict[str, bytes]:
+    """Attachments by name (the simulator stores its world here); empty if unreadable."""
+    try:
+        with open(path, "rb") as fh:
+            return {a.name: bytes(a.data) for a in make_reader(fh).iter_attachments()}
+    except Exception:
+        out: dict[str, bytes] = {}
+        for rec in _records(path, ReadStats()):
+            if type(rec).__name__ == "Attachment":
+                out[rec.name] = bytes(rec.data)
+        return out
 
 
 def _sorted_track(track: np.ndarray, stats: ReadStats, what: str):
@@ -304,7 +340,6 @@ def read_log(path: str | Path, scan_topic: str | None = None, odom_topic: str | 
     idx = index or index_log(path, scan_topic, odom_topic, stats)
     heap: list[tuple[float, int, object]] = []
     last = -np.inf
-    ch_topic: dict[int, str] = {}
     counter = 0
 
     def emit(msg) -> Iterator[ScanRecord]:
@@ -318,14 +353,9 @@ def read_log(path: str | Path, scan_topic: str | None = None, odom_topic: str | 
             stats.scans += 1
             yield rec
 
-    for rec in _records(path, stats):
-        if isinstance(rec, Channel):
-            ch_topic[rec.id] = rec.topic
-            continue
-        if not isinstance(rec, Message) or ch_topic.get(rec.channel_id) != idx.scan_topic:
-            continue
+    for _topic, data in _messages(path, {idx.scan_topic}, stats):
         try:
-            msg = decode_laser_scan(rec.data, f"{path} {idx.scan_topic}")
+            msg = decode_laser_scan(data, f"{path} {idx.scan_topic}")
         except LogFormatError:
             stats.skipped["undecodable scan"] += 1
             continue
@@ -364,10 +394,24 @@ def _to_record(msg, idx: LogIndex, stats: ReadStats, max_gap: float) -> ScanReco
     if 0 < i < len(ot) and ot[i] - ot[i - 1] > max_gap:
         stats.skipped["inside an odometry gap"] += 1
         return None
-    pose = interpolate_poses(np.array([t]), ot, idx.odom_poses)[0]
+    pose = interpolate_pose(t, ot, idx.odom_poses, i)
     scan = LaserScan(t, ranges, float(msg.angle_min), float(msg.angle_increment),
                      float(msg.range_min), float(msg.range_max), msg.frame_id)
     return ScanRecord(scan, pose, idx.mount)
+
+
+def interpolate_pose(t: float, times: np.ndarray, poses: np.ndarray, i: int) -> np.ndarray:
+    """SE(2) interpolation at one stamp, ``times[i-1] <= t <= times[i]`` (scalar fast path)."""
+    if i <= 0:
+        return poses[0].copy()
+    if i >= len(times):
+        return poses[-1].copy()
+    t0, t1 = times[i - 1], times[i]
+    u = (t - t0) / (t1 - t0) if t1 > t0 else 0.0
+    p0, p1 = poses[i - 1], poses[i]
+    dth = wrap_angle(p1[2] - p0[2])
+    return np.array([p0[0] + u * (p1[0] - p0[0]), p0[1] + u * (p1[1] - p0[1]),
+                     wrap_angle(p0[2] + u * dth)])
 
 
 def read_world(index: LogIndex) -> dict | None:

@@ -74,7 +74,7 @@ _ENCAP = b"\x00\x01\x00\x00"  # CDR, little endian
 
 def stamp_to_sec_nsec(t: float) -> tuple[int, int]:
     """Seconds (float) to ROS (sec, nanosec), rounded to the nearest nanosecond."""
-    ns = int(round(t * 1e9))
+    ns = round(t * 1e9)
     return ns // 1_000_000_000, ns % 1_000_000_000
 
 

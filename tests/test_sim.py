@@ -1,0 +1,55 @@
+"""The simulator against its own geometry, and the bundled demo log against its seed."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from slam_hilbert.geometry import compose, interpolate_poses, transform_points
+from slam_hilbert.io.mcap_log import index_log, read_log, read_world
+from slam_hilbert.sim import WORLDS, SimConfig, World, simulate
+
+DEMO = Path(__file__).resolve().parent.parent / "data" / "demo.mcap"
+
+
+def test_raycast_is_exact_on_a_box():
+    w = World("box", np.array([[0, -5, 0, 5], [10, -5, 10, 5], [-5, 5, 15, 5],
+                               [-5, -5, 15, -5]], float), np.zeros((1, 2)))
+    r = w.raycast(np.array([5.0, 0.0, 0.0]), np.array([0.0, np.pi, np.pi / 4, np.pi / 2]), 50)
+    np.testing.assert_allclose(r, [5, 5, 5 * np.sqrt(2), 5], atol=1e-12)
+    assert np.isinf(w.raycast(np.array([5.0, 0, 0]), np.array([0.0]), 4.0)).all()
+
+
+@pytest.mark.parametrize("world", sorted(WORLDS))
+def test_simulated_endpoints_lie_on_the_walls(tmp_path, world):
+    cfg = SimConfig(world=world, seed=3, duration=30.0, range_noise=0.01)
+    out = tmp_path / "x.mcap"
+    simulate(out, cfg)
+    idx = index_log(out)
+    w = World.from_json(read_world(idx))
+    d = []
+    for rec in read_log(out, index=idx):
+        gt = interpolate_poses(np.array([rec.scan.stamp]), idx.ground_truth_times,
+                               idx.ground_truth_poses)[0]
+        d.append(w.distance(transform_points(compose(gt, rec.mount), rec.scan.endpoints())))
+    d = np.concatenate(d)
+    assert len(d) > 10000
+    assert np.quantile(d, 0.997) < 3.5 * cfg.range_noise  # Gaussian noise along the beam
+    assert d.max() < 6 * cfg.range_noise
+
+
+def test_odometry_drifts_from_the_ground_truth():
+    idx = index_log(DEMO)
+    gt = interpolate_poses(idx.odom_times, idx.ground_truth_times, idx.ground_truth_poses)
+    err = np.hypot(*(idx.odom_poses[:, :2] - gt[:, :2]).T)
+    assert err[-1] > 1.0  # metres of drift by the end: mapping without SLAM smears walls
+    assert np.all(np.diff(idx.ground_truth_times) > 0)
+
+
+def test_demo_log_is_regenerated_bit_for_bit_from_its_seed(tmp_path):
+    out = tmp_path / "demo.mcap"
+    simulate(out, SimConfig(seed=0))
+    assert out.read_bytes() == DEMO.read_bytes()
+    assert DEMO.stat().st_size < 2 * 1024 * 1024
