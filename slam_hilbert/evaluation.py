@@ -87,3 +87,59 @@ def world_auc(occupancy, world, scans, gt_times: np.ndarray, gt_poses: np.ndarra
     from .metrics import roc_auc
 
     return roc_auc((d[keep] <= occupied_within).astype(float), occupancy(P[keep]))
+
+
+def load_carmen_posed(path: str | Path, max_range: float | None = None) -> list[PosedScan]:
+    """Scans of a (corrected) CARMEN log at the laser poses the log gives."""
+    from .io.carmen import read_carmen
+    from .io.convert import RANGE_MIN
+
+    lg = read_carmen(path, max_range)
+    return [PosedScan(LaserScan(s.stamp, s.ranges, s.angle_min, s.angle_increment, RANGE_MIN,
+                                s.max_range), s.laser_pose) for s in lg.scans]
+
+
+@dataclass
+class Split:
+    """Training batches (one per scan, in log order) and pooled held-out samples."""
+
+    train: list[tuple[np.ndarray, np.ndarray]]
+    train_scans: list[PosedScan]
+    test_X: np.ndarray
+    test_y: np.ndarray
+
+    @property
+    def n_train(self) -> int:
+        return sum(len(y) for _, y in self.train)
+
+
+def paper_split(posed: list[PosedScan], config: SamplingConfig | None = None, seed: int = 0,
+                holdout_fraction: float = 0.1, block: int = 40,
+                removed_beams: float = 0.0) -> Split:
+    """The paper's protocol. With ``removed_beams`` = 0: hold out ``holdout_fraction`` of the
+    scans in blocks of ``block`` consecutive scans. With ``removed_beams`` > 0: remove that
+    fraction of every scan's beams and test on the removed beams (Fig. 3)."""
+    cfg = config or SamplingConfig()
+    rng = np.random.default_rng(seed)
+    train, scans, tx, ty = [], [], [], []
+    if removed_beams > 0:
+        for p in posed:
+            keep, gone = split_beams(len(p.scan.ranges), removed_beams, rng)
+            X, y, _ = world_samples(p, cfg, rng, keep)
+            if len(y):
+                train.append((X, y))
+                scans.append(p)
+            Xt, yt, _ = world_samples(p, cfg, rng, gone)
+            tx.append(Xt)
+            ty.append(yt)
+    else:
+        hold = holdout_blocks(len(posed), holdout_fraction, block, seed)
+        for p, h in zip(posed, hold, strict=True):
+            X, y, _ = world_samples(p, cfg, rng)
+            if h:
+                tx.append(X)
+                ty.append(y)
+            elif len(y):
+                train.append((X, y))
+                scans.append(p)
+    return Split(train, scans, np.vstack(tx), np.concatenate(ty))

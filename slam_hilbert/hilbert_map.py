@@ -323,10 +323,17 @@ class HilbertMap:
         w = self.coef_
         X = as_points(X, self.features.dim_)
         out = np.empty(len(X))
-        for s in range(0, len(X), self.query_batch):
-            phi = self.features.transform(X[s : s + self.query_batch])
-            out[s : s + self.query_batch] = np.asarray(phi @ w[: phi.shape[1]]).ravel()
+        step = self._batch_rows()
+        for s in range(0, len(X), step):
+            phi = self.features.transform(X[s : s + step])
+            out[s : s + step] = np.asarray(phi @ w[: phi.shape[1]]).ravel()
         return out + self.intercept_
+
+    def _batch_rows(self) -> int:
+        """Query rows per batch: ``query_batch``, fewer for dense features (~128 MB each)."""
+        if self.features.sparse_output:
+            return self.query_batch
+        return max(64, min(self.query_batch, (1 << 24) // max(self.features.n_features_, 1)))
 
     decision_function = log_odds
 
@@ -344,13 +351,12 @@ class HilbertMap:
         w = self.coef_
         X = as_points(X, self.features.dim_)
         out = np.empty_like(X)
-        for s in range(0, len(X), self.query_batch):
-            xb = X[s : s + self.query_batch]
+        step = self._batch_rows()
+        for s in range(0, len(X), step):
+            xb = X[s : s + step]
             p = self.occupancy(xb)
             ww = w[: self.features.n_features_]
-            out[s : s + self.query_batch] = (p * (1 - p))[:, None] * self.features.gradient_dot(
-                xb, ww
-            )
+            out[s : s + step] = (p * (1 - p))[:, None] * self.features.gradient_dot(xb, ww)
         return out
 
     def objective(self, X: np.ndarray, y: np.ndarray) -> float:

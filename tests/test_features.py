@@ -18,7 +18,7 @@ def _dense(phi):
 def test_fourier_inner_products_approximate_rbf():
     rng = np.random.default_rng(1)
     X = rng.uniform(-2, 2, (40, 2))
-    f = FourierFeatures(n_components=20000, gamma=0.7, random_state=3).fit(X)
+    f = FourierFeatures(n_components=20000, gamma=0.7, random_state=3).fit(X)  # float32
     phi = f.transform(X)
     err = np.abs(phi @ phi.T - rbf(X, X, 0.7))
     assert err.max() < 0.05  # O(1/sqrt(m)) with m = 20000
@@ -107,7 +107,7 @@ def _mc_expected(features, mean, cov, n=400_000, seed=0):
 @pytest.mark.parametrize(
     "make",
     [
-        lambda: FourierFeatures(n_components=300, gamma=1.0, random_state=0),
+        lambda: FourierFeatures(n_components=300, gamma=1.0, random_state=0, dtype="float64"),
         lambda: NystroemFeatures(n_components=80, gamma=1.0, random_state=0),
         lambda: SparseFeatures(radius=0.8, spacing=0.4),
     ],

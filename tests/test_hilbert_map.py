@@ -20,7 +20,8 @@ from slam_hilbert.sgd import sgd_csr_pass
 
 MAKERS = {
     "sparse": lambda: SparseFeatures(radius=1.0),
-    "fourier": lambda: FourierFeatures(n_components=500, gamma=1.0, random_state=0),
+    "fourier": lambda: FourierFeatures(n_components=500, gamma=1.0, random_state=0,
+                                       dtype="float64"),
     "nystroem": lambda: NystroemFeatures(n_components=200, gamma=1.0, random_state=0),
 }
 

@@ -1,0 +1,103 @@
+"""Helpers shared by the experiment and benchmark scripts: data paths, models, results."""
+
+from __future__ import annotations
+
+import json
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from slam_hilbert import FourierFeatures, HilbertMap, NystroemFeatures, OccupancyGrid
+from slam_hilbert import SparseFeatures
+from slam_hilbert.evaluation import Split, data_root
+from slam_hilbert.geometry import transform_points
+from slam_hilbert.metrics import roc_auc
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def require(rel: str) -> Path:
+    """A public log under the data root, or exit with a clear message."""
+    p = data_root() / rel
+    if not p.exists():
+        sys.exit(f"{p} not found: set SLAM_HILBERT_DATA to the folder with the public logs")
+    return p
+
+
+def make_features(kind: str, X: np.ndarray | None = None, **kw):
+    """Default-parameter features of each kind (Nyström is fitted on ``X``)."""
+    if kind == "sparse":
+        return SparseFeatures(**kw)
+    if kind == "fourier":
+        return FourierFeatures(**{"n_components": 10000, **kw})
+    if kind == "nystroem":
+        f = NystroemFeatures(**{"n_components": 1000, **kw})
+        return f.fit(X) if X is not None else f
+    raise ValueError(kind)
+
+
+def train_online(hmap: HilbertMap, split: Split) -> float:
+    """One pass, one scan's samples per call; returns seconds."""
+    t = time.perf_counter()
+    for X, y in split.train:
+        hmap.partial_fit(X, y)
+    return time.perf_counter() - t
+
+
+def grid_counts(split: Split, resolution: float, raycast: bool) -> tuple[OccupancyGrid, float]:
+    """The count grid baseline, by ray casting the training scans or counting samples."""
+    g = OccupancyGrid(resolution)
+    t = time.perf_counter()
+    if raycast:
+        for p in split.train_scans:
+            s = p.scan
+            valid = s.valid()
+            r = np.where(valid, s.ranges, 2.0)
+            a = s.angles
+            ends = transform_points(p.sensor_pose, np.column_stack([r * np.cos(a),
+                                                                    r * np.sin(a)]))
+            g.integrate_scan(p.sensor_pose[:2], ends, valid)
+    else:
+        for X, y in split.train:
+            g.add_points(X, y)
+    return g, time.perf_counter() - t
+
+
+def timed_auc(occupancy, split: Split) -> tuple[float, float]:
+    t = time.perf_counter()
+    s = occupancy(split.test_X)
+    return roc_auc(split.test_y, s), time.perf_counter() - t
+
+
+def machine() -> dict:
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                                text=True, cwd=Path(__file__).parent).stdout.strip()
+    except OSError:
+        commit = ""
+    import os
+
+    return {"python": platform.python_version(), "cpus": os.cpu_count(),
+            "machine": platform.machine(), "commit": commit}
+
+
+def save_result(name: str, payload: dict) -> Path:
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    path = RESULTS / f"{name}.json"
+    payload = {"experiment": name, "machine": machine(), **payload}
+    path.write_text(json.dumps(payload, indent=2, default=float))
+    return path
+
+
+def table(rows: list[dict], cols: list[str]) -> str:
+    """A Markdown table of ``rows`` restricted to ``cols``."""
+    def fmt(v):
+        return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+    out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    out += ["| " + " | ".join(fmt(r.get(c, "")) for c in cols) + " |" for r in rows]
+    return "\n".join(out)
