@@ -161,13 +161,17 @@ def _records(path: Path, stats: ReadStats | None) -> Iterator:
                 raise LogFormatError(f"{path}: not a readable MCAP file ({exc})") from exc
 
 
-def _messages(path: Path, topics: set[str], stats: ReadStats) -> Iterator[tuple[str, bytes]]:
+def _messages(path: Path, topics: set[str], stats: ReadStats,
+              use_index: bool = False) -> Iterator[tuple[str, bytes]]:
     """(topic, payload) of the messages on ``topics``, in file order.
 
-    Uses the file's index when it is intact (only the chunks needed are decompressed);
-    a file without a usable summary is streamed record by record up to any damage.
+    Streams record by record (memory flat in log length) up to any damage; with
+    ``use_index`` an intact file's index is used instead, decompressing only the chunks
+    needed but holding the index (which grows with the log) in memory.
     """
     try:
+        if not use_index:
+            raise LookupError
         with open(path, "rb") as fh:
             reader = make_reader(fh)
             summary = reader.get_summary()
@@ -176,7 +180,7 @@ def _messages(path: Path, topics: set[str], stats: ReadStats) -> Iterator[tuple[
                         topics=sorted(topics), log_time_order=False):
                     yield channel.topic, message.data
                 return
-    except Exception:  # damaged index: fall back to streaming below
+    except Exception:  # streaming asked for, or a damaged index: stream below
         log.debug("%s: no usable index, streaming records", path)
     ch_topic: dict[int, str] = {}
     for rec in _records(path, stats):

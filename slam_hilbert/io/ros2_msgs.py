@@ -8,6 +8,7 @@ decoder; the tests check every message against an independent decoder.
 
 from __future__ import annotations
 
+import math
 import struct
 from dataclasses import dataclass
 
@@ -199,13 +200,30 @@ def encode_odometry(stamp: float, frame_id: str, child_frame_id: str, pose: np.n
     return w.bytes()
 
 
+_U32 = struct.Struct("<I")
+_STAMP = struct.Struct("<iI")
+_POSE7 = struct.Struct("<7d")
+
+
 def decode_odometry(data: bytes, what: str = "Odometry") -> tuple[float, str, str, np.ndarray]:
-    """(stamp, frame_id, child_frame_id, pose (x, y, yaw))."""
-    r = _Reader(data, what)
-    stamp, frame = r.header()
-    child = r.string()
-    x, y, _z, qx, qy, qz, qw = r.unpack("7d", align=8)
-    yaw = np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    """(stamp, frame_id, child_frame_id, pose (x, y, yaw)); offsets computed directly."""
+    try:
+        if data[1] != 1:
+            raise LogFormatError(f"{what}: not little-endian CDR")
+        sec, nsec = _STAMP.unpack_from(data, 4)
+        (n1,) = _U32.unpack_from(data, 12)
+        frame = data[16 : 16 + max(n1 - 1, 0)].decode(errors="replace")
+        off = 16 + n1
+        off += (-(off - 4)) % 4
+        (n2,) = _U32.unpack_from(data, off)
+        child = data[off + 4 : off + 3 + n2].decode(errors="replace")
+        off += 4 + n2
+        off += (-(off - 4)) % 8
+        x, y, _z, qx, qy, qz, qw = _POSE7.unpack_from(data, off)
+    except (struct.error, IndexError) as exc:
+        raise LogFormatError(f"{what}: message is truncated") from exc
+    stamp = sec + nsec * 1e-9
+    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
     return stamp, frame, child, np.array([x, y, yaw])
 
 
