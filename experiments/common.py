@@ -11,8 +11,13 @@ from pathlib import Path
 
 import numpy as np
 
-from slam_hilbert import FourierFeatures, HilbertMap, NystroemFeatures, OccupancyGrid
-from slam_hilbert import SparseFeatures
+from slam_hilbert import (
+    FourierFeatures,
+    HilbertMap,
+    NystroemFeatures,
+    OccupancyGrid,
+    SparseFeatures,
+)
 from slam_hilbert.evaluation import Split, data_root
 from slam_hilbert.geometry import transform_points
 from slam_hilbert.metrics import roc_auc
