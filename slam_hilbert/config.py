@@ -49,6 +49,31 @@ class KeyframeConfig:
 
 
 @dataclass
+class SlamConfig:
+    """Front end, loop closure and pose-graph parameters (metres, radians)."""
+
+    local_window: int = 10  # keyframes in the scan-matching local map
+    icp_max_distance: float = 0.5
+    odom_trans_noise: float = 0.1  # sigma per metre travelled
+    odom_rot_noise: float = 0.1  # sigma per radian turned
+    odom_min_sigma_xy: float = 0.02
+    odom_min_sigma_theta: float = 0.01
+    match_cov_scale: float = 4.0  # inflation of ICP covariances (they are optimistic)
+    loop_min_separation: int = 30  # keyframes between a closure's ends
+    loop_radius: float = 3.0  # m: scans this close can overlap
+    loop_gate_sigmas: float = 3.0
+    loop_min_score: float = 0.55
+    loop_max_rms: float = 0.06
+    loop_min_inliers: float = 0.6
+    loop_submap_half: int = 5
+    loop_max_candidates: int = 2
+    loop_cooldown: int = 3  # keyframes after a closure before searching again
+    extra_iterations: int = 3
+    robust: str = "cauchy"
+    final_map: str = "rebuild"  # rebuild | online
+
+
+@dataclass
 class InputConfig:
     scan_topic: str | None = None
     odom_topic: str | None = None
@@ -62,7 +87,8 @@ class RunConfig:
     map: MapConfig = field(default_factory=MapConfig)
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
     input: InputConfig = field(default_factory=InputConfig)
-    poses: str = "given"
+    slam: SlamConfig = field(default_factory=SlamConfig)
+    poses: str = "slam"  # slam | given
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

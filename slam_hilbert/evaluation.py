@@ -143,3 +143,28 @@ def paper_split(posed: list[PosedScan], config: SamplingConfig | None = None, se
                 train.append((X, y))
                 scans.append(p)
     return Split(train, scans, np.vstack(tx), np.concatenate(ty))
+
+
+def align_se2(est: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Least-squares rigid alignment (rotation + translation) of ``est`` xy onto ``ref``;
+    returns the aligned poses (Umeyama without scale)."""
+    a, b = est[:, :2], ref[:, :2]
+    ma, mb = a.mean(0), b.mean(0)
+    u, _, vt = np.linalg.svd((a - ma).T @ (b - mb))
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    rot = vt.T @ np.diag([1.0, d]) @ u.T
+    out = est.copy()
+    out[:, :2] = (a - ma) @ rot.T + mb
+    out[:, 2] = est[:, 2] + np.arctan2(rot[1, 0], rot[0, 0])
+    return out
+
+
+def ate_rms(times: np.ndarray, poses: np.ndarray, gt_times: np.ndarray,
+            gt_poses: np.ndarray) -> float:
+    """Absolute trajectory error (RMS of position, metres) after SE(2) alignment."""
+    from .geometry import interpolate_poses
+
+    inside = (times >= gt_times[0]) & (times <= gt_times[-1])
+    ref = interpolate_poses(times[inside], gt_times, gt_poses)
+    aligned = align_se2(poses[inside], ref)
+    return float(np.sqrt(np.mean(np.sum((aligned[:, :2] - ref[:, :2]) ** 2, axis=1))))

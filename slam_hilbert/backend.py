@@ -1,0 +1,231 @@
+"""``MappingBackend``: one call per scan; joins the pose graph, the scan store and the map.
+
+Poses: ``"slam"`` (keyframes optimised in a GTSAM iSAM2 graph of odometry, scan-match and
+loop factors) or ``"given"`` (the log's own poses). Scans are stored in the sensor frame
+with their keyframe id, so every stored scan can be re-projected at any time with the
+current pose and marginal covariance (``keyframe_poses`` / ``keyframe_covariances``).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .config import RunConfig
+from .errors import ConfigError, SlamHilbertError
+from .geometry import between, compose, transform_points
+from .hilbert_map import HilbertMap
+from .io.mcap_log import ScanRecord
+from .scan import BeamSamples, SamplingConfig, sample_beams
+from .slam.loop_closure import LoopClosure, candidates, relative_covariance, verify
+from .slam.pose_graph import PoseGraph
+from .slam.scan_matching import PointMap, icp
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Keyframe:
+    """A stored scan: sensor-frame data plus the odometry pose it was taken at."""
+
+    stamp: float
+    odom_pose: np.ndarray
+    mount: np.ndarray
+    points: np.ndarray  # returns in the base_link frame (N, 2)
+    samples: BeamSamples  # training samples in the laser frame
+    record: ScanRecord
+
+
+@dataclass
+class StepResult:
+    keyframe: int | None
+    closures: list[LoopClosure] = field(default_factory=list)
+
+
+class MappingBackend:
+    """The stepper: ``step(record)`` per scan, in stamp order."""
+
+    def __init__(self, cfg: RunConfig, hmap: HilbertMap) -> None:
+        if cfg.poses not in ("slam", "given"):
+            raise ConfigError(f"poses must be 'slam' or 'given', not {cfg.poses!r}")
+        if cfg.slam.final_map not in ("rebuild", "online"):
+            raise ConfigError("slam.final_map must be 'rebuild' or 'online'")
+        self.cfg = cfg
+        self.hmap = hmap
+        m = cfg.map
+        self.sampling = SamplingConfig(m.free_per_metre, m.hit_margin, m.no_return_length)
+        self.rng = np.random.default_rng(m.seed)
+        self.graph = PoseGraph(robust=cfg.slam.robust) if cfg.poses == "slam" else None
+        self.keyframes: list[Keyframe] = []
+        self._given: list[np.ndarray] = []
+        self.scan_track: list[tuple[float, int, np.ndarray]] = []  # stamp, keyframe, delta
+        self.closures: list[LoopClosure] = []
+        self.counts: Counter = Counter()
+        self.timing: Counter = Counter()
+        self._cooldown = 0
+
+    # ---- poses -----------------------------------------------------------------------
+    def keyframe_poses(self) -> np.ndarray:
+        """Current map-frame poses of all keyframes ``(K, 3)`` (base_link)."""
+        if self.graph is None:
+            return np.asarray(self._given).reshape(-1, 3)
+        return self.graph.poses()
+
+    def keyframe_covariances(self) -> np.ndarray:
+        """Marginal covariances ``(K, 3, 3)``, body frame (zeros with given poses)."""
+        if self.graph is None:
+            return np.zeros((len(self.keyframes), 3, 3))
+        return self.graph.marginals()
+
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every scan's pose: its keyframe's current pose ⊕ the odometry since it."""
+        if not self.scan_track:
+            return np.empty(0), np.empty((0, 3))
+        kp = self.keyframe_poses()
+        t = np.array([s[0] for s in self.scan_track])
+        k = np.array([s[1] for s in self.scan_track])
+        d = np.array([s[2] for s in self.scan_track])
+        return t, compose(kp[k], d)
+
+    # ---- stepping ----------------------------------------------------------------------
+    def _is_keyframe(self, rec: ScanRecord) -> bool:
+        if not self.keyframes:
+            return True
+        last = self.keyframes[-1]
+        d = between(last.odom_pose, rec.odom_pose)
+        kc = self.cfg.keyframes
+        return bool(np.hypot(d[0], d[1]) >= kc.distance or abs(d[2]) >= kc.rotation
+                    or rec.scan.stamp - last.stamp >= kc.interval)
+
+    def step(self, rec: ScanRecord) -> StepResult:
+        """Add one scan (stamp order). Returns the keyframe id it became, and closures."""
+        if not self._is_keyframe(rec):
+            last = len(self.keyframes) - 1
+            self.scan_track.append((rec.scan.stamp, last,
+                                    between(self.keyframes[last].odom_pose, rec.odom_pose)))
+            return StepResult(None)
+        k = len(self.keyframes)
+        pts = transform_points(rec.mount, rec.scan.endpoints())
+        samples = sample_beams(rec.scan, self.sampling, self.rng)
+        kf = Keyframe(rec.scan.stamp, rec.odom_pose.copy(), rec.mount, pts, samples, rec)
+        self.keyframes.append(kf)
+        self.scan_track.append((rec.scan.stamp, k, np.zeros(3)))
+        closures: list[LoopClosure] = []
+        if self.graph is None:
+            self._given.append(rec.odom_pose.copy())
+        else:
+            t0 = time.perf_counter()
+            self._add_to_graph(k, kf)
+            closures = self._search_loops(k) if len(pts) else []
+            self.timing["graph+matching"] += time.perf_counter() - t0
+        self._train(k)
+        return StepResult(k, closures)
+
+    def _odometry_cov(self, d: np.ndarray) -> np.ndarray:
+        s = self.cfg.slam
+        sxy = max(s.odom_trans_noise * np.hypot(d[0], d[1]), s.odom_min_sigma_xy)
+        sth = max(s.odom_rot_noise * abs(d[2]) + 0.02 * np.hypot(d[0], d[1]),
+                  s.odom_min_sigma_theta)
+        return np.diag([sxy**2, sxy**2, sth**2])
+
+    def _add_to_graph(self, k: int, kf: Keyframe) -> None:
+        g = self.graph
+        s = self.cfg.slam
+        if k == 0:
+            g.add_keyframe(0, kf.odom_pose, np.diag([1e-6, 1e-6, 1e-8]))
+            g.update()
+            return
+        prev = self.keyframes[k - 1]
+        d_odo = between(prev.odom_pose, kf.odom_pose)
+        guess = compose(g.pose(k - 1), d_odo)
+        g.add_keyframe(k, guess)
+        g.add_between(k - 1, k, d_odo, self._odometry_cov(d_odo))
+        lo = max(0, k - s.local_window)
+        local = self._points_in_map(range(lo, k), g.poses())
+        t0 = time.perf_counter()
+        if len(local) >= 30 and len(kf.points) >= 30:
+            res = icp(kf.points, PointMap(local), guess, max_distance=s.icp_max_distance)
+            self.timing["matching"] += time.perf_counter() - t0
+            if res.converged and not res.degenerate and res.inlier_fraction > 0.5:
+                meas = between(g.pose(k - 1), res.pose)
+                g.add_between(k - 1, k, meas, res.covariance * s.match_cov_scale)
+                self.counts["scan matches"] += 1
+            else:
+                self.counts["degenerate matches (odometry only)"] += 1
+        else:
+            self.counts["too few points to match"] += 1
+        g.update()
+
+    def _points_in_map(self, ids, poses: np.ndarray) -> np.ndarray:
+        parts = [transform_points(poses[i], self.keyframes[i].points) for i in ids
+                 if len(self.keyframes[i].points)]
+        return np.vstack(parts) if parts else np.zeros((0, 2))
+
+    def _search_loops(self, k: int) -> list[LoopClosure]:
+        s = self.cfg.slam
+        if self._cooldown > 0:
+            self._cooldown -= 1
+            return []
+        g = self.graph
+        poses = g.poses()
+        cov_k = g.marginal(k)
+        out = []
+        for j in candidates(k, poses, cov_k, s):
+            t0 = time.perf_counter()
+            ids = range(max(0, j - s.loop_submap_half), min(k - s.loop_min_separation + 1,
+                                                            j + s.loop_submap_half + 1))
+            sub = self._points_in_map(ids, poses)
+            res, score = verify(self.keyframes[k].points, sub, poses[k],
+                                relative_covariance(cov_k, g.marginal(int(j))), s)
+            self.timing["loop verification"] += time.perf_counter() - t0
+            self.counts["loop candidates"] += 1
+            if res is None:
+                continue
+            before = poses[k].copy()
+            g.add_between(int(j), k, between(poses[j], res.pose),
+                          res.covariance * s.match_cov_scale, robust=True)
+            try:
+                g.update(extra_iterations=s.extra_iterations)
+            except SlamHilbertError as exc:
+                log.warning("keyframe %d: %s", k, exc)
+                self.counts["failed optimisations"] += 1
+                continue
+            lc = LoopClosure(int(j), k, res.pose, res, score,
+                             float(np.hypot(*(g.pose(k)[:2] - before[:2]))))
+            out.append(lc)
+            self.closures.append(lc)
+            self._cooldown = s.loop_cooldown
+            log.info("loop closure %d -> %d, correction %.3f m", j, k, lc.correction)
+            break
+        return out
+
+    # ---- mapping -------------------------------------------------------------------------
+    def _world_samples(self, k: int, pose: np.ndarray) -> np.ndarray:
+        kf = self.keyframes[k]
+        return transform_points(compose(pose, kf.mount), kf.samples.points)
+
+    def _train(self, k: int) -> None:
+        kf = self.keyframes[k]
+        if not len(kf.samples):
+            return
+        t0 = time.perf_counter()
+        pose = self.keyframe_poses()[k]
+        self.hmap.partial_fit(self._world_samples(k, pose), kf.samples.labels)
+        self.timing["mapping"] += time.perf_counter() - t0
+
+    def finish(self) -> None:
+        """End of log: with ``final_map = "rebuild"`` (SLAM), retrain the map in one pass
+        over all keyframes at their final poses."""
+        if self.graph is None or self.cfg.slam.final_map != "rebuild" or not self.keyframes:
+            return
+        t0 = time.perf_counter()
+        self.hmap.reset()
+        poses = self.keyframe_poses()
+        for k, kf in enumerate(self.keyframes):
+            if len(kf.samples):
+                self.hmap.partial_fit(self._world_samples(k, poses[k]), kf.samples.labels)
+        self.timing["mapping"] += time.perf_counter() - t0

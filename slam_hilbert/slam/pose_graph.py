@@ -1,0 +1,105 @@
+"""The pose graph: GTSAM ``Pose2`` keyframes, odometry / scan-match / loop factors, iSAM2.
+
+Covariances are GTSAM's: body frame, ordered (x, y, θ). Marginal covariances are cached
+until the graph changes.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import gtsam
+import numpy as np
+
+from ..errors import SlamHilbertError
+
+log = logging.getLogger(__name__)
+
+
+def _pose(p: np.ndarray) -> gtsam.Pose2:
+    return gtsam.Pose2(float(p[0]), float(p[1]), float(p[2]))
+
+
+def _vec(p: gtsam.Pose2) -> np.ndarray:
+    return np.array([p.x(), p.y(), p.theta()])
+
+
+def gaussian(cov: np.ndarray) -> gtsam.noiseModel.Base:
+    """A Gaussian noise model from a (symmetrised, regularised) 3x3 covariance."""
+    c = 0.5 * (np.asarray(cov, float) + np.asarray(cov, float).T) + 1e-12 * np.eye(3)
+    return gtsam.noiseModel.Gaussian.Covariance(c)
+
+
+class PoseGraph:
+    """Incremental pose graph over keyframe indices 0, 1, 2, …"""
+
+    def __init__(self, relinearize_threshold: float = 0.01, robust: str = "cauchy",
+                 robust_k: float = 1.0) -> None:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(relinearize_threshold)
+        params.relinearizeSkip = 1
+        self.isam = gtsam.ISAM2(params)
+        self.robust = robust
+        self.robust_k = robust_k
+        self._graph = gtsam.NonlinearFactorGraph()
+        self._values = gtsam.Values()
+        self._estimate: np.ndarray = np.zeros((0, 3))
+        self._marginals: dict[int, np.ndarray] = {}
+        self.n_factors = 0
+
+    @property
+    def size(self) -> int:
+        return len(self._estimate)
+
+    def add_keyframe(self, k: int, initial: np.ndarray, prior_cov: np.ndarray | None = None):
+        """Insert keyframe ``k`` at ``initial``; the first keyframe gets a prior (anchor)."""
+        if k != self.size + self._values.size():
+            raise SlamHilbertError(f"keyframes must be added in order (got {k})")
+        self._values.insert(k, _pose(initial))
+        if prior_cov is not None:
+            self._graph.add(gtsam.PriorFactorPose2(k, _pose(initial), gaussian(prior_cov)))
+            self.n_factors += 1
+
+    def add_between(self, i: int, j: int, measured: np.ndarray, cov: np.ndarray,
+                    robust: bool = False) -> None:
+        """A relative-pose factor: the pose of ``j`` in ``i``'s frame is ``measured``."""
+        noise = gaussian(cov)
+        if robust:
+            est = (gtsam.noiseModel.mEstimator.Cauchy.Create(self.robust_k)
+                   if self.robust == "cauchy"
+                   else gtsam.noiseModel.mEstimator.Huber.Create(self.robust_k))
+            noise = gtsam.noiseModel.Robust.Create(est, noise)
+        self._graph.add(gtsam.BetweenFactorPose2(i, j, _pose(measured), noise))
+        self.n_factors += 1
+
+    def update(self, extra_iterations: int = 0) -> None:
+        """Fold pending factors and values into iSAM2 (plus extra relinearisation steps)."""
+        try:
+            self.isam.update(self._graph, self._values)
+            for _ in range(extra_iterations):
+                self.isam.update()
+        except RuntimeError as exc:  # indeterminant system and similar
+            raise SlamHilbertError(f"pose-graph optimisation failed: {exc}") from exc
+        self._graph = gtsam.NonlinearFactorGraph()
+        self._values = gtsam.Values()
+        est = self.isam.calculateEstimate()
+        n = est.size()
+        self._estimate = np.array([_vec(est.atPose2(k)) for k in range(n)]).reshape(-1, 3)
+        self._marginals.clear()
+
+    def pose(self, k: int) -> np.ndarray:
+        return self._estimate[k].copy()
+
+    def poses(self) -> np.ndarray:
+        return self._estimate.copy()
+
+    def marginal(self, k: int) -> np.ndarray:
+        """Marginal covariance of keyframe ``k`` (body frame), cached until the next update."""
+        if k not in self._marginals:
+            self._marginals[k] = np.asarray(self.isam.marginalCovariance(k))
+        return self._marginals[k]
+
+    def marginals(self, keys: np.ndarray | None = None) -> np.ndarray:
+        """Marginal covariances ``(K, 3, 3)`` of ``keys`` (default all keyframes)."""
+        ks = range(self.size) if keys is None else keys
+        return np.array([self.marginal(int(k)) for k in ks]).reshape(-1, 3, 3)
