@@ -150,12 +150,14 @@ class MappingBackend:
         if len(local) >= 30 and len(kf.points) >= 30:
             res = icp(kf.points, PointMap(local), guess, max_distance=s.icp_max_distance)
             self.timing["matching"] += time.perf_counter() - t0
-            if res.converged and not res.degenerate and res.inlier_fraction > 0.5:
+            if res.converged and res.inlier_fraction > 0.5:
+                # a degenerate match still fixes the directions it constrains; its
+                # covariance hands the others (along a corridor) to odometry
                 meas = between(g.pose(k - 1), res.pose)
                 g.add_between(k - 1, k, meas, res.covariance * s.match_cov_scale)
-                self.counts["scan matches"] += 1
+                self.counts["degenerate scan matches" if res.degenerate else "scan matches"] += 1
             else:
-                self.counts["degenerate matches (odometry only)"] += 1
+                self.counts["failed matches (odometry only)"] += 1
         else:
             self.counts["too few points to match"] += 1
         g.update()
@@ -186,15 +188,15 @@ class MappingBackend:
             if res is None:
                 continue
             before = poses[k].copy()
-            g.add_between(int(j), k, between(poses[j], res.pose),
-                          res.covariance * s.match_cov_scale, robust=True)
+            rel = between(poses[j], res.pose)
+            g.add_between(int(j), k, rel, res.covariance * s.match_cov_scale, robust=True)
             try:
                 g.update(extra_iterations=s.extra_iterations)
             except SlamHilbertError as exc:
                 log.warning("keyframe %d: %s", k, exc)
                 self.counts["failed optimisations"] += 1
                 continue
-            lc = LoopClosure(int(j), k, res.pose, res, score,
+            lc = LoopClosure(int(j), k, res.pose, rel, res, score,
                              float(np.hypot(*(g.pose(k)[:2] - before[:2]))))
             out.append(lc)
             self.closures.append(lc)

@@ -21,8 +21,8 @@ class FeatureConfig:
     kind: str = "sparse"
     radius: float = 0.5  # sparse: support radius (m)
     spacing_ratio: float = 0.5  # sparse: lattice spacing / radius
-    n_components: int = 1000  # fourier / nystroem
-    gamma: float = 1.0  # fourier / nystroem: RBF exp(-gamma |x - x'|^2), 1/m^2
+    n_components: int | None = None  # fourier (10000) / nystroem (1000)
+    gamma: float | None = None  # fourier (4) / nystroem (2): RBF exp(-gamma |x - x'|^2)
 
 
 @dataclass
@@ -31,7 +31,7 @@ class MapConfig:
 
     alpha: float | None = None
     l1_ratio: float = 0.15
-    average: bool = False
+    average: bool = True
     free_per_metre: float = 1.0
     hit_margin: float = 0.1
     no_return_length: float = 2.0
@@ -43,7 +43,7 @@ class MapConfig:
 class KeyframeConfig:
     """When a scan becomes a keyframe (whichever comes first)."""
 
-    distance: float = 0.3  # m travelled
+    distance: float = 0.5  # m travelled
     rotation: float = 0.35  # rad turned
     interval: float = 10.0  # s elapsed
 

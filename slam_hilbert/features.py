@@ -191,6 +191,8 @@ class FourierFeatures(Features):
     """Random Fourier features φ_j(x) = √(2/m) cos(s_jᵀx + b_j), s ~ N(0, 2γI), b ~ U[−π, π].
 
     Their inner products approximate the RBF kernel k(x, x') = exp(−γ‖x − x'‖²) (eq. 7).
+    Default γ = 4 m⁻²: on the Intel protocol the Fourier map gains with γ (0.916 AUC at
+    γ = 1, 0.933 at 2, 0.949 at 4 with 10,000 components), as the paper's Fig. 8 notes.
     ``dtype="float32"`` evaluates the cosine in single precision (about 10x faster here,
     |error| < 1e-6, phases still formed in float64); ``"float64"`` is exact to rounding.
     """
@@ -198,7 +200,7 @@ class FourierFeatures(Features):
     kind = "fourier"
 
     def __init__(
-        self, n_components: int = 10000, gamma: float = 1.0, random_state: int | None = 0,
+        self, n_components: int = 10000, gamma: float = 4.0, random_state: int | None = 0,
         dtype: str = "float32",
     ) -> None:
         if n_components < 1 or gamma <= 0:
@@ -280,6 +282,8 @@ class NystroemFeatures(Features):
 
     Inducing points ``C`` come from k-means++ on (a subsample of) the fitted data unless
     ``centers`` is given; eigenvalues below ``rank_tol`` × the largest are truncated.
+    Default γ = 2 m⁻² (Intel protocol, 1,000 centres: 0.917 AUC at γ = 1, 0.935 at 2,
+    0.932 at 4).
     """
 
     kind = "nystroem"
@@ -287,7 +291,7 @@ class NystroemFeatures(Features):
     def __init__(
         self,
         n_components: int = 1000,
-        gamma: float = 1.0,
+        gamma: float = 2.0,
         random_state: int | None = 0,
         centers: np.ndarray | None = None,
         rank_tol: float = 1e-8,

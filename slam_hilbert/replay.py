@@ -36,10 +36,11 @@ def make_map(cfg: RunConfig) -> HilbertMap:
     f = cfg.features
     if f.kind == "sparse":
         feats = SparseFeatures(radius=f.radius, spacing_ratio=f.spacing_ratio)
-    elif f.kind == "fourier":
-        feats = FourierFeatures(f.n_components, f.gamma, cfg.map.seed)
-    elif f.kind == "nystroem":
-        feats = NystroemFeatures(f.n_components, f.gamma, cfg.map.seed)
+    elif f.kind in ("fourier", "nystroem"):
+        kw = {k: v for k, v in (("n_components", f.n_components), ("gamma", f.gamma))
+              if v is not None}
+        cls = FourierFeatures if f.kind == "fourier" else NystroemFeatures
+        feats = cls(random_state=cfg.map.seed, **kw)
     else:
         raise ConfigError(f"features.kind must be sparse, fourier or nystroem, not {f.kind!r}")
     return HilbertMap(feats, alpha=cfg.map.alpha, l1_ratio=cfg.map.l1_ratio,
@@ -93,7 +94,9 @@ def _write_outputs(out: Path, backend: MappingBackend, idx, stats, cfg: RunConfi
                      "stage_s": {k: round(v, 3) for k, v in stage.items()},
                      "map_train_s": round(stage.get("mapping", 0.0), 3),
                      "closures": [{"from": c.j, "to": c.k, "correction_m": round(c.correction, 4),
-                                   "score": round(c.score, 3)} for c in backend.closures]}
+                                   "score": round(c.score, 3),
+                                   "relative_pose": [round(float(v), 5) for v in c.relative]}
+                                  for c in backend.closures]}
     if len(times):
         write_tum(out / "trajectory.tum", times, poses)
         write_tum(out / "keyframes.tum", np.array([kf.stamp for kf in backend.keyframes]),

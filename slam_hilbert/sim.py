@@ -120,7 +120,36 @@ def campus_world() -> World:
     return World("campus", np.asarray(segs, float), route)
 
 
-WORLDS = {"office": office_world, "campus": campus_world}
+def _row_of_rooms(identical: bool) -> World:
+    """A 32 × 12 m floor: a corridor loop around a block, four rooms off the north side.
+
+    With ``identical`` the rooms are copies of one another (same door, same furniture):
+    every room looks like a loop closure with every other, the trap a matcher must not
+    fall into. Otherwise each room has its own furniture."""
+    segs: list[list[float]] = []
+    segs += _box(0, 0, 32, 12)
+    segs += _box(4, 3, 28, 5)  # the central block; corridor 3 m wide around it
+    rng = np.random.default_rng(5)
+    for i in range(4):
+        x0 = 4 + 6 * i
+        segs += _wall_with_door(x0, 8, x0 + 6, 8, 0.5, 1.2)  # room front with a door
+        segs += [[x0, 8, x0, 12]]
+        furniture = [(1.0, 2.5), (4.5, 3.0)] if identical else [
+            tuple(rng.uniform([0.8, 1.8], [5.2, 3.2])) for _ in range(2)]
+        for fx, fy in furniture:
+            segs += _box(x0 + fx - 0.3, 8 + fy - 0.3, x0 + fx + 0.3, 8 + fy + 0.3)
+    segs += [[28, 8, 28, 12]]
+    route = np.array([[2, 1.5], [30, 1.5], [30, 6.5], [2, 6.5]], float)
+    return World("twin_rooms" if identical else "distinct_rooms", np.asarray(segs, float),
+                 route)
+
+
+WORLDS = {
+    "office": office_world,
+    "campus": campus_world,
+    "twin_rooms": lambda: _row_of_rooms(True),
+    "distinct_rooms": lambda: _row_of_rooms(False),
+}
 
 
 @dataclass

@@ -50,7 +50,8 @@ WORLD_ATTACHMENT = "world.json"
 class LogWriter:
     """Writes an MCAP log in the input layout; use as a context manager."""
 
-    def __init__(self, path: str | Path, chunk_size: int = 1 << 20) -> None:
+    def __init__(self, path: str | Path, chunk_size: int = 1 << 18) -> None:
+        # 256 KiB chunks: a log cut short loses at most one chunk of messages
         self.path = Path(path)
         self._fh = open(self.path, "wb")
         self._w = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)

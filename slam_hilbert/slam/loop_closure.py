@@ -17,6 +17,7 @@ class LoopClosure:
     j: int
     k: int
     pose_k: np.ndarray  # verified map-frame pose of k against j's submap
+    relative: np.ndarray  # the measured pose of k in j's frame (the factor's value)
     match: MatchResult
     score: float
     correction: float = 0.0  # m moved by k when the closure was optimised

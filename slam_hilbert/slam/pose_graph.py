@@ -38,6 +38,7 @@ class PoseGraph:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(relinearize_threshold)
         params.relinearizeSkip = 1
+        params.setFactorization("QR")  # robust to the ill-conditioning of corridor matches
         self.isam = gtsam.ISAM2(params)
         self.robust = robust
         self.robust_k = robust_k

@@ -44,15 +44,18 @@ class PointMap:
         self.planarity = evals[:, 0] / np.maximum(evals[:, 1], 1e-12)
 
 
-def icp(source: np.ndarray, target: PointMap, init: np.ndarray, max_iterations: int = 30,
-        max_distance: float = 0.5, min_distance: float = 0.1, tol: float = 1e-5,
-        min_points: int = 20, sigma_floor: float = 0.01) -> MatchResult:
+def icp(source: np.ndarray, target: PointMap, init: np.ndarray, max_iterations: int = 40,
+        max_distance: float = 0.5, min_distance: float = 0.1, tol: float = 1e-4,
+        min_points: int = 20, sigma_floor: float = 0.01, weak_sigma: float = 0.5,
+        ) -> MatchResult:
     """Point-to-line ICP of ``source`` points (source frame) against ``target``.
 
     Correspondences farther than the gate (shrinking from ``max_distance`` to
     ``min_distance``) are rejected. The covariance is σ²(JᵀJ)⁻¹ with σ² the residual
-    variance (at least ``sigma_floor``²), rotated into the body frame; a match whose
-    information matrix is ill-conditioned (corridors) is flagged ``degenerate``.
+    variance (at least ``sigma_floor``²), regularised so that unconstrained directions
+    get a standard deviation of about ``weak_sigma``, rotated into the body frame; a
+    match whose information matrix is ill-conditioned (corridors) is flagged
+    ``degenerate``.
     """
     pose = np.array(init, dtype=np.float64)
     gate = max_distance
@@ -82,15 +85,20 @@ def icp(source: np.ndarray, target: PointMap, init: np.ndarray, max_iterations: 
         rms = float(np.sqrt(np.mean(r**2)))
         frac = len(r) / len(source)
         gate = max(min_distance, 0.7 * gate)
-        if np.abs(delta[:2]).max() < tol and abs(delta[2]) < tol and gate <= min_distance:
+        step = max(np.abs(delta[:2]).max(), abs(delta[2]))
+        if step < tol and gate <= min_distance:
             converged = True
             break
+    else:
+        converged = bool(step < 10 * tol)  # settled to within a tenth of a millimetre
     if not np.isfinite(rms):
         return MatchResult(pose, np.diag([1.0, 1.0, 0.1]), np.inf, 0.0, True, False, it)
     sigma2 = max(rms**2, sigma_floor**2)
     evals = np.linalg.eigvalsh(H)
     degenerate = bool(evals[0] < 1e-3 * evals[-1] or evals[0] < 5.0)
-    cov_world = sigma2 * np.linalg.inv(H + 1e-9 * np.eye(3))
+    # σ²(H + σ²/s²·I)⁻¹: directions the scene does not constrain (along a corridor) get a
+    # variance of about s² = (weak_sigma)², so odometry decides them in the graph
+    cov_world = sigma2 * np.linalg.inv(H + (sigma2 / weak_sigma**2) * np.eye(3))
     c, s = np.cos(pose[2]), np.sin(pose[2])
     A = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # world increment -> body
     cov = A @ cov_world @ A.T
