@@ -20,6 +20,7 @@ import numpy as np
 
 from ..errors import LogFormatError
 from ..geometry import between, compose
+from .files import read_magic
 
 log = logging.getLogger(__name__)
 
@@ -70,11 +71,7 @@ class CarmenLog:
 def open_text(path: str | Path) -> io.TextIOBase:
     """Open a possibly gzip/bzip2-compressed text file (by its magic bytes)."""
     p = Path(path)
-    try:
-        with open(p, "rb") as fh:
-            magic = fh.read(3)
-    except OSError as exc:
-        raise LogFormatError(f"{p}: cannot open ({exc.strerror})") from exc
+    magic = read_magic(p, 3)
     if magic[:2] == b"\x1f\x8b":
         return gzip.open(p, "rt", encoding="latin-1")
     if magic == b"BZh":

@@ -26,6 +26,7 @@ from mcap.writer import CompressionType, Writer
 from ..errors import LogFormatError, TopicError
 from ..geometry import wrap_angle
 from ..scan import LaserScan
+from .files import read_magic
 from .ros2_msgs import (
     LASER_SCAN,
     MSGDEFS,
@@ -196,12 +197,7 @@ def _messages(path: Path, topics: set[str], stats: ReadStats,
 def list_channels(path: str | Path) -> dict[str, str]:
     """Topic → schema name for every channel in the file."""
     path = Path(path)
-    try:
-        with open(path, "rb") as fh:
-            magic = fh.read(8)
-    except OSError as exc:
-        raise LogFormatError(f"{path}: cannot open ({exc.strerror})") from exc
-    if magic != b"\x89MCAP0\r\n":
+    if read_magic(path, 8) != b"\x89MCAP0\r\n":
         raise LogFormatError(f"{path}: not an MCAP file (bad magic)")
     try:
         with open(path, "rb") as fh:
