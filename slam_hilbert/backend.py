@@ -23,7 +23,7 @@ from .io.mcap_log import ScanRecord
 from .scan import BeamSamples, SamplingConfig, sample_beams
 from .slam.loop_closure import LoopClosure, candidates, relative_covariance, verify
 from .slam.pose_graph import PoseGraph
-from .slam.scan_matching import PointMap, icp
+from .slam.scan_matching import PointMap, correlative_match, icp
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +44,12 @@ class Keyframe:
 class StepResult:
     keyframe: int | None
     closures: list[LoopClosure] = field(default_factory=list)
+
+
+def _good_fit(res, s) -> bool:
+    """An ICP result that needs no second opinion from the correlative search."""
+    return bool(res.converged and res.inlier_fraction >= s.front_min_inliers
+                and res.rms <= s.front_max_rms)
 
 
 class MappingBackend:
@@ -143,12 +149,23 @@ class MappingBackend:
         d_odo = between(prev.odom_pose, kf.odom_pose)
         guess = compose(g.pose(k - 1), d_odo)
         g.add_keyframe(k, guess)
-        g.add_between(k - 1, k, d_odo, self._odometry_cov(d_odo))
+        odo_cov = self._odometry_cov(d_odo)
         lo = max(0, k - s.local_window)
         local = self._points_in_map(range(lo, k), g.poses())
         t0 = time.perf_counter()
         if len(local) >= 30 and len(kf.points) >= 30:
-            res = icp(kf.points, PointMap(local), guess, max_distance=s.icp_max_distance)
+            target = PointMap(local)
+            res = icp(kf.points, target, guess, max_distance=s.icp_max_distance)
+            if s.front_search_xy > 0 and not _good_fit(res, s):
+                # odometry priors can be degrees off in fast turns: search, then refine,
+                # and keep whichever fit explains more of the scan
+                start, _ = correlative_match(kf.points, local, guess, s.front_search_xy,
+                                             s.front_search_theta, coarse=0.05, fine=None)
+                alt = icp(kf.points, target, start, max_distance=s.icp_max_distance)
+                self.counts["front-end searches"] += 1
+                if alt.converged and (alt.inlier_fraction, -alt.rms) > (res.inlier_fraction,
+                                                                        -res.rms):
+                    res = alt
             self.timing["matching"] += time.perf_counter() - t0
             if res.converged and res.inlier_fraction > 0.5:
                 # a degenerate match still fixes the directions it constrains; its
@@ -156,10 +173,14 @@ class MappingBackend:
                 meas = between(g.pose(k - 1), res.pose)
                 g.add_between(k - 1, k, meas, res.covariance * s.match_cov_scale)
                 self.counts["degenerate scan matches" if res.degenerate else "scan matches"] += 1
+                if s.odometry_factor_with_match:
+                    g.add_between(k - 1, k, d_odo, odo_cov)
             else:
                 self.counts["failed matches (odometry only)"] += 1
+                g.add_between(k - 1, k, d_odo, odo_cov)
         else:
             self.counts["too few points to match"] += 1
+            g.add_between(k - 1, k, d_odo, odo_cov)
         g.update()
 
     def _points_in_map(self, ids, poses: np.ndarray) -> np.ndarray:

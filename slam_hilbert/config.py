@@ -54,11 +54,16 @@ class SlamConfig:
 
     local_window: int = 10  # keyframes in the scan-matching local map
     icp_max_distance: float = 0.5
+    front_search_xy: float = 0.2  # m: coarse correlative search before ICP (0 = off)
+    front_search_theta: float = 0.3  # rad
+    front_min_inliers: float = 0.85  # ICP fits below this (or above the rms) get the search
+    front_max_rms: float = 0.03
     odom_trans_noise: float = 0.1  # sigma per metre travelled
     odom_rot_noise: float = 0.1  # sigma per radian turned
     odom_min_sigma_xy: float = 0.02
     odom_min_sigma_theta: float = 0.01
     match_cov_scale: float = 4.0  # inflation of ICP covariances (they are optimistic)
+    odometry_factor_with_match: bool = True  # keep the odometry factor beside a match
     loop_min_separation: int = 30  # keyframes between a closure's ends
     loop_radius: float = 3.0  # m: scans this close can overlap
     loop_gate_sigmas: float = 3.0

@@ -152,17 +152,18 @@ def _offset_scores(grid, origin, res, pts, offsets):  # pragma: no cover - compi
 
 def correlative_match(source: np.ndarray, target_points: np.ndarray, center: np.ndarray,
                       xy_window: float, theta_window: float, coarse: float = 0.1,
-                      fine: float = 0.03, max_points: int = 120) -> tuple[np.ndarray, float]:
+                      fine: float | None = 0.03, max_points: int = 120,
+                      ) -> tuple[np.ndarray, float]:
     """Exhaustive coarse-to-fine search of the source pose around ``center``.
 
     Returns the best pose and its score: the mean likelihood of the source points on a
-    Gaussian-blurred map of the target (1 = every point on a target point).
+    Gaussian-blurred map of the target (1 = every point on a target point). With
+    ``fine=None`` only the coarse level runs (a starting point for ICP).
     """
     if len(source) > max_points:
         source = source[np.linspace(0, len(source) - 1, max_points).astype(int)]
     best = (np.array(center, float), -1.0)
     coarse_grid = LikelihoodGrid(target_points, coarse, 1.5 * coarse, xy_window + 0.5)
-    fine_grid = LikelihoodGrid(target_points, fine, 1.5 * fine, xy_window + 0.5)
     radius = np.quantile(np.linalg.norm(source, axis=1), 0.9) if len(source) else 1.0
     dth = float(np.clip(coarse / max(radius, 1.0), np.radians(0.5), np.radians(2.0)))
     ths = center[2] + np.arange(-theta_window, theta_window + 1e-12, dth)
@@ -176,6 +177,10 @@ def correlative_match(source: np.ndarray, target_points: np.ndarray, center: np.
         i = int(np.argmax(sc))
         cands.append((sc[i], th, T[i]))
     cands.sort(key=lambda x: -x[0])
+    if fine is None:
+        sc, th, t = cands[0]
+        return np.array([center[0] + t[0], center[1] + t[1], th]), float(sc)
+    fine_grid = LikelihoodGrid(target_points, fine, 1.5 * fine, xy_window + 0.5)
     for _, th0, t0 in cands[:5]:
         fo = np.arange(-coarse, coarse + 1e-12, fine)
         Tf = np.stack(np.meshgrid(fo, fo, indexing="ij"), -1).reshape(-1, 2) + t0
