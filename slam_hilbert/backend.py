@@ -73,6 +73,7 @@ class MappingBackend:
         self.counts: Counter = Counter()
         self.timing: Counter = Counter()
         self._cooldown = 0
+        self._tracking_map: tuple[int, PointMap | None] | None = None
 
     # ---- poses -----------------------------------------------------------------------
     def keyframe_poses(self) -> np.ndarray:
@@ -111,8 +112,10 @@ class MappingBackend:
         """Add one scan (stamp order). Returns the keyframe id it became, and closures."""
         if not self._is_keyframe(rec):
             last = len(self.keyframes) - 1
-            self.scan_track.append((rec.scan.stamp, last,
-                                    between(self.keyframes[last].odom_pose, rec.odom_pose)))
+            delta = between(self.keyframes[last].odom_pose, rec.odom_pose)
+            if self.graph is not None and self.cfg.slam.track_scans:
+                delta = self._track(rec, last, delta)
+            self.scan_track.append((rec.scan.stamp, last, delta))
             return StepResult(None)
         k = len(self.keyframes)
         pts = transform_points(rec.mount, rec.scan.endpoints())
@@ -130,6 +133,26 @@ class MappingBackend:
             self.timing["graph+matching"] += time.perf_counter() - t0
         self._train(k)
         return StepResult(k, closures)
+
+    def _track(self, rec: ScanRecord, k: int, delta: np.ndarray) -> np.ndarray:
+        """Pose of a scan between keyframes relative to keyframe ``k``: matched against the
+        local map when the fit is good, else the odometry increment ``delta``."""
+        t0 = time.perf_counter()
+        if self._tracking_map is None or self._tracking_map[0] != k:
+            g = self.graph
+            ids = range(max(0, k - self.cfg.slam.local_window + 1), k + 1)
+            pts = self._points_in_map(ids, g.poses())
+            self._tracking_map = (k, PointMap(pts) if len(pts) >= 30 else None)
+        target = self._tracking_map[1]
+        pts = transform_points(rec.mount, rec.scan.endpoints())
+        if target is not None and len(pts) >= 30:
+            kp = self.graph.pose(k)
+            res = icp(pts, target, compose(kp, delta), max_distance=0.3)
+            if _good_fit(res, self.cfg.slam):
+                delta = between(kp, res.pose)
+                self.counts["tracked scans"] += 1
+        self.timing["matching"] += time.perf_counter() - t0
+        return delta
 
     def _odometry_cov(self, d: np.ndarray) -> np.ndarray:
         s = self.cfg.slam

@@ -56,6 +56,7 @@ class SlamConfig:
     icp_max_distance: float = 0.5
     front_search_xy: float = 0.2  # m: coarse correlative search before ICP (0 = off)
     front_search_theta: float = 0.3  # rad
+    track_scans: bool = True  # match scans between keyframes too (trajectory.tum)
     front_min_inliers: float = 0.85  # ICP fits below this (or above the rms) get the search
     front_max_rms: float = 0.03
     odom_trans_noise: float = 0.1  # sigma per metre travelled
