@@ -21,7 +21,13 @@ from .geometry import between, compose, transform_points
 from .hilbert_map import HilbertMap
 from .io.mcap_log import ScanRecord
 from .scan import BeamSamples, SamplingConfig, sample_beams
-from .slam.loop_closure import LoopClosure, candidates, relative_covariance, verify
+from .slam.loop_closure import (
+    LoopClosure,
+    candidates,
+    consistent_with_prior,
+    relative_covariance,
+    verify,
+)
 from .slam.pose_graph import PoseGraph
 from .slam.scan_matching import PointMap, correlative_match, icp
 
@@ -225,11 +231,14 @@ class MappingBackend:
             ids = range(max(0, j - s.loop_submap_half), min(k - s.loop_min_separation + 1,
                                                             j + s.loop_submap_half + 1))
             sub = self._points_in_map(ids, poses)
-            res, score = verify(self.keyframes[k].points, sub, poses[k],
-                                relative_covariance(cov_k, g.marginal(int(j))), s)
+            cov_rel = relative_covariance(cov_k, g.marginal(int(j)))
+            res, score = verify(self.keyframes[k].points, sub, poses[k], cov_rel, s)
             self.timing["loop verification"] += time.perf_counter() - t0
             self.counts["loop candidates"] += 1
             if res is None:
+                continue
+            if not consistent_with_prior(poses[k], res.pose, cov_rel, s):
+                self.counts["closures rejected: inconsistent with the graph"] += 1
                 continue
             before = poses[k].copy()
             rel = between(poses[j], res.pose)

@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("convert", help="convert a CARMEN log to MCAP")
     p.add_argument("log")
     p.add_argument("--out", required=True)
-    p.add_argument("--pose-source", choices=["auto", "odom", "laser"], default="auto")
+    p.add_argument("--pose-source", choices=["auto", "scan", "odom", "laser"], default="auto")
 
     p = sub.add_parser("replay", help="map an MCAP log")
     p.add_argument("log")

@@ -72,6 +72,8 @@ class SlamConfig:
     loop_max_rms: float = 0.06
     loop_min_inliers: float = 0.6
     loop_submap_half: int = 5
+    loop_consistency_chi2: float = 14.2  # 3-dof chi-square, 99.7 %
+    loop_prior_floor: tuple[float, float, float] = (0.2, 0.2, 0.05)
     loop_max_candidates: int = 2
     loop_cooldown: int = 3  # keyframes after a closure before searching again
     extra_iterations: int = 3
@@ -111,7 +113,13 @@ def _apply(obj: Any, values: dict[str, Any], where: str) -> None:
                 raise ConfigError(f"{where}.{key}: expected a table")
             _apply(cur, val, f"{where}.{key}")
             continue
-        allowed = {t.strip() for t in str(fields[key].type).split("|")}
+        ftype = str(fields[key].type)
+        if ftype.startswith("tuple"):
+            if not isinstance(val, list) or len(val) != len(cur):
+                raise ConfigError(f"{where}.{key}: expected a list of {len(cur)} numbers")
+            setattr(obj, key, tuple(float(v) for v in val))
+            continue
+        allowed = {t.strip() for t in ftype.split("|")}
         kind = {bool: "bool", int: "int", float: "float", str: "str"}.get(type(val))
         if kind == "int" and "float" in allowed and "int" not in allowed:
             val, kind = float(val), "float"
@@ -154,6 +162,8 @@ def to_toml(data: dict[str, Any]) -> str:
 
 
 def _toml_value(v: Any) -> str:
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, (int, float)):

@@ -19,17 +19,23 @@ RANGE_MIN = 0.01  # CARMEN has no minimum range; zero readings are not returns
 
 def carmen_to_mcap(src: str | Path, out: str | Path, pose_source: str = "auto",
                    scan_period: float = 0.1) -> dict:
-    """Convert a CARMEN log. ``pose_source``: ``odom`` (the ODOM track), ``laser`` (the
-    laser messages' own, possibly corrected, poses minus the mounting) or ``auto`` (laser
-    poses when they differ from odometry, i.e. a corrected log). Logs without usable
-    stamps (all zero) get evenly spaced ones, ``scan_period`` apart."""
+    """Convert a CARMEN log. ``pose_source``: ``scan`` (the raw odometry pose each laser
+    message carries, taken at the laser's own time), ``odom`` (the separate ODOM track,
+    interpolated at the scan stamps), ``laser`` (the laser messages' own, possibly
+    corrected, poses minus the mounting) or ``auto`` (``laser`` for a corrected log, whose
+    laser poses differ from odometry, else ``odom``; on Intel the interpolated ODOM track
+    maps far better than the per-scan poses). Logs without usable stamps (all
+    zero) get evenly spaced ones, ``scan_period`` apart."""
     lg = read_carmen(src)
     if not lg.scans:
         raise InputError(f"{src}: no laser messages (FLASER / RLASER / ROBOTLASER1)")
     if pose_source == "auto":
         pose_source = "laser" if lg.corrected_poses_differ() else "odom"
-    if pose_source not in ("odom", "laser"):
-        raise InputError("pose_source must be auto, odom or laser")
+    if pose_source not in ("scan", "odom", "laser"):
+        raise InputError("pose_source must be auto, scan, odom or laser")
+    order = np.argsort([s.stamp for s in lg.scans], kind="stable")
+    if pose_source == "scan":  # one odometry message per scan: keep them in stamp order
+        lg.scans = [lg.scans[i] for i in order]
     stamps = np.array([s.stamp for s in lg.scans])
     synthetic = len(stamps) > 1 and bool(np.all(stamps == stamps[0]))
     if synthetic:
@@ -49,6 +55,8 @@ def carmen_to_mcap(src: str | Path, out: str | Path, pose_source: str = "auto",
         for s, t in zip(lg.scans, stamps, strict=True):
             if pose_source == "laser":
                 w.write_odometry(float(t), compose(s.laser_pose, unmount))
+            elif pose_source == "scan":
+                w.write_odometry(float(t), s.robot_pose)
             w.write_scan(float(t), s.ranges, s.angle_min, s.angle_increment, RANGE_MIN,
                          s.max_range)
     return {"scans": len(lg.scans), "odometry": pose_source, "synthetic_stamps": synthetic,

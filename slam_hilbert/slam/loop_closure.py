@@ -43,6 +43,19 @@ def relative_covariance(cov_k: np.ndarray, cov_j: np.ndarray, floor: float = 1e-
     return (evecs * np.maximum(evals, floor)) @ evecs.T
 
 
+def consistent_with_prior(estimate: np.ndarray, verified: np.ndarray, cov_rel: np.ndarray,
+                          cfg: SlamConfig) -> bool:
+    """Mahalanobis test of the verified pose against the graph's estimate: a match found
+    far outside the uncertainty (a look-alike room) is refused before it reaches the graph.
+    The covariance is floored at ``loop_prior_floor`` (x, y m; θ rad) standard deviations."""
+    from ..geometry import between
+
+    d = between(estimate, verified)
+    floor = np.diag(np.square(cfg.loop_prior_floor))
+    m2 = float(d @ np.linalg.solve(cov_rel + floor, d))
+    return m2 <= cfg.loop_consistency_chi2
+
+
 def verify(source: np.ndarray, submap: np.ndarray, guess: np.ndarray, cov_k: np.ndarray,
            cfg: SlamConfig) -> tuple[MatchResult | None, float]:
     """Match the keyframe's points against a submap: correlative search over the window the

@@ -1,0 +1,62 @@
+"""Replay benchmark: the full Intel log through SLAM + online mapping, per stage.
+
+    python experiments/bench_replay.py [--log intel|fr079]
+
+Converts the raw CARMEN log to MCAP, replays it with the default configuration, and
+prints wall time against the recording's length, the per-stage breakdown (I/O, scan
+matching, graph + loop closure, mapping) and the relations error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+from common import require, save_result
+
+from slam_hilbert.config import RunConfig
+from slam_hilbert.io.carmen import read_relations
+from slam_hilbert.io.convert import carmen_to_mcap
+from slam_hilbert.io.mcap_log import index_log
+from slam_hilbert.io.tum import read_tum
+from slam_hilbert.metrics import relations_error
+from slam_hilbert.replay import run_replay
+
+LOGS = {"intel": ("intel/intel.clf.bz2", "intel/intel.relations"),
+        "fr079": ("fr079/fr079.clf.bz2", "fr079/fr079.relations")}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--log", choices=sorted(LOGS), default="intel")
+    args = ap.parse_args()
+    clf, rel = (require(p) for p in LOGS[args.log])
+    with tempfile.TemporaryDirectory() as tmp:
+        mcap = Path(tmp) / "log.mcap"
+        t = time.perf_counter()
+        carmen_to_mcap(clf, mcap)
+        t_convert = time.perf_counter() - t
+        idx = index_log(mcap)
+        duration = float(idx.odom_times[-1] - idx.odom_times[0])
+        out = Path(tmp) / "run"
+        t = time.perf_counter()
+        m = run_replay(mcap, out, RunConfig())
+        wall = time.perf_counter() - t
+        times, poses = read_tum(out / "trajectory.tum")
+        r = relations_error(times, poses, read_relations(rel))
+    print(f"{args.log}: {m['scans']} scans, {m['keyframes']} keyframes, "
+          f"{m['loop_closures']} loop closures; conversion {t_convert:.1f} s")
+    print(f"replay {wall:.1f} s for a {duration:.0f} s recording: {duration / wall:.1f}x real time")
+    for stage, sec in sorted(m["stage_s"].items(), key=lambda kv: -kv[1]):
+        print(f"  {stage:<22s} {sec:7.1f} s")
+    print("  (graph+matching contains matching and loop verification)")
+    print(f"relations ({r['count']}): {r['trans_mean_m']:.4f} ± {r['trans_std_m']:.4f} m, "
+          f"{r['rot_mean_deg']:.3f} ± {r['rot_std_deg']:.3f} deg")
+    save_result(f"bench_replay_{args.log}", {"wall_s": wall, "recording_s": duration,
+                                             "metrics": m, "relations": r})
+
+
+if __name__ == "__main__":
+    main()
