@@ -60,7 +60,8 @@ def _summary(metrics: dict, out: str) -> str:
     lines = [
         f"scans {metrics['scans']}, keyframes {metrics['keyframes']}, "
         f"loop closures {metrics['loop_closures']}, poses {metrics['poses']}",
-        f"AUC vs true world {auc:.4f}" if auc is not None else "AUC: no ground-truth world",
+        f"AUC vs true world {auc:.4f}, trajectory error {metrics['ate_rms_m']:.4f} m RMS"
+        if auc is not None else "AUC / trajectory error: the log has no ground-truth world",
         f"wall time {metrics['wall_time_s']:.2f} s (map training {metrics['map_train_s']:.2f} s)",
     ]
     if metrics.get("skipped"):
@@ -93,7 +94,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("log")
     p.add_argument("--out", required=True)
     p.add_argument("--config", default=None)
-    p.add_argument("--poses", choices=["given"], default=None)
+    p.add_argument("--poses", choices=["slam", "given"], default=None,
+                   help="slam (default) or the log's own poses")
     p.add_argument("--scan-topic", default=None)
     p.add_argument("--odom-topic", default=None)
 
