@@ -30,6 +30,7 @@ from .slam.loop_closure import (
 )
 from .slam.pose_graph import PoseGraph
 from .slam.scan_matching import PointMap, correlative_match, icp
+from .uncertainty import sample_covariances
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +67,8 @@ class MappingBackend:
             raise ConfigError(f"poses must be 'slam' or 'given', not {cfg.poses!r}")
         if cfg.slam.final_map not in ("rebuild", "online"):
             raise ConfigError("slam.final_map must be 'rebuild' or 'online'")
+        if cfg.map.adapt not in ("passes", "none"):
+            raise ConfigError("map.adapt must be 'passes' or 'none'")
         self.cfg = cfg
         self.hmap = hmap
         m = cfg.map
@@ -80,6 +83,7 @@ class MappingBackend:
         self.timing: Counter = Counter()
         self._cooldown = 0
         self._tracking_map: tuple[int, PointMap | None] | None = None
+        self._trained_at: list[np.ndarray] = []  # pose each keyframe last trained the map at
 
     # ---- poses -----------------------------------------------------------------------
     def keyframe_poses(self) -> np.ndarray:
@@ -138,6 +142,8 @@ class MappingBackend:
             closures = self._search_loops(k) if len(pts) else []
             self.timing["graph+matching"] += time.perf_counter() - t0
         self._train(k)
+        if closures and self.cfg.map.adapt == "passes":
+            self.adapt(self.cfg.map.adapt_passes)
         return StepResult(k, closures)
 
     def _track(self, rec: ScanRecord, k: int, delta: np.ndarray) -> np.ndarray:
@@ -265,6 +271,7 @@ class MappingBackend:
 
     def _train(self, k: int) -> None:
         kf = self.keyframes[k]
+        self._trained_at.append(self.keyframe_poses()[k].copy())
         if not len(kf.samples):
             return
         t0 = time.perf_counter()
@@ -272,15 +279,60 @@ class MappingBackend:
         self.hmap.partial_fit(self._world_samples(k, pose), kf.samples.labels)
         self.timing["mapping"] += time.perf_counter() - t0
 
+    def adapt(self, passes: int = 1, min_shift: float | None = None,
+              distribution: bool | None = None) -> int:
+        """Re-present stored keyframes whose pose moved by more than ``min_shift`` since
+        they last trained the map, at their current poses, as Gaussian inputs (pose
+        marginal + sensor noise) when ``distribution``, for ``passes`` SGD passes (warm
+        start; the touched weights' learning-rate clocks are re-warmed). Returns the number
+        of keyframes re-presented."""
+        m = self.cfg.map
+        min_shift = m.adapt_min_shift if min_shift is None else min_shift
+        distribution = m.adapt_distribution if distribution is None else distribution
+        if not self.keyframes or not self.hmap.is_fitted:
+            return 0
+        t0 = time.perf_counter()
+        poses = self.keyframe_poses()
+        old = np.asarray(self._trained_at)
+        d = between(old, poses[: len(old)])
+        moved = np.flatnonzero((np.hypot(d[:, 0], d[:, 1]) > min_shift)
+                               | (np.abs(d[:, 2]) > min_shift))
+        moved = [k for k in moved if len(self.keyframes[k].samples)]
+        if not moved:
+            return 0
+        covs_pose = (self.keyframe_covariances()[moved] if distribution and self.graph
+                     is not None else np.zeros((len(moved), 3, 3)))
+        X, C, y = [], [], []
+        for k, pc in zip(moved, covs_pose, strict=True):
+            kf = self.keyframes[k]
+            means, covs = sample_covariances(poses[k], pc, kf.mount, kf.samples, m.range_sigma)
+            X.append(means)
+            C.append(covs)
+            y.append(kf.samples.labels)
+            self._trained_at[k] = poses[k].copy()
+        X, C, y = np.vstack(X), np.concatenate(C), np.concatenate(y)
+        phi = self.hmap.featurize(X, C if distribution else None)
+        self.hmap.rewarm(phi, m.adapt_rewarm_clock)
+        self.hmap.partial_fit_features(phi, y, np.ones(len(y)), passes=passes)
+        self.counts["adapted keyframes"] += len(moved)
+        self.timing["adaptation"] += time.perf_counter() - t0
+        return len(moved)
+
     def finish(self) -> None:
         """End of log: with ``final_map = "rebuild"`` (SLAM), retrain the map in one pass
         over all keyframes at their final poses."""
         if self.graph is None or self.cfg.slam.final_map != "rebuild" or not self.keyframes:
             return
+        self.rebuild()
+
+    def rebuild(self) -> None:
+        """Retrain the map from scratch: one pass over all keyframes at their current poses
+        (the baseline that loop-closure adaptation is measured against)."""
         t0 = time.perf_counter()
         self.hmap.reset()
         poses = self.keyframe_poses()
         for k, kf in enumerate(self.keyframes):
+            self._trained_at[k] = poses[k].copy()
             if len(kf.samples):
                 self.hmap.partial_fit(self._world_samples(k, poses[k]), kf.samples.labels)
         self.timing["mapping"] += time.perf_counter() - t0

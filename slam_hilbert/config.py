@@ -37,6 +37,13 @@ class MapConfig:
     no_return_length: float = 2.0
     render_resolution: float = 0.05  # m per pixel of map.png / the Foxglove grid
     seed: int = 0
+    # loop-closure adaptation: re-present moved keyframes at their corrected poses
+    adapt: str = "passes"  # passes | none
+    adapt_passes: int = 1
+    adapt_distribution: bool = True  # Gaussian inputs from the pose marginals
+    adapt_min_shift: float = 0.02  # m (or rad): keyframes that moved less are left alone
+    adapt_rewarm_clock: float = 20.0  # weights touched restart their clock at most here
+    range_sigma: float = 0.01  # m: sensor range noise in the point covariances
 
 
 @dataclass

@@ -214,6 +214,19 @@ class HilbertMap:
             self._run(phi, y, sample_weight, order)
         return self
 
+    def rewarm(self, phi: np.ndarray | sp.csr_matrix, clock: float) -> None:
+        """Restart the learning-rate clock of the weights ``phi`` touches at most at
+        ``clock`` (local schedule), so corrected data can move weights learnt long ago;
+        with the global schedule the shared clock is wound back the same way."""
+        if not self.is_fitted:
+            return
+        self._ensure_state(phi.shape[1])  # corrected data may reach new lattice cells
+        if self.local_clock_ and sp.issparse(phi):
+            cols = np.unique(phi.indices)
+            self.clock_[cols] = np.minimum(self.clock_[cols], clock)
+        else:
+            self.state_[0] = min(self.state_[0], clock)
+
     @property
     def t0_(self) -> float | None:
         return self.t0 if self.t0 is not None else getattr(self, "_t0_calibrated", None)

@@ -1,0 +1,50 @@
+"""Loop-closure adaptation: one pass over corrected data recovers the map."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import pytest
+
+from slam_hilbert.backend import MappingBackend
+from slam_hilbert.config import RunConfig
+from slam_hilbert.evaluation import world_auc
+from slam_hilbert.geometry import compose, transform_points
+from slam_hilbert.io.mcap_log import index_log, read_log, read_world
+from slam_hilbert.replay import make_map
+from slam_hilbert.sim import World
+
+DEMO = Path(__file__).resolve().parent.parent / "data" / "demo.mcap"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("distribution", [True, False], ids=["gaussian", "point"])
+def test_one_adaptation_pass_recovers_the_map(distribution):
+    idx = index_log(DEMO)
+    world = World.from_json(read_world(idx))
+    cfg = RunConfig()
+    cfg.slam.final_map = "online"
+    cfg.map.adapt = "none"
+    backend = MappingBackend(cfg, make_map(cfg))
+    for rec in read_log(DEMO, index=idx):
+        backend.step(rec)
+    scans = [kf.record for kf in backend.keyframes]
+
+    def auc(hmap):
+        return world_auc(hmap.occupancy, world, scans, idx.ground_truth_times,
+                         idx.ground_truth_poses)
+
+    # the map before loop closure: every keyframe where drifting odometry put it
+    stale = make_map(cfg)
+    for kf in backend.keyframes:
+        stale.partial_fit(transform_points(compose(kf.odom_pose, kf.mount), kf.samples.points),
+                          kf.samples.labels)
+    backend.hmap = copy.deepcopy(stale)
+    backend._trained_at = [kf.odom_pose.copy() for kf in backend.keyframes]
+    assert backend.adapt(passes=1, distribution=distribution) == len(backend.keyframes)
+    adapted = auc(backend.hmap)
+    backend.rebuild()
+    scratch, before = auc(backend.hmap), auc(stale)
+    assert scratch - before > 0.1  # the stale map really is wrong
+    assert adapted - before >= 0.9 * (scratch - before)
