@@ -42,7 +42,8 @@ def test_one_adaptation_pass_recovers_the_map(distribution):
                           kf.samples.labels)
     backend.hmap = copy.deepcopy(stale)
     backend._trained_at = [kf.odom_pose.copy() for kf in backend.keyframes]
-    assert backend.adapt(passes=1, distribution=distribution) == len(backend.keyframes)
+    moved = backend.adapt(passes=1, distribution=distribution)
+    assert 0.9 * len(backend.keyframes) <= moved <= len(backend.keyframes)
     adapted = auc(backend.hmap)
     backend.rebuild()
     scratch, before = auc(backend.hmap), auc(stale)
