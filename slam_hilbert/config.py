@@ -41,7 +41,7 @@ class MapConfig:
     adapt: str = "passes"  # passes | none
     adapt_passes: int = 1
     adapt_distribution: bool = True  # Gaussian inputs from the pose marginals
-    adapt_min_shift: float = 0.02  # m (or rad): keyframes that moved less are left alone
+    adapt_min_shift: float = 0.05  # m (or rad): keyframes that moved less are left alone
     adapt_rewarm_clock: float = 20.0  # weights touched restart their clock at most here
     range_sigma: float = 0.01  # m: sensor range noise in the point covariances
 
