@@ -593,7 +593,13 @@ class SparseFeatures(Features):
         n = self.n_features_
         if len(parts) == 1:
             return sp.csr_matrix(parts[0], shape=(len(X), n))
-        return sp.vstack([sp.csr_matrix(p, shape=(len(p[2]) - 1, n)) for p in parts], "csr")
+        # stack the batches by concatenating their CSR arrays (sp.vstack is far slower)
+        offsets = np.cumsum([0] + [len(p[0]) for p in parts[:-1]])
+        indptr = np.concatenate([parts[0][2][:1]] + [p[2][1:] + o for p, o in
+                                                     zip(parts, offsets, strict=True)])
+        data = np.concatenate([p[0] for p in parts])
+        cols = np.concatenate([p[1] for p in parts])
+        return sp.csr_matrix((data, cols, indptr), shape=(len(X), n))
 
     def gradient_dot(self, X: np.ndarray, w: np.ndarray) -> np.ndarray:
         X = self._check(X)

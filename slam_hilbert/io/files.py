@@ -14,3 +14,26 @@ def read_magic(path: str | Path, n: int) -> bytes:
             return fh.read(n)
     except OSError as exc:
         raise LogFormatError(f"{path}: cannot open ({exc.strerror})") from exc
+
+
+class McapFile:
+    """An MCAP file being written (zstd chunks); closes cleanly as a context manager."""
+
+    def __init__(self, path: str | Path, profile: str, chunk_size: int) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        self.path = Path(path)
+        self._fh = open(self.path, "wb")
+        self._w = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w.start(profile=profile, library="slam_hilbert")
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._w.finish()
+            self._fh.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -11,10 +11,10 @@ import json
 from pathlib import Path
 
 import numpy as np
-from mcap.writer import CompressionType, Writer
 
 from ..geometry import yaw_to_quaternion
 from ..render import Raster
+from .files import McapFile
 
 FLOAT32 = 7  # foxglove.NumericType
 
@@ -72,13 +72,11 @@ def _pose(p: np.ndarray) -> dict:
                             "w": float(q[3])}}
 
 
-class FoxgloveWriter:
+class FoxgloveWriter(McapFile):
     """Writes JSON Foxglove messages; one channel per topic."""
 
     def __init__(self, path: str | Path) -> None:
-        self._fh = open(path, "wb")
-        self._w = Writer(self._fh, compression=CompressionType.ZSTD)
-        self._w.start(profile="", library="slam_hilbert")
+        super().__init__(path, "", 1 << 20)
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
 
@@ -126,14 +124,3 @@ class FoxgloveWriter:
             "start_angle": float(angle_min),
             "end_angle": float(angle_min + angle_increment * (len(r) - 1)),
             "ranges": [float(x) for x in r], "intensities": []})
-
-    def close(self) -> None:
-        if not self._fh.closed:
-            self._w.finish()
-            self._fh.close()
-
-    def __enter__(self) -> FoxgloveWriter:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()

@@ -21,12 +21,11 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer
 
 from ..errors import LogFormatError, TopicError
 from ..geometry import wrap_angle
 from ..scan import LaserScan
-from .files import read_magic
+from .files import McapFile, read_magic
 from .ros2_msgs import (
     LASER_SCAN,
     MSGDEFS,
@@ -48,15 +47,12 @@ WORLD_ATTACHMENT = "world.json"
 
 # ---------------------------------------------------------------------------------------
 # writing
-class LogWriter:
+class LogWriter(McapFile):
     """Writes an MCAP log in the input layout; use as a context manager."""
 
     def __init__(self, path: str | Path, chunk_size: int = 1 << 18) -> None:
         # 256 KiB chunks: a log cut short loses at most one chunk of messages
-        self.path = Path(path)
-        self._fh = open(self.path, "wb")
-        self._w = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        self._w.start(profile="ros2", library="slam_hilbert")
+        super().__init__(path, "ros2", chunk_size)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._seq: Counter = Counter()
@@ -104,17 +100,6 @@ class LogWriter:
 
     def write_metadata(self, name: str, data: dict[str, str]) -> None:
         self._w.add_metadata(name, data)
-
-    def close(self) -> None:
-        if not self._fh.closed:
-            self._w.finish()
-            self._fh.close()
-
-    def __enter__(self) -> LogWriter:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 # ---------------------------------------------------------------------------------------
