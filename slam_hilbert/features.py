@@ -44,6 +44,19 @@ def gauss_hermite_rule(dim: int, order: int) -> tuple[np.ndarray, np.ndarray]:
     return nodes, weights
 
 
+def stack_rows(parts: list, n_features: int):
+    """Stack feature blocks (dense arrays or CSR matrices) row-wise."""
+    if not sp.issparse(parts[0]):
+        return np.vstack(parts)
+    parts = [p.tocsr() for p in parts]
+    offsets = np.cumsum([0] + [p.nnz for p in parts[:-1]])
+    indptr = np.concatenate([np.zeros(1, np.int64)] + [p.indptr[1:] + o for p, o in
+                                                       zip(parts, offsets, strict=True)])
+    return sp.csr_matrix((np.concatenate([p.data for p in parts]),
+                          np.concatenate([p.indices for p in parts]), indptr),
+                         shape=(sum(p.shape[0] for p in parts), n_features))
+
+
 def covariance_factors(covs: np.ndarray) -> np.ndarray:
     """Square-root factors L with L Lᵀ = Σ for ``(N, D, D)`` PSD matrices (eigen-based, robust)."""
     sym = 0.5 * (covs + np.swapaxes(covs, 1, 2))
@@ -117,6 +130,17 @@ class Features(ABC):
         covs = as_covariances(covariances, means.shape[0], self.dim_)
         if method not in GAUSSIAN_METHODS:
             raise InputError(f"method must be one of {GAUSSIAN_METHODS}, got {method!r}")
+        # bound temporary memory: ~16 M feature values (dense) per batch of inputs
+        per_input = (n_samples if method == "monte_carlo" else 81) * (
+            1 if self.sparse_output else max(self.n_features_, 1))
+        batch = max(1, (1 << 24) // per_input) if not self.sparse_output else 1 << 15
+        if len(means) > batch:
+            rng = np.random.default_rng(random_state)
+            parts = [self.transform_gaussian(means[s : s + batch], covs[s : s + batch],
+                                             method, n_samples, quadrature_order, rng,
+                                             allocate)
+                     for s in range(0, len(means), batch)]
+            return stack_rows(parts, self.n_features_)
         if method == "exact" and self._has_exact_gaussian():
             return self._transform_gaussian_exact(means, covs)
         if method == "monte_carlo":
@@ -337,6 +361,13 @@ class NystroemFeatures(Features):
 
     def _kernel_scale(self) -> float:
         return float(np.sqrt(2.0 * self.gamma))
+
+    def _average_rows(self, means, offsets, weights, allocate):
+        # the projection is linear: average the kernel vectors, then project once
+        n, q = offsets.shape[0], len(weights)
+        pts = (means[:, None, :] + offsets).reshape(-1, self.dim_)
+        k = rbf(pts, self.centers_, self.gamma).reshape(n, q, -1)
+        return np.einsum("nqm,q->nm", k, weights) @ self.projection_.T
 
     def _transform_gaussian_exact(self, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
         d = self.dim_
@@ -591,15 +622,8 @@ class SparseFeatures(Features):
             self._csr_rows(X[s : s + _CHUNK], allocate) for s in range(0, max(len(X), 1), _CHUNK)
         ]
         n = self.n_features_
-        if len(parts) == 1:
-            return sp.csr_matrix(parts[0], shape=(len(X), n))
-        # stack the batches by concatenating their CSR arrays (sp.vstack is far slower)
-        offsets = np.cumsum([0] + [len(p[0]) for p in parts[:-1]])
-        indptr = np.concatenate([parts[0][2][:1]] + [p[2][1:] + o for p, o in
-                                                     zip(parts, offsets, strict=True)])
-        data = np.concatenate([p[0] for p in parts])
-        cols = np.concatenate([p[1] for p in parts])
-        return sp.csr_matrix((data, cols, indptr), shape=(len(X), n))
+        blocks = [sp.csr_matrix(p, shape=(len(p[2]) - 1, n)) for p in parts]
+        return blocks[0] if len(blocks) == 1 else stack_rows(blocks, n)
 
     def gradient_dot(self, X: np.ndarray, w: np.ndarray) -> np.ndarray:
         X = self._check(X)

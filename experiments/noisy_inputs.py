@@ -1,0 +1,102 @@
+"""Noisy inputs (paper section 5.5): point vs distribution features under position noise.
+
+Training samples from the simulated office world at true poses, each point moved by
+isotropic Gaussian noise (σ = 0.2 m). Maps: noise-free points (the reference), noisy
+points, noisy points as Gaussians N(x, σ²I) with the closed-form expected features and
+with Monte Carlo estimates (n draws), and the count grid. AUC against the world's true
+occupancy on noise-free test beams.
+
+    python experiments/noisy_inputs.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+from common import save_result, table
+
+from slam_hilbert import HilbertMap, NystroemFeatures, OccupancyGrid
+from slam_hilbert.geometry import compose, interpolate_poses, transform_points
+from slam_hilbert.io.mcap_log import index_log, read_log, read_world
+from slam_hilbert.metrics import roc_auc
+from slam_hilbert.scan import SamplingConfig, sample_beams
+from slam_hilbert.sim import World
+
+DEMO = Path(__file__).resolve().parent.parent / "data" / "demo.mcap"
+
+
+def samples(recs, idx, rng, cfg):
+    X, y = [], []
+    for rec in recs:
+        gt = interpolate_poses(np.array([rec.scan.stamp]), idx.ground_truth_times,
+                               idx.ground_truth_poses)[0]
+        s = sample_beams(rec.scan, cfg, rng)
+        X.append(transform_points(compose(gt, rec.mount), s.points))
+        y.append(s.labels)
+    return np.vstack(X), np.concatenate(y)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--sigma", type=float, default=0.2)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    rng = np.random.default_rng(args.seed)
+    idx = index_log(DEMO)
+    world = World.from_json(read_world(idx))
+    recs = list(read_log(DEMO, index=idx))
+    step = 12 if args.quick else 6
+    train = recs[::step]
+    test = recs[step // 2 :: step * 2]
+    X, y = samples(train, idx, rng, SamplingConfig())
+    Pt, _ = samples(test, idx, rng, SamplingConfig(free_per_metre=2.0, hit_margin=0.0))
+    d = world.distance(Pt)
+    keep = (d <= 0.1) | (d > 0.25)
+    Pt, yt = Pt[keep], (d[keep] <= 0.1).astype(float)
+    Xn = X + rng.normal(0, args.sigma, X.shape)
+    cov = np.broadcast_to(np.eye(2) * args.sigma**2, (len(X), 2, 2))
+    feats = NystroemFeatures(n_components=1000, random_state=args.seed).fit(X)
+
+    def hilbert(points, covs=None, method="exact", n_samples=50):
+        m = HilbertMap(feats)
+        t = time.perf_counter()
+        phi = (feats.transform(points) if covs is None else
+               feats.transform_gaussian(points, covs, method=method, n_samples=n_samples,
+                                        random_state=args.seed))
+        t_feat = time.perf_counter() - t
+        m.partial_fit_features(phi, y, np.ones(len(y)), passes=1)
+        return roc_auc(yt, m.occupancy(Pt)), t_feat
+
+    rows = []
+    a_ref, t = hilbert(X)
+    rows.append({"map": "noise-free points (reference)", "auc": a_ref, "feature_s": t})
+    a_pt, t = hilbert(Xn)
+    rows.append({"map": f"noisy points (σ = {args.sigma} m)", "auc": a_pt, "feature_s": t})
+    a_cf, t_cf = hilbert(Xn, cov)
+    rows.append({"map": "noisy, Gaussian inputs, closed form", "auc": a_cf, "feature_s": t_cf})
+    for n in (5, 20, 50):  # Monte Carlo, the paper's estimator
+        a, t = hilbert(Xn, cov, "monte_carlo", n)
+        rows.append({"map": f"noisy, Gaussian inputs, Monte Carlo n = {n}", "auc": a,
+                     "feature_s": t, "n": n})
+    for res in (0.1, 0.2):
+        g = OccupancyGrid(res).add_points(Xn, y)
+        rows.append({"map": f"count grid {res} m, noisy points",
+                     "auc": roc_auc(yt, g.occupancy(Pt))})
+    for r in rows:
+        r["of_noise_free"] = r["auc"] / a_ref
+    print(f"{len(X)} training samples, {len(yt)} test points")
+    print(table(rows, ["map", "auc", "of_noise_free", "feature_s"]))
+    mc = [r for r in rows if "Monte Carlo" in r["map"] and r["auc"] >= a_cf - 0.002]
+    if mc:
+        print(f"cheapest Monte Carlo within 0.002 AUC of the closed form: n = {mc[0]['n']}, "
+              f"{mc[0]['feature_s'] / t_cf:.1f}x the closed form's feature time")
+    save_result("noisy_inputs" + ("_quick" if args.quick else ""),
+                {"sigma": args.sigma, "seed": args.seed, "rows": rows})
+
+
+if __name__ == "__main__":
+    main()
