@@ -109,7 +109,3 @@ class OccupancyGrid:
             return np.where(tot > 0, h / np.where(tot > 0, tot, 1.0), 0.5)
         lo = np.clip(h * self.l_occ + m * self.l_free, -self.clamp, self.clamp)
         return 1.0 / (1.0 + np.exp(-lo))
-
-    @property
-    def n_observed_cells(self) -> int:
-        return int(((self.hits_ + self.misses_) > 0).sum())

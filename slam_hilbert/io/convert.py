@@ -9,7 +9,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry import compose, inverse
-from .carmen import CarmenLog, read_carmen
+from .carmen import read_carmen
 from .mcap_log import LogWriter
 
 log = logging.getLogger(__name__)
@@ -62,7 +62,3 @@ def carmen_to_mcap(src: str | Path, out: str | Path, pose_source: str = "auto",
     return {"scans": len(lg.scans), "odometry": pose_source, "synthetic_stamps": synthetic,
             "skipped_lines": dict(lg.skipped)}
 
-
-def carmen_scan_records(lg: CarmenLog):
-    """(stamp, ranges, angle_min, angle_increment, max_range) of each scan, for checks."""
-    return [(s.stamp, s.ranges, s.angle_min, s.angle_increment, s.max_range) for s in lg.scans]
