@@ -1,0 +1,48 @@
+"""AUC regression guards: fixed seeds, thresholds from tests/auc_baselines.json.
+
+Simulated cases score maps against the simulator's true geometry; the Intel case uses
+the paper's held-out protocol (skipped without the public logs). A deliberately broken
+model (shuffled labels) must fail the same check.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from auc_cases import grid_auc, hilbert_auc, intel_quick_auc, simulated_split
+
+BASELINES = json.loads((Path(__file__).parent / "auc_baselines.json").read_text())["cases"]
+
+
+def passes(case: str, auc: float) -> bool:
+    b = BASELINES[case]
+    return auc >= b["measured"] - b["tolerance"]
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return simulated_split(seed=0)
+
+
+@pytest.mark.parametrize("kind", ["sparse", "fourier", "nystroem"])
+def test_hilbert_maps_on_the_simulated_world(sim, kind):
+    auc = hilbert_auc(*sim, kind)
+    assert passes(f"sim_{kind}", auc), f"{kind}: AUC {auc:.4f} below its baseline"
+
+
+def test_count_grid_on_the_simulated_world(sim):
+    assert passes("sim_count_grid_0.1m", grid_auc(*sim))
+
+
+def test_a_broken_model_fails_the_guard(sim):
+    broken = hilbert_auc(*sim, "sparse", shuffle_labels=True)
+    assert not passes("sim_sparse", broken)
+    assert broken < 0.6
+
+
+@pytest.mark.realdata
+def test_intel_quick(shared_data):
+    auc = intel_quick_auc()
+    assert auc is not None and passes("intel_quick_sparse", auc), auc
