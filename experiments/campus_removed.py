@@ -1,0 +1,48 @@
+"""Outdoor, 75% of every scan removed (paper Table 2): Freiburg campus corrected log.
+
+Sparse Hilbert map vs count grids; AUC on the removed beams' samples and runtime.
+
+    python experiments/campus_removed.py [--removed 0.75] [--seed 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from common import grid_counts, require, save_result, table, timed_auc, train_online
+
+from slam_hilbert import HilbertMap, SparseFeatures
+from slam_hilbert.evaluation import load_carmen_posed, paper_split
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--removed", type=float, default=0.75)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    t = time.perf_counter()
+    posed = load_carmen_posed(require("fr-campus/freiburg-campus-corrected.log.gz"))
+    split = paper_split(posed, seed=args.seed, removed_beams=args.removed)
+    t_load = time.perf_counter() - t
+    rows = []
+    m = HilbertMap(SparseFeatures())
+    t_train = train_online(m, split)
+    auc, t_q = timed_auc(m.occupancy, split)
+    rows.append({"method": "sparse Hilbert map", "auc": auc, "train_s": t_train,
+                 "query_s": t_q, "paper_auc": 0.84, "paper_s": 850})
+    for res in (0.1, 0.2, 0.3):
+        for raycast in (False, True):
+            g, t_g = grid_counts(split, res, raycast)
+            auc, t_q = timed_auc(g.occupancy, split)
+            rows.append({"method": f"count grid {res} m ({'rays' if raycast else 'samples'})",
+                         "auc": auc, "train_s": t_g, "query_s": t_q, "paper_auc": 0.66,
+                         "paper_s": 88})
+    print(f"{len(posed)} scans, {split.n_train} training samples, {len(split.test_y)} "
+          f"test samples ({args.removed:.0%} of every scan removed); load {t_load:.1f} s")
+    print(table(rows, ["method", "auc", "train_s", "query_s", "paper_auc", "paper_s"]))
+    save_result("campus_removed", {"removed": args.removed, "seed": args.seed, "rows": rows})
+
+
+if __name__ == "__main__":
+    main()
