@@ -19,24 +19,13 @@ import numpy as np
 from common import save_result, table
 
 from slam_hilbert import HilbertMap, NystroemFeatures, OccupancyGrid
-from slam_hilbert.geometry import compose, interpolate_poses, transform_points
+from slam_hilbert.evaluation import ground_truth_samples, world_test_points
 from slam_hilbert.io.mcap_log import index_log, read_log, read_world
 from slam_hilbert.metrics import roc_auc
-from slam_hilbert.scan import SamplingConfig, sample_beams
+from slam_hilbert.scan import SamplingConfig
 from slam_hilbert.sim import World
 
 DEMO = Path(__file__).resolve().parent.parent / "data" / "demo.mcap"
-
-
-def samples(recs, idx, rng, cfg):
-    X, y = [], []
-    for rec in recs:
-        gt = interpolate_poses(np.array([rec.scan.stamp]), idx.ground_truth_times,
-                               idx.ground_truth_poses)[0]
-        s = sample_beams(rec.scan, cfg, rng)
-        X.append(transform_points(compose(gt, rec.mount), s.points))
-        y.append(s.labels)
-    return np.vstack(X), np.concatenate(y)
 
 
 def main() -> None:
@@ -52,11 +41,10 @@ def main() -> None:
     step = 12 if args.quick else 6
     train = recs[::step]
     test = recs[step // 2 :: step * 2]
-    X, y = samples(train, idx, rng, SamplingConfig())
-    Pt, _ = samples(test, idx, rng, SamplingConfig(free_per_metre=2.0, hit_margin=0.0))
-    d = world.distance(Pt)
-    keep = (d <= 0.1) | (d > 0.25)
-    Pt, yt = Pt[keep], (d[keep] <= 0.1).astype(float)
+    gt = (idx.ground_truth_times, idx.ground_truth_poses)
+    parts = ground_truth_samples(train, *gt, SamplingConfig(), rng)
+    X, y = np.vstack([x for x, _ in parts]), np.concatenate([y for _, y in parts])
+    Pt, yt = world_test_points(world, test, *gt, rng)
     Xn = X + rng.normal(0, args.sigma, X.shape)
     cov = np.broadcast_to(np.eye(2) * args.sigma**2, (len(X), 2, 2))
     feats = NystroemFeatures(n_components=1000, random_state=args.seed).fit(X)

@@ -61,32 +61,46 @@ def split_beams(n_beams: int, removed: float, rng: np.random.Generator) -> tuple
     return np.sort(perm[k:]), np.sort(perm[:k])
 
 
+def ground_truth_samples(scans, gt_times: np.ndarray, gt_poses: np.ndarray,
+                         config: SamplingConfig, rng: np.random.Generator,
+                         ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Map-frame samples ``(X, y)`` of each scan record, cast from its ground-truth pose."""
+    from .geometry import compose, interpolate_poses
+
+    out = []
+    for rec in scans:
+        gt = interpolate_poses(np.array([rec.scan.stamp]), gt_times, gt_poses)[0]
+        s = sample_beams(rec.scan, config, rng)
+        out.append((transform_points(compose(gt, rec.mount), s.points), s.labels))
+    return out
+
+
+def world_test_points(world, scans, gt_times: np.ndarray, gt_poses: np.ndarray,
+                      rng: np.random.Generator, occupied_within: float = 0.1,
+                      free_beyond: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
+    """Test points along the beams of ``scans`` (ground-truth poses) labelled by the world:
+    occupied within ``occupied_within`` m of a wall, free beyond ``free_beyond`` m; the
+    ambiguous band between is left out."""
+    cfg = SamplingConfig(free_per_metre=2.0, hit_margin=0.0, no_return_length=2.0)
+    parts = ground_truth_samples(scans, gt_times, gt_poses, cfg, rng)
+    if not parts:
+        raise InputError("no scans to evaluate")
+    P = np.vstack([x for x, _ in parts])
+    d = world.distance(P)
+    keep = (d <= occupied_within) | (d > free_beyond)
+    return P[keep], (d[keep] <= occupied_within).astype(float)
+
+
 def world_auc(occupancy, world, scans, gt_times: np.ndarray, gt_poses: np.ndarray,
               every: int = 5, seed: int = 0, occupied_within: float = 0.1,
               free_beyond: float = 0.25) -> float:
-    """AUC of a map against a simulated world's true occupancy.
-
-    Test points are drawn along the beams of every ``every``-th scan cast from its
-    ground-truth pose; a point is occupied if within ``occupied_within`` m of a wall, free
-    if farther than ``free_beyond`` m (the band between is left out as ambiguous).
-    """
-    from .geometry import compose, interpolate_poses
-
-    rng = np.random.default_rng(seed)
-    cfg = SamplingConfig(free_per_metre=2.0, hit_margin=0.0, no_return_length=2.0)
-    pts = []
-    for rec in scans[::every]:
-        gt = interpolate_poses(np.array([rec.scan.stamp]), gt_times, gt_poses)[0]
-        s = sample_beams(rec.scan, cfg, rng)
-        pts.append(transform_points(compose(gt, rec.mount), s.points))
-    if not pts:
-        raise InputError("no scans to evaluate")
-    P = np.vstack(pts)
-    d = world.distance(P)
-    keep = (d <= occupied_within) | (d > free_beyond)
+    """AUC of a map against a simulated world's true occupancy, on the test points of
+    every ``every``-th scan (``world_test_points``)."""
     from .metrics import roc_auc
 
-    return roc_auc((d[keep] <= occupied_within).astype(float), occupancy(P[keep]))
+    P, y = world_test_points(world, scans[::every], gt_times, gt_poses,
+                             np.random.default_rng(seed), occupied_within, free_beyond)
+    return roc_auc(y, occupancy(P))
 
 
 def load_carmen_posed(path: str | Path, max_range: float | None = None) -> list[PosedScan]:

@@ -15,10 +15,15 @@ from slam_hilbert import (
     SparseFeatures,
     roc_auc,
 )
-from slam_hilbert.evaluation import data_root, load_carmen_posed, paper_split
-from slam_hilbert.geometry import compose, interpolate_poses, transform_points
+from slam_hilbert.evaluation import (
+    data_root,
+    ground_truth_samples,
+    load_carmen_posed,
+    paper_split,
+    world_test_points,
+)
 from slam_hilbert.io.mcap_log import index_log, read_log, read_world
-from slam_hilbert.scan import SamplingConfig, sample_beams
+from slam_hilbert.scan import SamplingConfig
 from slam_hilbert.sim import World
 
 DEMO = Path(__file__).resolve().parent.parent / "data" / "demo.mcap"
@@ -32,22 +37,10 @@ def simulated_split(seed: int = 0):
     world = World.from_json(read_world(idx))
     recs = list(read_log(DEMO, index=idx))
 
-    def draw(rs, cfg):
-        X, y = [], []
-        for rec in rs:
-            gt = interpolate_poses(np.array([rec.scan.stamp]), idx.ground_truth_times,
-                                   idx.ground_truth_poses)[0]
-            s = sample_beams(rec.scan, cfg, rng)
-            X.append(transform_points(compose(gt, rec.mount), s.points))
-            y.append(s.labels)
-        return X, y
-
-    Xs, ys = draw(recs[::6], SamplingConfig())
-    Pt, _ = draw(recs[3::24], SamplingConfig(free_per_metre=2.0, hit_margin=0.0))
-    P = np.vstack(Pt)
-    d = world.distance(P)
-    keep = (d <= 0.1) | (d > 0.25)
-    return list(zip(Xs, ys, strict=True)), P[keep], (d[keep] <= 0.1).astype(float)
+    gt = (idx.ground_truth_times, idx.ground_truth_poses)
+    train = ground_truth_samples(recs[::6], *gt, SamplingConfig(), rng)
+    Xt, yt = world_test_points(world, recs[3::24], *gt, rng)
+    return train, Xt, yt
 
 
 def features(kind: str, X: np.ndarray):
