@@ -4,12 +4,15 @@
 
 Converts the raw CARMEN log to MCAP, replays it with the default configuration, and
 prints wall time against the recording's length, the per-stage breakdown (I/O, scan
-matching, graph + loop closure, mapping) and the relations error.
+matching, graph + loop closure, mapping) and the relations error. Then times one
+adaptation pass over all keyframes at their final poses: point inputs (the baseline)
+and Gaussian inputs from the marginal covariances (the loop-closure adaptation).
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import tempfile
 import time
 from pathlib import Path
@@ -28,6 +31,23 @@ LOGS = {"intel": ("intel/intel.clf.bz2", "intel/intel.relations"),
         "fr079": ("fr079/fr079.clf.bz2", "fr079/fr079.relations")}
 
 
+def adaptation_pass(backend) -> dict:
+    """Seconds for one SGD pass over every keyframe (points, then Gaussian inputs), each
+    on a copy of the final map; the marginals are computed once beforehand."""
+    t = time.perf_counter()
+    backend.keyframe_covariances()
+    out = {"marginals_s": time.perf_counter() - t, "keyframes": len(backend.keyframes)}
+    final = backend.hmap
+    for name, distribution in (("points_s", False), ("gaussian_s", True)):
+        backend.hmap = copy.deepcopy(final)
+        backend._trained_at = [p.copy() for p in backend.keyframe_poses()]
+        t = time.perf_counter()
+        backend.adapt(passes=1, min_shift=-1.0, distribution=distribution)
+        out[name] = time.perf_counter() - t
+    backend.hmap = final
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--log", choices=sorted(LOGS), default="intel")
@@ -41,9 +61,10 @@ def main() -> None:
         idx = index_log(mcap)
         duration = float(idx.odom_times[-1] - idx.odom_times[0])
         out = Path(tmp) / "run"
-        t = time.perf_counter()
-        m = run_replay(mcap, out, RunConfig())
-        wall = time.perf_counter() - t
+        adapt: dict = {}
+        m = run_replay(mcap, out, RunConfig(), on_finish=lambda b: adapt.update(
+            adaptation_pass(b)))
+        wall = m["wall_time_s"]  # the replay alone, outputs included
         times, poses = read_tum(out / "trajectory.tum")
         r = relations_error(times, poses, read_relations(rel))
     print(f"{args.log}: {m['scans']} scans, {m['keyframes']} keyframes, "
@@ -54,8 +75,13 @@ def main() -> None:
     print("  (graph+matching contains matching and loop verification)")
     print(f"relations ({r['count']}): {r['trans_mean_m']:.4f} ± {r['trans_std_m']:.4f} m, "
           f"{r['rot_mean_deg']:.3f} ± {r['rot_std_deg']:.3f} deg")
+    print(f"one adaptation pass over all {adapt['keyframes']} keyframes: "
+          f"Gaussian inputs {adapt['gaussian_s']:.1f} s, point inputs {adapt['points_s']:.1f} s "
+          f"(ratio {adapt['gaussian_s'] / adapt['points_s']:.1f}); marginals "
+          f"{adapt['marginals_s']:.1f} s")
     save_result(f"bench_replay_{args.log}", {"wall_s": wall, "recording_s": duration,
-                                             "metrics": m, "relations": r})
+                                             "metrics": m, "relations": r,
+                                             "adaptation_pass": adapt})
 
 
 if __name__ == "__main__":

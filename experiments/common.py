@@ -60,9 +60,10 @@ def grid_counts(split: Split, resolution: float, raycast: bool) -> tuple[Occupan
     if raycast:
         for p in split.train_scans:
             s = p.scan
-            valid = s.valid()
-            r = np.where(valid, s.ranges, 2.0)
-            a = s.angles
+            beams = np.arange(len(s.ranges)) if p.beams is None else p.beams
+            valid = s.valid()[beams]
+            r = np.where(valid, s.ranges[beams], 2.0)
+            a = s.angles[beams]
             ends = transform_points(p.sensor_pose, np.column_stack([r * np.cos(a),
                                                                     r * np.sin(a)]))
             g.integrate_scan(p.sensor_pose[:2], ends, valid)

@@ -24,10 +24,12 @@ def data_root() -> Path:
 
 @dataclass
 class PosedScan:
-    """A scan with the map-frame pose of its laser."""
+    """A scan with the map-frame pose of its laser; ``beams`` (indices) limits it to the
+    beams a map may use (None: all), e.g. the kept beams when some are held out."""
 
     scan: LaserScan
     sensor_pose: np.ndarray
+    beams: np.ndarray | None = None
 
 
 def holdout_blocks(n_scans: int, fraction: float, block: int, seed: int) -> np.ndarray:
@@ -142,7 +144,7 @@ def paper_split(posed: list[PosedScan], config: SamplingConfig | None = None, se
             X, y, _ = world_samples(p, cfg, rng, keep)
             if len(y):
                 train.append((X, y))
-                scans.append(p)
+                scans.append(PosedScan(p.scan, p.sensor_pose, keep))
             Xt, yt, _ = world_samples(p, cfg, rng, gone)
             tx.append(Xt)
             ty.append(yt)

@@ -15,7 +15,9 @@ form where one exists), ``"quadrature"`` (deterministic Gauss–Hermite product 
 
 from __future__ import annotations
 
+import os
 from abc import ABC, abstractmethod
+from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 from typing import Any
 
@@ -32,16 +34,31 @@ from .validation import as_covariances, as_points
 GAUSSIAN_METHODS = ("exact", "quadrature", "monte_carlo")
 
 
-@lru_cache(maxsize=16)
-def gauss_hermite_rule(dim: int, order: int) -> tuple[np.ndarray, np.ndarray]:
-    """Tensor-product Gauss–Hermite nodes ``(Q, D)`` and weights ``(Q,)`` for N(0, I)."""
-    x, w = hermegauss(order)
-    w = w / w.sum()
-    grids = np.meshgrid(*([x] * dim), indexing="ij")
-    wgrids = np.meshgrid(*([w] * dim), indexing="ij")
+@lru_cache(maxsize=64)
+def gauss_hermite_rule(orders: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Tensor-product Gauss–Hermite nodes ``(Q, D)`` and weights ``(Q,)`` for N(0, I), with
+    ``orders[d]`` nodes along axis d (Q = Π orders)."""
+    rules = [hermegauss(int(o)) for o in orders]
+    grids = np.meshgrid(*[x for x, _ in rules], indexing="ij")
+    wgrids = np.meshgrid(*[w / w.sum() for _, w in rules], indexing="ij")
     nodes = np.stack([g.ravel() for g in grids], axis=1)
     weights = np.prod(np.stack([g.ravel() for g in wgrids], axis=1), axis=1)
     return nodes, weights
+
+
+def _hermite_rule_table(orders: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Concatenated Gauss–Hermite rules for per-input, per-axis ``orders`` ``(N, D)``:
+    (rule of each input, rule start offsets, nodes ``(M, D)``, weights ``(M,)``)."""
+    code = np.zeros(len(orders), dtype=np.int64)
+    for d in range(orders.shape[1]):  # orders are < 64: one integer per combination
+        code = code * 64 + orders[:, d]
+    codes, rule_of = np.unique(code, return_inverse=True)
+    dim = orders.shape[1]
+    rules = [gauss_hermite_rule(tuple(int(c) // 64 ** (dim - 1 - d) % 64 for d in range(dim)))
+             for c in codes]
+    start = np.cumsum([0] + [len(w) for _, w in rules])
+    return (rule_of.ravel(), start, np.vstack([z for z, _ in rules]),
+            np.concatenate([w for _, w in rules]))
 
 
 def stack_rows(parts: list, n_features: int):
@@ -130,8 +147,10 @@ class Features(ABC):
         covs = as_covariances(covariances, means.shape[0], self.dim_)
         if method not in GAUSSIAN_METHODS:
             raise InputError(f"method must be one of {GAUSSIAN_METHODS}, got {method!r}")
+        if method == "monte_carlo" and n_samples < 1:
+            raise InputError("n_samples must be >= 1")
         # bound temporary memory: ~16 M feature values (dense) per batch of inputs
-        per_input = (n_samples if method == "monte_carlo" else 81) * (
+        per_input = (n_samples if method == "monte_carlo" else 225) * (
             1 if self.sparse_output else max(self.n_features_, 1))
         batch = max(1, (1 << 24) // per_input) if not self.sparse_output else 1 << 15
         if len(means) > batch:
@@ -143,57 +162,58 @@ class Features(ABC):
             return stack_rows(parts, self.n_features_)
         if method == "exact" and self._has_exact_gaussian():
             return self._transform_gaussian_exact(means, covs)
+        factors = covariance_factors(covs)  # columns: principal axes scaled by their σ
         if method == "monte_carlo":
-            if n_samples < 1:
-                raise InputError("n_samples must be >= 1")
             rng = np.random.default_rng(random_state)
-            nodes = rng.standard_normal((means.shape[0], n_samples, self.dim_))
-            weights = np.full(n_samples, 1.0 / n_samples)
-            offsets = np.einsum("nij,nqj->nqi", covariance_factors(covs), nodes)
-            return self._average_rows(means, offsets, weights, allocate)
-        orders = (
-            np.full(len(means), quadrature_order)
-            if quadrature_order
-            else self.auto_quadrature_order(covs)
-        )
-        parts, rows = [], []
-        for order in np.unique(orders):
-            sel = np.flatnonzero(orders == order)
-            nodes, weights = gauss_hermite_rule(self.dim_, int(order))
-            offsets = np.einsum("nij,qj->nqi", covariance_factors(covs[sel]), nodes)
-            parts.append(self._average_rows(means[sel], offsets, weights, allocate))
-            rows.append(sel)
-        if len(parts) == 1:
-            return parts[0]
-        inv = np.argsort(np.concatenate(rows))
-        if sp.issparse(parts[0]):
-            n = self.n_features_
-            stacked = sp.vstack([sp.csr_matrix(p, shape=(p.shape[0], n)) for p in parts], "csr")
-            return stacked[inv]
-        return np.vstack(parts)[inv]
+            n = len(means)
+            rules = (np.arange(n), np.arange(0, n * n_samples + 1, n_samples),
+                     rng.standard_normal((n * n_samples, self.dim_)),
+                     np.full(n * n_samples, 1.0 / n_samples))
+        else:
+            orders = (
+                np.full((len(means), self.dim_), quadrature_order)
+                if quadrature_order
+                else self.auto_quadrature_order(factors)
+            )
+            rules = _hermite_rule_table(orders)
+        return self._expected_rows(means, factors, *rules, allocate)
 
-    def auto_quadrature_order(self, covs: np.ndarray) -> np.ndarray:
-        """Gauss–Hermite order per input from its spread in kernel units (σ_max / width):
-        3 nodes per axis up to 0.1, then 2 more per 0.1, at most 15 (error ≲ 0.3% to 0.4)."""
-        sig = np.sqrt(np.clip(np.linalg.eigvalsh(covs)[:, -1], 0.0, None)) * self._kernel_scale()
+    def auto_quadrature_order(self, factors: np.ndarray) -> np.ndarray:
+        """Gauss–Hermite order per input and principal axis ``(N, D)`` from the axis' spread
+        in kernel units (σ / width, ``factors`` from ``covariance_factors``): 3 nodes up
+        to 0.1, then 2 more per 0.1, at most 15 (error ≲ 0.3% up to 0.4)."""
+        sig = np.linalg.norm(factors, axis=1) * self._kernel_scale()
         return np.clip(2 * np.ceil(10.0 * sig) + 1, 3, 15).astype(np.int64)
 
     def _kernel_scale(self) -> float:
         """Inverse length scale of the kernel (1/m), used to size quadrature rules."""
         return 1.0
 
-    def _average_rows(self, means, offsets, weights, allocate):
-        """Weighted average of features at ``means + offsets`` ``(N, Q, D)`` per input."""
-        n, q = offsets.shape[0], len(weights)
-        pts = (means[:, None, :] + offsets).reshape(-1, self.dim_)
-        phi = self._transform(pts, allocate=allocate)
-        if sp.issparse(phi):
-            rows = np.repeat(np.arange(n), q)
-            avg = sp.csr_matrix((np.tile(weights, n), (rows, np.arange(n * q))), shape=(n, n * q))
-            out = (avg @ phi).tocsr()
+    def _expected_rows(self, means, factors, rule_of, rule_start, nodes, weights, allocate):
+        """Σ_q w_q Φ(μ_i + L_i z_q) per input i, with input i using the nodes z and weights w
+        of rule ``rule_of[i]``: rows ``rule_start[r]:rule_start[r + 1]`` of ``nodes``
+        ``(M, D)`` and ``weights`` ``(M,)``; ``factors`` ``(N, D, D)`` are the L_i."""
+        n = len(means)
+        counts = np.diff(rule_start)[rule_of]
+        inp = np.repeat(np.arange(n), counts)
+        first = np.repeat(np.cumsum(counts) - counts, counts)
+        node = rule_start[rule_of][inp] + np.arange(len(inp)) - first
+        pts = means[inp] + np.einsum("pij,pj->pi", factors[inp], nodes[node])
+        avg = sp.csr_matrix((weights[node], (inp, np.arange(len(inp)))), shape=(n, len(inp)))
+        basis = self._linear_basis(pts, allocate)
+        if sp.issparse(basis):
+            out = (avg @ basis).tocsr()
             out.sum_duplicates()
             return out
-        return np.einsum("nqf,q->nf", phi.reshape(n, q, -1), weights)
+        return self._from_linear_basis(np.asarray(avg @ basis))
+
+    def _linear_basis(self, X: np.ndarray, allocate: bool) -> np.ndarray | sp.csr_matrix:
+        """Features of which Φ is a fixed linear map (``_from_linear_basis``), so that
+        expectations can be taken before it; Φ itself by default."""
+        return self._transform(X, allocate=allocate)
+
+    def _from_linear_basis(self, B: np.ndarray) -> np.ndarray:
+        return B
 
     def _has_exact_gaussian(self) -> bool:
         return False
@@ -362,12 +382,12 @@ class NystroemFeatures(Features):
     def _kernel_scale(self) -> float:
         return float(np.sqrt(2.0 * self.gamma))
 
-    def _average_rows(self, means, offsets, weights, allocate):
-        # the projection is linear: average the kernel vectors, then project once
-        n, q = offsets.shape[0], len(weights)
-        pts = (means[:, None, :] + offsets).reshape(-1, self.dim_)
-        k = rbf(pts, self.centers_, self.gamma).reshape(n, q, -1)
-        return np.einsum("nqm,q->nm", k, weights) @ self.projection_.T
+    # the projection is linear: average the kernel vectors, then project once
+    def _linear_basis(self, X: np.ndarray, allocate: bool) -> np.ndarray:
+        return rbf(X, self.centers_, self.gamma)
+
+    def _from_linear_basis(self, B: np.ndarray) -> np.ndarray:
+        return B @ self.projection_.T
 
     def _transform_gaussian_exact(self, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
         d = self.dim_
@@ -595,6 +615,39 @@ class SparseFeatures(Features):
         np.cumsum(np.bincount(rows, minlength=len(X)), out=indptr[1:])
         return vals, cols, indptr
 
+    def _expected_rows(self, means, factors, rule_of, rule_start, nodes, weights, allocate):
+        if self.centers is not None or not HAVE_NUMBA:
+            return super()._expected_rows(means, factors, rule_of, rule_start, nodes,
+                                          weights, allocate)
+        if not hasattr(self, "omega_"):
+            self._setup(means.shape[1])
+        lat = self.lattice_
+        node_reach = np.abs(nodes).max(initial=0.0) * np.abs(factors).sum(axis=(1, 2)).max(
+            initial=0.0)
+        reach = int(np.abs(self.stencil_).max() + np.ceil(node_reach / self.spacing) + 1)
+
+        def run(s: int) -> tuple[np.ndarray, ...]:
+            sl = slice(s, s + _GAUSSIAN_CHUNK)
+            out = _lattice_expected_rows(
+                means[sl], factors[sl], rule_of[sl], rule_start, nodes, weights, self.spacing,
+                self.stencil_, self.omega_, self._shift, lat._sorted_keys, lat._sorted_ids,
+                _KERNEL_TABLE, reach)
+            return (out[0] + s, *out[1:])
+
+        # the compiled kernel releases the GIL: chunks run on all cores; allocation of new
+        # lattice blocks happens afterwards, in input order, so results do not depend on it
+        chunks = list(_thread_pool().map(run, range(0, len(means), _GAUSSIAN_CHUNK)))
+        rows, keys, cols, vals = (np.concatenate(a) for a in zip(*chunks, strict=True))
+        missing = cols < 0
+        if missing.any():
+            if allocate:
+                cols[missing] = lat.lookup_keys(keys[missing], -1 - cols[missing], True)
+            else:
+                rows, cols, vals = rows[~missing], cols[~missing], vals[~missing]
+        indptr = np.zeros(len(means) + 1, dtype=np.int64)
+        np.cumsum(np.bincount(rows, minlength=len(means)), out=indptr[1:])
+        return sp.csr_matrix((vals, cols, indptr), shape=(len(means), self.n_features_))
+
     def _candidates_given(self, X: np.ndarray) -> tuple[np.ndarray, ...]:
         keys = np.floor(X / self.hash_cell_).astype(np.int64)
         ns = len(self._hash_stencil)
@@ -673,6 +726,12 @@ class SparseFeatures(Features):
 
 
 _CHUNK = 65536  # rows per neighbour-search batch: bounds temporary memory
+_GAUSSIAN_CHUNK = 4096  # Gaussian inputs per compiled-kernel call (one thread each)
+
+
+@lru_cache(maxsize=1)
+def _thread_pool() -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(max_workers=os.cpu_count() or 1)
 
 
 @jit
@@ -733,6 +792,94 @@ def _lattice_candidates(X, spacing, stencil, omega, shift, sorted_keys, sorted_i
             vals[k] = sparse_kernel_of_r2(r2, table)
             k += 1
     return rows[:k], keys[:k], cols[:k], diffs[:k], r2s[:k], vals[:k]
+
+
+@jit
+def _lattice_expected_rows(means, factors, rule_of, rule_start, nodes, weights, spacing,
+                           stencil, omega, shift, sorted_keys, sorted_ids, table, reach):
+    """Expected lattice features of Gaussian inputs by quadrature (see
+    ``Features._expected_rows``): row i is Σ_q w_q Φ(μ_i + L_i z_q). Contributions are
+    accumulated in a dense window of (2 reach + 1)**D cells around the mean's nearest node,
+    so each cell is looked up once per input rather than once per node. Returns per
+    nonzero: row, packed block key, feature index (−1 − offset-in-block while
+    unallocated), value."""
+    n, dim = means.shape
+    ns = stencil.shape[0]
+    side = 2 * reach + 1
+    size = side**dim
+    block = np.int64(1) << shift
+    mask = block - 1
+    cpb = block**dim
+    acc = np.zeros(size)
+    touched = np.empty(size, np.int64)
+    cap = 0
+    for i in range(n):
+        r = rule_of[i]
+        cap += min(size, (rule_start[r + 1] - rule_start[r]) * ns)
+    rows = np.empty(cap, np.int64)
+    keys = np.empty(cap, np.int64)
+    cols = np.empty(cap, np.int64)
+    vals = np.empty(cap)
+    mean_cell = np.empty(dim, np.int64)
+    base = np.empty(dim, np.int64)
+    cell = np.empty(dim, np.int64)
+    bc = np.empty(dim, np.int64)
+    d = np.empty(dim)
+    x = np.empty(dim)
+    last_key = np.int64(-1)
+    last_id = np.int64(-1)
+    nk = sorted_keys.shape[0]
+    k = 0
+    for i in range(n):
+        for a in range(dim):
+            mean_cell[a] = np.int64(np.floor(means[i, a] / spacing + 0.5))
+        nt = 0
+        r = rule_of[i]
+        for q in range(rule_start[r], rule_start[r + 1]):
+            for a in range(dim):
+                x[a] = means[i, a]
+                for b in range(dim):
+                    x[a] += factors[i, a, b] * nodes[q, b]
+                base[a] = np.int64(np.floor(x[a] / spacing + 0.5))
+            for s in range(ns):
+                for a in range(dim):
+                    cell[a] = base[a] + stencil[s, a]
+                    d[a] = x[a] - cell[a] * spacing
+                r2 = 0.0
+                for a in range(dim):
+                    for b in range(dim):
+                        r2 += d[a] * omega[a, b] * d[b]
+                if r2 >= 1.0:
+                    continue
+                w = 0
+                for a in range(dim):
+                    w = w * side + (cell[a] - mean_cell[a] + reach)
+                if acc[w] == 0.0:
+                    touched[nt] = w
+                    nt += 1
+                acc[w] += weights[q] * sparse_kernel_of_r2(r2, table)
+        for t in range(nt):
+            w = touched[t]
+            rest = w
+            lin = np.int64(0)
+            for a in range(dim - 1, -1, -1):
+                cell[a] = mean_cell[a] + rest % side - reach
+                rest //= side
+            for a in range(dim):
+                bc[a] = cell[a] >> shift
+                lin = lin * block + (cell[a] & mask)
+            key = pack_block_key(bc)
+            if key != last_key:
+                last_key = key
+                j = np.searchsorted(sorted_keys, key)
+                last_id = sorted_ids[j] if j < nk and sorted_keys[j] == key else -1
+            rows[k] = i
+            keys[k] = key
+            cols[k] = last_id * cpb + lin if last_id >= 0 else -1 - lin
+            vals[k] = acc[w]
+            acc[w] = 0.0
+            k += 1
+    return rows[:k].copy(), keys[:k].copy(), cols[:k].copy(), vals[:k].copy()
 
 
 FEATURE_CLASSES: dict[str, type[Features]] = {

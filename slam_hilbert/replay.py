@@ -48,9 +48,11 @@ def make_map(cfg: RunConfig) -> HilbertMap:
 
 
 def run_replay(log_path: str | Path, out_dir: str | Path, cfg: RunConfig,
-               progress: Callable[[int, int], None] | None = None) -> dict:
+               progress: Callable[[int, int], None] | None = None,
+               on_finish: Callable[[MappingBackend], None] | None = None) -> dict:
     """Map a whole log and write map.npz, trajectory.tum, keyframes.tum, map.png,
-    map.mcap, metrics.json and config.toml into ``out_dir``; returns the metrics."""
+    map.mcap, metrics.json and config.toml into ``out_dir``; returns the metrics.
+    ``on_finish`` gets the backend once the outputs are written (benchmarks, experiments)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.toml").write_text(to_toml(cfg.to_dict()))
@@ -78,6 +80,8 @@ def run_replay(log_path: str | Path, out_dir: str | Path, cfg: RunConfig,
         stage["io"] = t_io + max(0.0, t_loop - sum(backend.timing.values()))
         metrics = _write_outputs(out, backend, idx, stats, cfg, time.perf_counter() - t_start,
                                  stage)
+    if on_finish:
+        on_finish(backend)
     return metrics
 
 

@@ -144,3 +144,37 @@ def test_covariance_factors_reproduce_covariances():
     covs = a @ np.swapaxes(a, 1, 2)
     L = covariance_factors(covs)
     np.testing.assert_allclose(L @ np.swapaxes(L, 1, 2), covs, atol=1e-10)
+
+
+def test_hermite_rule_with_per_axis_orders_is_exact_for_polynomials():
+    from slam_hilbert.features import gauss_hermite_rule
+
+    z, w = gauss_hermite_rule((3, 5))  # exact to degree 5 along x, 9 along y
+    assert len(w) == 15 and w.sum() == pytest.approx(1.0)
+    assert w @ z[:, 0] ** 4 == pytest.approx(3.0)  # E[x^4] of N(0, 1)
+    assert w @ z[:, 1] ** 8 == pytest.approx(105.0)  # E[y^8] = 7!!
+    assert w @ (z[:, 0] ** 2 * z[:, 1] ** 2) == pytest.approx(1.0)
+    assert w @ z[:, 0] ** 6 != pytest.approx(15.0)  # degree 6 is beyond 3 nodes
+
+
+@pytest.mark.parametrize("method", ["quadrature", "monte_carlo"])
+def test_sparse_compiled_expectations_match_the_generic_path(method):
+    """The lattice kernel that accumulates node features per input window gives the same
+    rows as averaging point features (the interpreted fallback), allocation included."""
+    from slam_hilbert.features import Features
+
+    rng = np.random.default_rng(9)
+    means = rng.uniform(-3, 3, (9000, 2))  # more than one compiled chunk
+    A = rng.normal(0, 0.15, (9000, 2, 2))
+    covs = A @ np.swapaxes(A, 1, 2)
+    covs[::7] = 0.0
+    fast_f = SparseFeatures(radius=0.5).fit(means[:10])
+    slow_f = SparseFeatures(radius=0.5).fit(means[:10])
+    fast = fast_f.transform_gaussian(means, covs, method=method, random_state=4, allocate=True)
+    generic = Features._expected_rows.__get__(slow_f)
+    slow_f._expected_rows = generic  # the interpreted path on an identical lattice
+    slow = slow_f.transform_gaussian(means, covs, method=method, random_state=4, allocate=True)
+    assert fast_f.n_features_ == slow_f.n_features_
+    np.testing.assert_allclose(_dense(fast), _dense(slow), atol=1e-12)
+    # rows sum to the expected kernel mass, > 0 everywhere (nothing dropped)
+    assert (np.asarray(fast.sum(axis=1)).ravel() > 0).all()
