@@ -31,7 +31,7 @@ def main() -> None:
     auc, t_q = timed_auc(m.occupancy, split)
     rows.append({"method": "sparse Hilbert map", "auc": auc, "train_s": t_train,
                  "query_s": t_q, "paper_auc": 0.84, "paper_s": 850})
-    for res in (0.1, 0.2, 0.3):
+    for res in (0.1, 0.2, 0.3, 0.5):
         for raycast in (False, True):
             g, t_g = grid_counts(split, res, raycast)
             auc, t_q = timed_auc(g.occupancy, split)

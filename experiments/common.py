@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import platform
 import subprocess
 import sys
@@ -85,8 +86,6 @@ def machine() -> dict:
                                 text=True, cwd=Path(__file__).parent).stdout.strip()
     except OSError:
         commit = ""
-    import os
-
     return {"python": platform.python_version(), "cpus": os.cpu_count(),
             "machine": platform.machine(), "commit": commit}
 
@@ -107,3 +106,56 @@ def table(rows: list[dict], cols: list[str]) -> str:
     out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     out += ["| " + " | ".join(fmt(r.get(c, "")) for c in cols) + " |" for r in rows]
     return "\n".join(out)
+
+
+def add_pool_args(ap) -> None:
+    """``--workers`` and ``--quick``, shared by every experiment."""
+    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                    help="processes for independent configurations (1: run in this process)")
+    ap.add_argument("--quick", action="store_true", help="a small, fast version (for CI)")
+
+
+def run_pool(fn, jobs: list[tuple], workers: int) -> list:
+    """``[fn(*job) for job in jobs]``, over a process pool when ``workers`` > 1; results in
+    job order. ``fn`` must be a module-level function."""
+    if workers <= 1 or len(jobs) <= 1:
+        return [fn(*job) for job in jobs]
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
+        futures = [pool.submit(fn, *job) for job in jobs]
+        return [f.result() for f in futures]
+
+
+class GaussianProcessMap:
+    """GP occupancy map baseline (GPOM): scikit-learn's GaussianProcessClassifier (Laplace
+    approximation, RBF kernel with fitted amplitude and length scale) on a random subsample
+    of ``n_points`` training samples, since the exact GP is O(n³). Needs the ``gpom``
+    extra; ``available()`` says whether it is installed."""
+
+    def __init__(self, n_points: int = 2000, seed: int = 0) -> None:
+        self.n_points = n_points
+        self.seed = seed
+
+    @staticmethod
+    def available() -> bool:
+        try:
+            import sklearn  # noqa: F401
+        except ImportError:
+            return False
+        return True
+
+    def fit(self, X: np.ndarray, y: np.ndarray) -> GaussianProcessMap:
+        from sklearn.gaussian_process import GaussianProcessClassifier
+        from sklearn.gaussian_process.kernels import RBF, ConstantKernel
+
+        rng = np.random.default_rng(self.seed)
+        idx = rng.choice(len(X), min(self.n_points, len(X)), replace=False)
+        kernel = ConstantKernel(1.0, (1e-2, 1e3)) * RBF(0.5, (0.05, 5.0))
+        self.model_ = GaussianProcessClassifier(kernel, random_state=self.seed).fit(
+            X[idx], y[idx])
+        return self
+
+    def occupancy(self, P: np.ndarray) -> np.ndarray:
+        return np.concatenate([self.model_.predict_proba(P[s : s + 20000])[:, 1]
+                               for s in range(0, len(P), 20000)] or [np.empty(0)])
