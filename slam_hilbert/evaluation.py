@@ -105,6 +105,29 @@ def world_auc(occupancy, world, scans, gt_times: np.ndarray, gt_poses: np.ndarra
     return roc_auc(y, occupancy(P))
 
 
+def false_closures(run_dir: str | Path, log_path: str | Path, max_trans: float = 0.2,
+                   max_rot_deg: float = 3.0) -> int:
+    """Loop closures of a replay (``run_dir``'s metrics.json and keyframes.tum) whose
+    measured relative pose is off the simulated log's ground truth by more than
+    ``max_trans`` m or ``max_rot_deg`` degrees."""
+    import json
+
+    from .geometry import between, interpolate_poses
+    from .io.mcap_log import index_log
+    from .io.tum import read_tum
+
+    idx = index_log(log_path)
+    if not len(idx.ground_truth_times):
+        raise InputError(f"{log_path} has no ground truth to check closures against")
+    t, _ = read_tum(Path(run_dir) / "keyframes.tum")
+    gt = interpolate_poses(t, idx.ground_truth_times, idx.ground_truth_poses)
+    bad = 0
+    for c in json.loads((Path(run_dir) / "metrics.json").read_text())["closures"]:
+        e = between(between(gt[c["from"]], gt[c["to"]]), np.array(c["relative_pose"]))
+        bad += bool(np.hypot(e[0], e[1]) > max_trans or abs(e[2]) > np.radians(max_rot_deg))
+    return bad
+
+
 def load_carmen_posed(path: str | Path, max_range: float | None = None) -> list[PosedScan]:
     """Scans of a (corrected) CARMEN log at the laser poses the log gives."""
     from .io.carmen import read_carmen

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from slam_hilbert.config import RunConfig
-from slam_hilbert.evaluation import ate_rms
+from slam_hilbert.evaluation import ate_rms, false_closures
 from slam_hilbert.geometry import compose, transform_points
 from slam_hilbert.io.mcap_log import index_log
 from slam_hilbert.metrics import relations_error
@@ -97,29 +97,14 @@ def test_slam_on_simulated_worlds_beats_raw_odometry(tmp_path, world, duration):
     assert raw["auc"] < slam["auc"] - 0.05
 
 
-def _false_closures(run_dir, log) -> int:
-    """Closures whose measured relative pose is off the simulator's truth by > 0.2 m / 3°."""
-    from slam_hilbert.geometry import between, interpolate_poses
-    from slam_hilbert.io.tum import read_tum
-
-    idx = index_log(log)
-    t, _ = read_tum(run_dir / "keyframes.tum")
-    gt = interpolate_poses(t, idx.ground_truth_times, idx.ground_truth_poses)
-    bad = 0
-    for c in json.loads((run_dir / "metrics.json").read_text())["closures"]:
-        e = between(between(gt[c["from"]], gt[c["to"]]), np.array(c["relative_pose"]))
-        bad += bool(np.hypot(e[0], e[1]) > 0.2 or abs(e[2]) > np.radians(3))
-    return bad
-
-
 @pytest.mark.slow
-def test_identical_rooms_give_no_false_closures(tmp_path):
+def test_identical_rooms_give_nofalse_closures(tmp_path):
     for seed in (2, 3):
         log = tmp_path / f"twins{seed}.mcap"
         simulate(log, SimConfig(world="twin_rooms", seed=seed, duration=200.0))
         m = _replay(tmp_path, log, name=f"twins{seed}")
         assert m["loop_closures"] >= 1
-        assert _false_closures(tmp_path / f"twins{seed}", log) == 0
+        assert false_closures(tmp_path / f"twins{seed}", log) == 0
         assert m["ate_rms_m"] < 0.1
 
 
