@@ -51,7 +51,11 @@ def adaptation_pass(backend) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--log", choices=sorted(LOGS), default="intel")
+    ap.add_argument("--odom-time-offset", type=float, default=0.0,
+                    help="input.odom_time_offset in s (FR079: -0.14, see odom_lag.py)")
     args = ap.parse_args()
+    cfg = RunConfig()
+    cfg.input.odom_time_offset = args.odom_time_offset
     clf, rel = (require(p) for p in LOGS[args.log])
     with tempfile.TemporaryDirectory() as tmp:
         mcap = Path(tmp) / "log.mcap"
@@ -62,7 +66,7 @@ def main() -> None:
         duration = float(idx.odom_times[-1] - idx.odom_times[0])
         out = Path(tmp) / "run"
         adapt: dict = {}
-        m = run_replay(mcap, out, RunConfig(), on_finish=lambda b: adapt.update(
+        m = run_replay(mcap, out, cfg, on_finish=lambda b: adapt.update(
             adaptation_pass(b)))
         wall = m["wall_time_s"]  # the replay alone, outputs included
         times, poses = read_tum(out / "trajectory.tum")
@@ -79,9 +83,11 @@ def main() -> None:
           f"Gaussian inputs {adapt['gaussian_s']:.1f} s, point inputs {adapt['points_s']:.1f} s "
           f"(ratio {adapt['gaussian_s'] / adapt['points_s']:.1f}); marginals "
           f"{adapt['marginals_s']:.1f} s")
-    save_result(f"bench_replay_{args.log}", {"wall_s": wall, "recording_s": duration,
-                                             "metrics": m, "relations": r,
-                                             "adaptation_pass": adapt})
+    suffix = f"_offset{args.odom_time_offset:+.2f}" if args.odom_time_offset else ""
+    save_result(f"bench_replay_{args.log}{suffix}",
+                {"odom_time_offset": args.odom_time_offset, "wall_s": wall,
+                 "recording_s": duration, "metrics": m, "relations": r,
+                 "adaptation_pass": adapt})
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """Outdoor, 75% of every scan removed (paper Table 2): Freiburg campus corrected log.
 
-Sparse Hilbert map vs count grids; AUC on the removed beams' samples and runtime.
+Sparse Hilbert maps (defaults, and a wider kernel with the paper's campus setting
+λ₂ = 0.6) vs count grids from 0.1 to 1 m; AUC on the removed beams' samples, runtime.
 
     python experiments/campus_removed.py [--removed 0.75] [--seed 0]
 """
@@ -26,12 +27,15 @@ def main() -> None:
     split = paper_split(posed, seed=args.seed, removed_beams=args.removed)
     t_load = time.perf_counter() - t
     rows = []
-    m = HilbertMap(SparseFeatures())
-    t_train = train_online(m, split)
-    auc, t_q = timed_auc(m.occupancy, split)
-    rows.append({"method": "sparse Hilbert map", "auc": auc, "train_s": t_train,
-                 "query_s": t_q, "paper_auc": 0.84, "paper_s": 850})
-    for res in (0.1, 0.2, 0.3, 0.5):
+    # defaults, and the wider kernel with the paper's campus setting (λ₂ = L1 ratio 0.6)
+    for label, radius, l1 in (("sparse Hilbert map (defaults)", 0.5, 0.15),
+                              ("sparse Hilbert map, radius 1.4 m, L1 ratio 0.6", 1.4, 0.6)):
+        m = HilbertMap(SparseFeatures(radius=radius), l1_ratio=l1)
+        t_train = train_online(m, split)
+        auc, t_q = timed_auc(m.occupancy, split)
+        rows.append({"method": label, "auc": auc, "train_s": t_train, "query_s": t_q,
+                     "paper_auc": 0.84, "paper_s": 850})
+    for res in (0.1, 0.2, 0.3, 0.5, 0.7, 1.0):
         for raycast in (False, True):
             g, t_g = grid_counts(split, res, raycast)
             auc, t_q = timed_auc(g.occupancy, split)

@@ -82,6 +82,8 @@ class SlamConfig:
     loop_consistency_chi2: float = 14.2  # 3-dof chi-square, 99.7 %
     loop_prior_floor: tuple[float, float, float] = (0.2, 0.2, 0.05)
     loop_max_candidates: int = 2
+    loop_search_max_xy: float = 2.5  # m: cap of the verification search half-width
+    loop_search_max_theta: float = 0.6  # rad
     loop_cooldown: int = 3  # keyframes after a closure before searching again
     extra_iterations: int = 3
     robust: str = "cauchy"
@@ -94,6 +96,7 @@ class InputConfig:
     odom_topic: str | None = None
     reorder_window: int = 256
     max_odom_gap: float = 5.0
+    odom_time_offset: float = 0.0  # s added to scan stamps to look up odometry
 
 
 @dataclass

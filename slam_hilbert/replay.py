@@ -65,7 +65,8 @@ def run_replay(log_path: str | Path, out_dir: str | Path, cfg: RunConfig,
         t = time.perf_counter()
         for i, rec in enumerate(read_log(log_path, reorder_window=cfg.input.reorder_window,
                                          max_odom_gap=cfg.input.max_odom_gap, stats=stats,
-                                         index=idx)):
+                                         index=idx,
+                                         odom_time_offset=cfg.input.odom_time_offset)):
             backend.step(rec)
             if progress:
                 progress(i + 1, stats.scans)

@@ -68,6 +68,17 @@ def test_round_trip_sorted_interpolated_and_mounted(tmp_path):
                                   np.linspace(1, 2, 10).astype(np.float32))
 
 
+def test_odometry_time_offset_shifts_the_lookup_not_the_scan(tmp_path):
+    p = tmp_path / "lag.mcap"
+    _write_log(p, [2.0, 3.0, 9.95])  # odometry x = t
+    recs = list(read_log(p, odom_time_offset=-0.12))
+    assert [r.scan.stamp for r in recs] == pytest.approx([2.0, 3.0, 9.95])
+    np.testing.assert_allclose([r.odom_pose[0] for r in recs], [1.88, 2.88, 9.83], atol=1e-9)
+    stats = ReadStats()  # looking up past the odometry's end is a counted skip
+    assert len(list(read_log(p, odom_time_offset=0.1, stats=stats))) == 2
+    assert stats.skipped["outside the odometry time span"] == 1
+
+
 def test_an_independent_cdr_decoder_reads_the_same_scans(tmp_path):
     from rosbags.typesys import Stores, get_typestore
 

@@ -314,8 +314,11 @@ def _sorted_track(track: np.ndarray, stats: ReadStats, what: str):
 def read_log(path: str | Path, scan_topic: str | None = None, odom_topic: str | None = None,
              reorder_window: int = 256, max_odom_gap: float = 5.0,
              stats: ReadStats | None = None, index: LogIndex | None = None,
-             ) -> Iterator[ScanRecord]:
+             odom_time_offset: float = 0.0) -> Iterator[ScanRecord]:
     """Stream the scans of an MCAP log in stamp order with their odometry poses.
+
+    Odometry is interpolated at scan stamp + ``odom_time_offset`` seconds (for logs whose
+    odometry and laser clocks disagree; see ``estimate_odom_time_offset``).
 
     Scans outside the odometry track, inside an odometry gap longer than ``max_odom_gap``
     seconds, older than the reorder window allows, or malformed are skipped and counted
@@ -334,7 +337,7 @@ def read_log(path: str | Path, scan_topic: str | None = None, odom_topic: str | 
             stats.skipped["out of order beyond the reorder window"] += 1
             return
         last = msg.stamp
-        rec = _to_record(msg, idx, stats, max_odom_gap)
+        rec = _to_record(msg, idx, stats, max_odom_gap, odom_time_offset)
         if rec is not None:
             stats.scans += 1
             yield rec
@@ -353,7 +356,8 @@ def read_log(path: str | Path, scan_topic: str | None = None, odom_topic: str | 
         yield from emit(heapq.heappop(heap)[2])
 
 
-def _to_record(msg, idx: LogIndex, stats: ReadStats, max_gap: float) -> ScanRecord | None:
+def _to_record(msg, idx: LogIndex, stats: ReadStats, max_gap: float,
+               offset: float = 0.0) -> ScanRecord | None:
     n = len(msg.ranges)
     if n == 0:
         stats.skipped["empty scan"] += 1
@@ -371,7 +375,7 @@ def _to_record(msg, idx: LogIndex, stats: ReadStats, max_gap: float) -> ScanReco
         if not (np.isfinite(ranges) & (ranges >= msg.range_min) & (ranges <= msg.range_max)).any():
             stats.skipped["no valid range"] += 1
             return None
-    t = msg.stamp
+    t = msg.stamp + offset
     ot = idx.odom_times
     if t < ot[0] or t > ot[-1]:
         stats.skipped["outside the odometry time span"] += 1
@@ -381,7 +385,7 @@ def _to_record(msg, idx: LogIndex, stats: ReadStats, max_gap: float) -> ScanReco
         stats.skipped["inside an odometry gap"] += 1
         return None
     pose = interpolate_pose(t, ot, idx.odom_poses, i)
-    scan = LaserScan(t, ranges, float(msg.angle_min), float(msg.angle_increment),
+    scan = LaserScan(msg.stamp, ranges, float(msg.angle_min), float(msg.angle_increment),
                      float(msg.range_min), float(msg.range_max), msg.frame_id)
     return ScanRecord(scan, pose, idx.mount)
 

@@ -64,8 +64,8 @@ def verify(source: np.ndarray, submap: np.ndarray, guess: np.ndarray, cov_k: np.
         return None, 0.0
     sig_xy = float(np.sqrt(max(np.linalg.eigvalsh(cov_k[:2, :2]).max(), 0.0)))
     sig_th = float(np.sqrt(max(cov_k[2, 2], 0.0)))
-    win_xy = float(np.clip(cfg.loop_gate_sigmas * sig_xy, 0.3, 2.5))
-    win_th = float(np.clip(cfg.loop_gate_sigmas * sig_th, 0.1, 0.6))
+    win_xy = float(np.clip(cfg.loop_gate_sigmas * sig_xy, 0.3, cfg.loop_search_max_xy))
+    win_th = float(np.clip(cfg.loop_gate_sigmas * sig_th, 0.1, cfg.loop_search_max_theta))
     target = PointMap(submap)
 
     def good(r: MatchResult) -> bool:
