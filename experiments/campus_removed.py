@@ -3,7 +3,7 @@
 Sparse Hilbert maps (defaults, and a wider kernel with the paper's campus setting
 λ₂ = 0.6) vs count grids from 0.1 to 1 m; AUC on the removed beams' samples, runtime.
 
-    python experiments/campus_removed.py [--removed 0.75] [--seed 0]
+    python experiments/campus_removed.py [--removed 0.75] [--seed 0] [--quick]
 """
 
 from __future__ import annotations
@@ -21,9 +21,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--removed", type=float, default=0.75)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--quick", action="store_true", help="every fourth scan")
     args = ap.parse_args()
     t = time.perf_counter()
     posed = load_carmen_posed(require("fr-campus/freiburg-campus-corrected.log.gz"))
+    posed = posed[::4] if args.quick else posed
     split = paper_split(posed, seed=args.seed, removed_beams=args.removed)
     t_load = time.perf_counter() - t
     rows = []
@@ -45,7 +47,8 @@ def main() -> None:
     print(f"{len(posed)} scans, {split.n_train} training samples, {len(split.test_y)} "
           f"test samples ({args.removed:.0%} of every scan removed); load {t_load:.1f} s")
     print(table(rows, ["method", "auc", "train_s", "query_s", "paper_auc", "paper_s"]))
-    save_result("campus_removed", {"removed": args.removed, "seed": args.seed, "rows": rows})
+    save_result("campus_removed" + ("_quick" if args.quick else ""),
+                {"removed": args.removed, "seed": args.seed, "rows": rows})
 
 
 if __name__ == "__main__":

@@ -1,0 +1,53 @@
+"""Run every experiment and benchmark in turn and report each one's wall time and the total.
+
+    python experiments/run_all.py [--quick] [--only NAME ...]
+
+Each script writes its own ``results/*.json``; this runner adds ``results/run_all.json``
+with the times and exit codes. A failing script is reported and the others still run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from common import save_result, table
+
+HERE = Path(__file__).resolve().parent
+# (script, takes --quick); the order puts the benchmarks first, then the paper's sections
+SCRIPTS = [
+    ("bench_core.py", False), ("bench_io.py", False), ("bench_replay.py", False),
+    ("intel_features.py", True), ("removed_beams.py", True), ("campus_removed.py", True),
+    ("sgd_convergence.py", True), ("gpom_synthetic.py", True), ("sensitivity.py", True),
+    ("noisy_inputs.py", True), ("table4_adaptation.py", True), ("compression.py", True),
+    ("twin_rooms.py", True), ("odom_lag.py", False),
+]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--quick", action="store_true", help="the quick form where one exists")
+    ap.add_argument("--only", nargs="+", help="script names (without .py) to run")
+    args = ap.parse_args()
+    rows, total = [], time.perf_counter()
+    for script, has_quick in SCRIPTS:
+        if args.only and script.removesuffix(".py") not in args.only:
+            continue
+        cmd = [sys.executable, str(HERE / script)] + (["--quick"] if args.quick and has_quick
+                                                        else [])
+        print(f"== {' '.join(cmd[1:])}", flush=True)
+        t = time.perf_counter()
+        rc = subprocess.call(cmd, cwd=HERE.parent)
+        rows.append({"script": script, "seconds": time.perf_counter() - t, "exit_code": rc})
+    total = time.perf_counter() - total
+    print(table(rows, ["script", "seconds", "exit_code"]))
+    print(f"total {total / 60:.1f} min")
+    save_result("run_all" + ("_quick" if args.quick else ""), {"rows": rows, "total_s": total})
+    sys.exit(max((r["exit_code"] for r in rows), default=0))
+
+
+if __name__ == "__main__":
+    main()
