@@ -8,6 +8,7 @@ import platform
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -159,3 +160,22 @@ class GaussianProcessMap:
     def occupancy(self, P: np.ndarray) -> np.ndarray:
         return np.concatenate([self.model_.predict_proba(P[s : s + 20000])[:, 1]
                                for s in range(0, len(P), 20000)] or [np.empty(0)])
+
+
+@contextmanager
+def figure(path: Path, *grid: int, dpi: int = 110, **subplots_kw):
+    """``plt.subplots(*grid, **subplots_kw)`` drawn off-screen and saved to ``path`` as PNG
+    when the block ends: ``with figure(p, 1, 2, figsize=(10, 4)) as (fig, axes): ...``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig, axes = plt.subplots(*grid, **subplots_kw)
+    try:
+        yield fig, axes
+        fig.tight_layout()
+        fig.savefig(path, dpi=dpi)
+    finally:
+        plt.close(fig)

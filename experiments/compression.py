@@ -19,7 +19,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from common import grid_counts, require, save_result, table, timed_auc
+from common import figure, grid_counts, require, save_result, table, timed_auc
 
 from slam_hilbert import HilbertMap, SparseFeatures
 from slam_hilbert.evaluation import load_carmen_posed, paper_split
@@ -83,37 +83,29 @@ def main() -> None:
 
 
 def _plot(rows: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     hm = [r for r in rows if r["map"].startswith("sparse")]
     gr = [r for r in rows if r["map"].startswith("count grid")]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    axes[0].plot([r["samples"] for r in hm], [r["npz_bytes"] / 1e6 for r in hm], "-o",
-                 label="Hilbert map, map.npz")
-    axes[0].plot([r["samples"] for r in hm], [r["query_bytes"] / 1e6 for r in hm], "-s",
-                 label="Hilbert map, non-zero weights")
-    axes[0].set_xlabel("training samples")
-    axes[0].set_ylabel("MB")
-    axes[0].legend(fontsize=8)
-    axes[1].plot([r["query_bytes"] / 1e6 for r in gr], [r["auc"] for r in gr], "--s",
-                 label="count grids 0.05–0.5 m")
-    for r in gr:
-        axes[1].annotate(r["map"].split()[-2], (r["query_bytes"] / 1e6, r["auc"]), fontsize=7)
-    axes[1].plot([hm[-1]["query_bytes"] / 1e6], [hm[-1]["auc"]], "o", color="C3",
-                 label="sparse Hilbert map")
-    axes[1].set_xscale("log")
-    axes[1].set_xlabel("query-only size [MB]")
-    axes[1].set_ylabel("held-out AUC")
-    axes[1].legend(fontsize=8)
-    for ax in axes:
-        ax.grid(alpha=0.3)
-    fig.suptitle("Intel-Lab: map size")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    with figure(path, 1, 2, figsize=(10, 3.8)) as (fig, axes):
+        axes[0].plot([r["samples"] for r in hm], [r["npz_bytes"] / 1e6 for r in hm], "-o",
+                     label="Hilbert map, map.npz")
+        axes[0].plot([r["samples"] for r in hm], [r["query_bytes"] / 1e6 for r in hm], "-s",
+                     label="Hilbert map, non-zero weights")
+        axes[0].set_xlabel("training samples")
+        axes[0].set_ylabel("MB")
+        axes[0].legend(fontsize=8)
+        axes[1].plot([r["query_bytes"] / 1e6 for r in gr], [r["auc"] for r in gr], "--s",
+                     label="count grids 0.05–0.5 m")
+        for r in gr:
+            axes[1].annotate(r["map"].split()[-2], (r["query_bytes"] / 1e6, r["auc"]), fontsize=7)
+        axes[1].plot([hm[-1]["query_bytes"] / 1e6], [hm[-1]["auc"]], "o", color="C3",
+                     label="sparse Hilbert map")
+        axes[1].set_xscale("log")
+        axes[1].set_xlabel("query-only size [MB]")
+        axes[1].set_ylabel("held-out AUC")
+        axes[1].legend(fontsize=8)
+        for ax in axes:
+            ax.grid(alpha=0.3)
+        fig.suptitle("Intel-Lab: map size")
 
 
 if __name__ == "__main__":

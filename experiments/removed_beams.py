@@ -21,6 +21,7 @@ import numpy as np
 from common import (
     GaussianProcessMap,
     add_pool_args,
+    figure,
     grid_counts,
     make_features,
     require,
@@ -142,51 +143,35 @@ def main() -> None:
 
 
 def _plot_auc(rows: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.5, 4.2))
-    for m in dict.fromkeys(r["method"] for r in rows):
-        pts = sorted((r["removed"], r["auc"]) for r in rows if r["method"] == m)
-        style = "-o" if m in FEATURES else ("--s" if m.startswith("grid") else ":^")
-        ax.plot([100 * p[0] for p in pts], [p[1] for p in pts], style, ms=4, label=m)
-    ax.set_xlabel("beams removed from every scan [%]")
-    ax.set_ylabel("AUC on the removed beams")
-    ax.set_title("Intel-Lab: map quality vs data removed")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    with figure(path, figsize=(6.5, 4.2)) as (_fig, ax):
+        for m in dict.fromkeys(r["method"] for r in rows):
+            pts = sorted((r["removed"], r["auc"]) for r in rows if r["method"] == m)
+            style = "-o" if m in FEATURES else ("--s" if m.startswith("grid") else ":^")
+            ax.plot([100 * p[0] for p in pts], [p[1] for p in pts], style, ms=4, label=m)
+        ax.set_xlabel("beams removed from every scan [%]")
+        ax.set_ylabel("AUC on the removed beams")
+        ax.set_title("Intel-Lab: map quality vs data removed")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, ncol=2)
 
 
 def _plot_snapshots(shots: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     kinds = [k for k in FEATURES if k in shots]
-    fig, axes = plt.subplots(len(kinds), len(SNAPSHOTS), figsize=(3 * len(SNAPSHOTS),
-                                                                  3 * len(kinds)),
-                             squeeze=False)
-    for i, kind in enumerate(kinds):
-        rasters, (x0, x1, y0, y1) = shots[kind]
-        for j, (prob, frac) in enumerate(zip(rasters, SNAPSHOTS, strict=False)):
-            ax = axes[i, j]
-            ax.imshow(prob, origin="lower", extent=(x0, x1, y0, y1), cmap="RdBu_r",
-                      vmin=0, vmax=1, interpolation="nearest")
-            ax.set_xticks([])
-            ax.set_yticks([])
-            if i == 0:
-                ax.set_title(f"{frac:.0%} of the scans")
-            if j == 0:
-                ax.set_ylabel(kind)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    size = (3 * len(SNAPSHOTS), 3 * len(kinds))
+    with figure(path, len(kinds), len(SNAPSHOTS), figsize=size, squeeze=False,
+                dpi=90) as (_fig, axes):
+        for i, kind in enumerate(kinds):
+            rasters, (x0, x1, y0, y1) = shots[kind]
+            for j, (prob, frac) in enumerate(zip(rasters, SNAPSHOTS, strict=False)):
+                ax = axes[i, j]
+                ax.imshow(prob, origin="lower", extent=(x0, x1, y0, y1), cmap="RdBu_r",
+                          vmin=0, vmax=1, interpolation="nearest")
+                ax.set_xticks([])
+                ax.set_yticks([])
+                if i == 0:
+                    ax.set_title(f"{frac:.0%} of the scans")
+                if j == 0:
+                    ax.set_ylabel(kind)
 
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import add_pool_args, make_features, require, run_pool, save_result, table
+from common import add_pool_args, figure, make_features, require, run_pool, save_result, table
 
 from slam_hilbert import HilbertMap
 from slam_hilbert.evaluation import load_carmen_posed, paper_split
@@ -80,31 +80,23 @@ def main() -> None:
 
 
 def _plot(rows: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     params = [("alpha", "regularisation strength α", True),
               ("width", "kernel width (Nyström γ [1/m²], sparse radius [m])", True),
               ("l1_ratio", "L1 ratio", False)]
-    fig, axes = plt.subplots(3, 1, figsize=(6, 9))
-    for ax, (param, label, log) in zip(axes, params, strict=True):
-        for kind in WIDTHS:
-            key = WIDTHS[kind][0] if param == "width" else param
-            pts = sorted((r["value"], r["auc"]) for r in rows
-                         if r["features"] == kind and r["param"] == key)
-            ax.plot([p[0] for p in pts], [p[1] for p in pts], "-o", ms=4, label=kind)
-        ax.set_xlabel(label)
-        ax.set_ylabel("AUC")
-        if log:
-            ax.set_xscale("log")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.suptitle("Intel-Lab: sensitivity to parameters")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    with figure(path, 3, 1, figsize=(6, 9)) as (fig, axes):
+        for ax, (param, label, log) in zip(axes, params, strict=True):
+            for kind in WIDTHS:
+                key = WIDTHS[kind][0] if param == "width" else param
+                pts = sorted((r["value"], r["auc"]) for r in rows
+                             if r["features"] == kind and r["param"] == key)
+                ax.plot([p[0] for p in pts], [p[1] for p in pts], "-o", ms=4, label=kind)
+            ax.set_xlabel(label)
+            ax.set_ylabel("AUC")
+            if log:
+                ax.set_xscale("log")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
+        fig.suptitle("Intel-Lab: sensitivity to parameters")
 
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
-from common import add_pool_args, make_features, require, run_pool, save_result, table
+from common import add_pool_args, figure, make_features, require, run_pool, save_result, table
 
 from slam_hilbert import HilbertMap
 from slam_hilbert.evaluation import load_carmen_posed, paper_split
@@ -93,30 +93,22 @@ def main() -> None:
 
 
 def _plot(results: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    for r in results:
-        for mode, style in (("full", "-"), ("incremental", "--")):
-            c = r[mode]["objective"]
-            it = np.arange(1, len(c) + 1)
-            label = f"{r['kind']}, {mode}"
-            axes[0].plot(it, c, style, label=label)
-            axes[1].plot(it * r[mode]["sgd_s"] / len(c), c, style, label=label)
-    axes[0].set_xlabel("iteration")
-    axes[1].set_xlabel("SGD wall time [s]")
-    axes[1].set_xscale("log")
-    for ax in axes:
-        ax.set_ylabel("objective")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.suptitle("Intel-Lab: full vs incremental SGD")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    with figure(path, 1, 2, figsize=(10, 3.8)) as (fig, axes):
+        for r in results:
+            for mode, style in (("full", "-"), ("incremental", "--")):
+                c = r[mode]["objective"]
+                it = np.arange(1, len(c) + 1)
+                label = f"{r['kind']}, {mode}"
+                axes[0].plot(it, c, style, label=label)
+                axes[1].plot(it * r[mode]["sgd_s"] / len(c), c, style, label=label)
+        axes[0].set_xlabel("iteration")
+        axes[1].set_xlabel("SGD wall time [s]")
+        axes[1].set_xscale("log")
+        for ax in axes:
+            ax.set_ylabel("objective")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
+        fig.suptitle("Intel-Lab: full vs incremental SGD")
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import require, save_result, table
+from common import figure, require, save_result, table
 
 from slam_hilbert.backend import MappingBackend
 from slam_hilbert.config import RunConfig
@@ -111,25 +111,16 @@ def main() -> None:
 
 
 def _plot(rows: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for inputs, style in (("point", "o-"), ("gaussian", "s--")):
-        r = [x for x in rows if x["map"].endswith(f"({inputs})")]
-        ax.plot([1, 2, 3, 5], [x["auc"] for x in r], style, label=f"adapted, {inputs} inputs")
-    ax.plot([1, 2, 3, 5], [0.86, 0.89, 0.90, 0.91], "k:", label="paper, adapted")
-    ax.axhline(rows[0]["auc"], color="r", lw=0.8, label="before closure")
-    ax.axhline(rows[-1]["auc"], color="g", lw=0.8, label="only corrected data, 5 passes")
-    ax.set_xlabel("SGD passes over the corrected data")
-    ax.set_ylabel("held-out AUC")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    with figure(path, figsize=(6, 4)) as (_fig, ax):
+        for inputs, style in (("point", "o-"), ("gaussian", "s--")):
+            r = [x for x in rows if x["map"].endswith(f"({inputs})")]
+            ax.plot([1, 2, 3, 5], [x["auc"] for x in r], style, label=f"adapted, {inputs} inputs")
+        ax.plot([1, 2, 3, 5], [0.86, 0.89, 0.90, 0.91], "k:", label="paper, adapted")
+        ax.axhline(rows[0]["auc"], color="r", lw=0.8, label="before closure")
+        ax.axhline(rows[-1]["auc"], color="g", lw=0.8, label="only corrected data, 5 passes")
+        ax.set_xlabel("SGD passes over the corrected data")
+        ax.set_ylabel("held-out AUC")
+        ax.legend(fontsize=8)
 
 
 if __name__ == "__main__":

@@ -735,6 +735,28 @@ def _thread_pool() -> ThreadPoolExecutor:
 
 
 @jit
+def _lattice_column(cell, bc, shift, sorted_keys, sorted_ids, cache):
+    """(packed block key, feature index) of lattice ``cell``; the index is −1 − offset in
+    block while the block is unallocated. ``bc`` is scratch (D,); ``cache`` holds the
+    last (key, block id) looked up, since consecutive cells mostly share a block."""
+    block = np.int64(1) << shift
+    mask = block - 1
+    lin = np.int64(0)
+    for a in range(cell.shape[0]):
+        bc[a] = cell[a] >> shift
+        lin = lin * block + (cell[a] & mask)
+    key = pack_block_key(bc)
+    if key != cache[0]:
+        cache[0] = key
+        j = np.searchsorted(sorted_keys, key)
+        nk = sorted_keys.shape[0]
+        cache[1] = sorted_ids[j] if j < nk and sorted_keys[j] == key else -1
+    if cache[1] >= 0:
+        return key, cache[1] * block ** cell.shape[0] + lin
+    return key, -1 - lin
+
+
+@jit
 def _lattice_candidates(X, spacing, stencil, omega, shift, sorted_keys, sorted_ids, table):
     """Lattice nodes within the support of each point (the nearest node plus a precomputed
     stencil covers them all). Returns per candidate: row, packed block key, feature index
@@ -744,9 +766,6 @@ def _lattice_candidates(X, spacing, stencil, omega, shift, sorted_keys, sorted_i
     n, dim = X.shape
     ns = stencil.shape[0]
     cap = n * ns
-    block = np.int64(1) << shift
-    mask = block - 1
-    cpb = block**dim
     rows = np.empty(cap, np.int64)
     keys = np.empty(cap, np.int64)
     cols = np.empty(cap, np.int64)
@@ -757,9 +776,7 @@ def _lattice_candidates(X, spacing, stencil, omega, shift, sorted_keys, sorted_i
     cell = np.empty(dim, np.int64)
     bc = np.empty(dim, np.int64)
     d = np.empty(dim)
-    last_key = np.int64(-1)
-    last_id = np.int64(-1)
-    nk = sorted_keys.shape[0]
+    cache = np.full(2, -1, np.int64)  # last block key looked up, its id
     k = 0
     for i in range(n):
         for a in range(dim):
@@ -774,18 +791,10 @@ def _lattice_candidates(X, spacing, stencil, omega, shift, sorted_keys, sorted_i
                     r2 += d[a] * omega[a, b] * d[b]
             if r2 >= 1.0:
                 continue
-            lin = np.int64(0)
-            for a in range(dim):
-                bc[a] = cell[a] >> shift
-                lin = lin * block + (cell[a] & mask)
-            key = pack_block_key(bc)
-            if key != last_key:
-                last_key = key
-                j = np.searchsorted(sorted_keys, key)
-                last_id = sorted_ids[j] if j < nk and sorted_keys[j] == key else -1
+            key, col = _lattice_column(cell, bc, shift, sorted_keys, sorted_ids, cache)
             rows[k] = i
             keys[k] = key
-            cols[k] = last_id * cpb + lin if last_id >= 0 else -1 - lin
+            cols[k] = col
             for a in range(dim):
                 diffs[k, a] = d[a]
             r2s[k] = r2
@@ -807,9 +816,6 @@ def _lattice_expected_rows(means, factors, rule_of, rule_start, nodes, weights, 
     ns = stencil.shape[0]
     side = 2 * reach + 1
     size = side**dim
-    block = np.int64(1) << shift
-    mask = block - 1
-    cpb = block**dim
     acc = np.zeros(size)
     touched = np.empty(size, np.int64)
     cap = 0
@@ -826,9 +832,7 @@ def _lattice_expected_rows(means, factors, rule_of, rule_start, nodes, weights, 
     bc = np.empty(dim, np.int64)
     d = np.empty(dim)
     x = np.empty(dim)
-    last_key = np.int64(-1)
-    last_id = np.int64(-1)
-    nk = sorted_keys.shape[0]
+    cache = np.full(2, -1, np.int64)  # last block key looked up, its id
     k = 0
     for i in range(n):
         for a in range(dim):
@@ -861,21 +865,13 @@ def _lattice_expected_rows(means, factors, rule_of, rule_start, nodes, weights, 
         for t in range(nt):
             w = touched[t]
             rest = w
-            lin = np.int64(0)
             for a in range(dim - 1, -1, -1):
                 cell[a] = mean_cell[a] + rest % side - reach
                 rest //= side
-            for a in range(dim):
-                bc[a] = cell[a] >> shift
-                lin = lin * block + (cell[a] & mask)
-            key = pack_block_key(bc)
-            if key != last_key:
-                last_key = key
-                j = np.searchsorted(sorted_keys, key)
-                last_id = sorted_ids[j] if j < nk and sorted_keys[j] == key else -1
+            key, col = _lattice_column(cell, bc, shift, sorted_keys, sorted_ids, cache)
             rows[k] = i
             keys[k] = key
-            cols[k] = last_id * cpb + lin if last_id >= 0 else -1 - lin
+            cols[k] = col
             vals[k] = acc[w]
             acc[w] = 0.0
             k += 1
