@@ -69,6 +69,8 @@ class MappingBackend:
             raise ConfigError("slam.final_map must be 'rebuild' or 'online'")
         if cfg.map.adapt not in ("passes", "none"):
             raise ConfigError("map.adapt must be 'passes' or 'none'")
+        if not cfg.map.adapt_max_sigma > 0:
+            raise ConfigError("map.adapt_max_sigma must be > 0 (metres)")
         self.cfg = cfg
         self.hmap = hmap
         m = cfg.map
@@ -311,12 +313,26 @@ class MappingBackend:
             y.append(kf.samples.labels)
             self._trained_at[k] = poses[k].copy()
         X, C, y = np.vstack(X), np.concatenate(C), np.concatenate(y)
+        if distribution:
+            C = self._cap_spread(C, m.adapt_max_sigma)
         phi = self.hmap.featurize(X, C if distribution else None)
         self.hmap.rewarm(phi, m.adapt_rewarm_clock)
         self.hmap.partial_fit_features(phi, y, np.ones(len(y)), passes=passes)
         self.counts["adapted keyframes"] += len(moved)
         self.timing["adaptation"] += time.perf_counter() - t0
         return len(moved)
+
+    def _cap_spread(self, covs: np.ndarray, max_sigma: float) -> np.ndarray:
+        """Scale covariances whose largest standard deviation exceeds ``max_sigma`` m down
+        to it (shape kept): far from the graph's anchor absolute marginals reach metres,
+        which would smear a scan over the whole map and make every feature row dense."""
+        sig = np.sqrt(np.clip(np.linalg.eigvalsh(covs)[:, -1], 0.0, None))
+        wide = sig > max_sigma
+        if wide.any():
+            covs = covs.copy()
+            covs[wide] *= ((max_sigma / sig[wide]) ** 2)[:, None, None]
+            self.counts["adaptation inputs narrowed to adapt_max_sigma"] += int(wide.sum())
+        return covs
 
     def finish(self) -> None:
         """End of log: with ``final_map = "rebuild"`` (SLAM), retrain the map in one pass

@@ -43,6 +43,7 @@ class MapConfig:
     adapt_distribution: bool = True  # Gaussian inputs from the pose marginals
     adapt_min_shift: float = 0.05  # m (or rad): keyframes that moved less are left alone
     adapt_rewarm_clock: float = 20.0  # weights touched restart their clock at most here
+    adapt_max_sigma: float = 0.3  # m: Gaussian inputs wider than this are scaled down to it
     range_sigma: float = 0.01  # m: sensor range noise in the point covariances
 
 

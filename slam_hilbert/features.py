@@ -625,9 +625,14 @@ class SparseFeatures(Features):
         node_reach = np.abs(nodes).max(initial=0.0) * np.abs(factors).sum(axis=(1, 2)).max(
             initial=0.0)
         reach = int(np.abs(self.stencil_).max() + np.ceil(node_reach / self.spacing) + 1)
+        # inputs per kernel call: its output buffer holds up to min(window, nodes × stencil)
+        # entries per input; keep it near _GAUSSIAN_BUFFER entries whatever the spread
+        per_input = min((2 * reach + 1) ** self.dim_,
+                        int(np.diff(rule_start).max(initial=1)) * len(self.stencil_))
+        chunk = int(np.clip(_GAUSSIAN_BUFFER // max(per_input, 1), 16, _GAUSSIAN_CHUNK))
 
         def run(s: int) -> tuple[np.ndarray, ...]:
-            sl = slice(s, s + _GAUSSIAN_CHUNK)
+            sl = slice(s, s + chunk)
             out = _lattice_expected_rows(
                 means[sl], factors[sl], rule_of[sl], rule_start, nodes, weights, self.spacing,
                 self.stencil_, self.omega_, self._shift, lat._sorted_keys, lat._sorted_ids,
@@ -636,7 +641,7 @@ class SparseFeatures(Features):
 
         # the compiled kernel releases the GIL: chunks run on all cores; allocation of new
         # lattice blocks happens afterwards, in input order, so results do not depend on it
-        chunks = list(_thread_pool().map(run, range(0, len(means), _GAUSSIAN_CHUNK)))
+        chunks = list(_thread_pool().map(run, range(0, len(means), chunk)))
         rows, keys, cols, vals = (np.concatenate(a) for a in zip(*chunks, strict=True))
         missing = cols < 0
         if missing.any():
@@ -726,7 +731,8 @@ class SparseFeatures(Features):
 
 
 _CHUNK = 65536  # rows per neighbour-search batch: bounds temporary memory
-_GAUSSIAN_CHUNK = 4096  # Gaussian inputs per compiled-kernel call (one thread each)
+_GAUSSIAN_CHUNK = 4096  # Gaussian inputs per compiled-kernel call (one thread each) ...
+_GAUSSIAN_BUFFER = 1 << 22  # ... fewer when their output buffer would exceed this
 
 
 @lru_cache(maxsize=1)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from slam_hilbert.backend import MappingBackend
@@ -49,3 +50,19 @@ def test_one_adaptation_pass_recovers_the_map(distribution):
     scratch, before = auc(backend.hmap), auc(stale)
     assert scratch - before > 0.1  # the stale map really is wrong
     assert adapted - before >= 0.9 * (scratch - before)
+
+
+def test_wide_marginals_are_narrowed_before_featurising():
+    """Absolute marginals of metres would make every expected-feature row cover the map;
+    adaptation scales such inputs down to ``adapt_max_sigma`` keeping their shape."""
+    cfg = RunConfig()
+    backend = MappingBackend(cfg, make_map(cfg))
+    rot = np.array([[np.cos(0.4), -np.sin(0.4)], [np.sin(0.4), np.cos(0.4)]])
+    wide = rot @ np.diag([2.0**2, 0.5**2]) @ rot.T
+    narrow = np.diag([0.1**2, 0.05**2])
+    out = backend._cap_spread(np.stack([wide, narrow]), 0.3)
+    evals, evecs = np.linalg.eigh(out[0])
+    np.testing.assert_allclose(np.sqrt(evals), [0.075, 0.3], atol=1e-12)  # ratio 4 kept
+    assert abs(abs(evecs[:, 1] @ rot[:, 0]) - 1.0) < 1e-12  # same principal axis
+    np.testing.assert_array_equal(out[1], narrow)
+    assert backend.counts["adaptation inputs narrowed to adapt_max_sigma"] == 1

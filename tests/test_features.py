@@ -168,6 +168,7 @@ def test_sparse_compiled_expectations_match_the_generic_path(method):
     A = rng.normal(0, 0.15, (9000, 2, 2))
     covs = A @ np.swapaxes(A, 1, 2)
     covs[::7] = 0.0
+    covs[::450] = np.diag([2.0**2, 1.0**2])  # metres wide: a huge window, smaller chunks
     fast_f = SparseFeatures(radius=0.5).fit(means[:10])
     slow_f = SparseFeatures(radius=0.5).fit(means[:10])
     fast = fast_f.transform_gaussian(means, covs, method=method, random_state=4, allocate=True)
@@ -175,6 +176,15 @@ def test_sparse_compiled_expectations_match_the_generic_path(method):
     slow_f._expected_rows = generic  # the interpreted path on an identical lattice
     slow = slow_f.transform_gaussian(means, covs, method=method, random_state=4, allocate=True)
     assert fast_f.n_features_ == slow_f.n_features_
-    np.testing.assert_allclose(_dense(fast), _dense(slow), atol=1e-12)
+
+    def by_cell(phi, f):  # {(row, cell x, cell y): value}: independent of allocation order
+        coo = phi.tocoo()
+        cells = f.lattice_.cell_coords(coo.col)
+        return {(int(r), int(cx), int(cy)): v for r, (cx, cy), v in
+                zip(coo.row, cells, coo.data, strict=True) if v != 0.0}
+
+    a, b = by_cell(fast, fast_f), by_cell(slow, slow_f)
+    assert a.keys() == b.keys()
+    np.testing.assert_allclose([a[k] for k in a], [b[k] for k in a], atol=1e-12)
     # rows sum to the expected kernel mass, > 0 everywhere (nothing dropped)
     assert (np.asarray(fast.sum(axis=1)).ravel() > 0).all()
