@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import add_pool_args, run_pool, save_result, table
+from common import add_pool_args, figure, run_pool, save_result, table
 
 from slam_hilbert import HilbertMap, NystroemFeatures, OccupancyGrid
 from slam_hilbert.evaluation import ground_truth_samples, world_test_points
@@ -100,8 +100,32 @@ def main() -> None:
                  f"{mc[0]['feature_s'] / cf['feature_s']:.1f}x the closed form's time"
                  if mc else "no Monte Carlo size up to n = 50 comes within 0.002 AUC")
         print(line)
-    save_result("noisy_inputs" + ("_quick" if args.quick else ""),
-                {"sigma": args.sigma, "seed": args.seed, "gammas": args.gammas, "rows": rows})
+    name = "noisy_inputs" + ("_quick" if args.quick else "")
+    save_result(name, {"sigma": args.sigma, "seed": args.seed, "gammas": args.gammas,
+                       "rows": rows})
+    _plot(rows, Path(__file__).parent / "results" / f"{name}.png")
+
+
+def _plot(rows: list[dict], path: Path) -> None:
+    """AUC against the true world per kernel width, one line per kind of input."""
+    gammas = sorted({r["gamma"] for r in rows})
+    kinds = [("noise-free points", "noise-free points"), ("noisy points", "noisy points"),
+             ("closed form", "Gaussian inputs, closed form"),
+             ("n = 5", "Gaussian inputs, Monte Carlo n = 5"),
+             ("n = 50", "Gaussian inputs, Monte Carlo n = 50")]
+    with figure(path, 1, 2, figsize=(10, 3.8)) as (_fig, (ax, bx)):
+        for key, label in kinds:
+            pts = [next(r for r in rows if r["gamma"] == g and key in r["map"]) for g in gammas]
+            ax.plot(gammas, [p["auc"] for p in pts], "-o", ms=4, label=label)
+            bx.plot(gammas, [p["feature_s"] for p in pts], "-o", ms=4, label=label)
+        for a, ylabel in ((ax, "AUC against the true world"), (bx, "feature time [s]")):
+            a.set_xscale("log")
+            a.set_xticks(gammas, [f"{g:g}" for g in gammas])
+            a.minorticks_off()
+            a.set_xlabel("Nyström γ [1/m²]")
+            a.set_ylabel(ylabel)
+            a.grid(alpha=0.3)
+        ax.legend(fontsize=7)
 
 
 if __name__ == "__main__":
