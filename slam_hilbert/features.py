@@ -745,20 +745,19 @@ def _lattice_column(cell, bc, shift, sorted_keys, sorted_ids, cache):
     """(packed block key, feature index) of lattice ``cell``; the index is −1 − offset in
     block while the block is unallocated. ``bc`` is scratch (D,); ``cache`` holds the
     last (key, block id) looked up, since consecutive cells mostly share a block."""
-    block = np.int64(1) << shift
-    mask = block - 1
+    dim = cell.shape[0]
+    mask = (np.int64(1) << shift) - 1
     lin = np.int64(0)
-    for a in range(cell.shape[0]):
+    for a in range(dim):
         bc[a] = cell[a] >> shift
-        lin = lin * block + (cell[a] & mask)
+        lin = (lin << shift) | (cell[a] & mask)
     key = pack_block_key(bc)
     if key != cache[0]:
         cache[0] = key
         j = np.searchsorted(sorted_keys, key)
-        nk = sorted_keys.shape[0]
-        cache[1] = sorted_ids[j] if j < nk and sorted_keys[j] == key else -1
+        cache[1] = sorted_ids[j] if j < sorted_keys.shape[0] and sorted_keys[j] == key else -1
     if cache[1] >= 0:
-        return key, cache[1] * block ** cell.shape[0] + lin
+        return key, (cache[1] << (shift * dim)) | lin
     return key, -1 - lin
 
 
@@ -782,7 +781,10 @@ def _lattice_candidates(X, spacing, stencil, omega, shift, sorted_keys, sorted_i
     cell = np.empty(dim, np.int64)
     bc = np.empty(dim, np.int64)
     d = np.empty(dim)
-    cache = np.full(2, -1, np.int64)  # last block key looked up, its id
+    mask = (np.int64(1) << shift) - 1
+    last_key = np.int64(-1)
+    last_id = np.int64(-1)
+    nk = sorted_keys.shape[0]
     k = 0
     for i in range(n):
         for a in range(dim):
@@ -797,10 +799,20 @@ def _lattice_candidates(X, spacing, stencil, omega, shift, sorted_keys, sorted_i
                     r2 += d[a] * omega[a, b] * d[b]
             if r2 >= 1.0:
                 continue
-            key, col = _lattice_column(cell, bc, shift, sorted_keys, sorted_ids, cache)
+            # the block lookup of _lattice_column, written out: as a call it made this,
+            # the hottest loop of training and queries, 1.7x slower (bench_core)
+            lin = np.int64(0)
+            for a in range(dim):
+                bc[a] = cell[a] >> shift
+                lin = (lin << shift) | (cell[a] & mask)
+            key = pack_block_key(bc)
+            if key != last_key:
+                last_key = key
+                j = np.searchsorted(sorted_keys, key)
+                last_id = sorted_ids[j] if j < nk and sorted_keys[j] == key else -1
             rows[k] = i
             keys[k] = key
-            cols[k] = col
+            cols[k] = (last_id << (shift * dim)) | lin if last_id >= 0 else -1 - lin
             for a in range(dim):
                 diffs[k, a] = d[a]
             r2s[k] = r2
