@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
-from common import grid_counts, require, save_result, table, timed_auc, train_online
+from common import bar_chart, grid_counts, require, save_result, table, timed_auc, train_online
 
 from slam_hilbert import HilbertMap, SparseFeatures
 from slam_hilbert.evaluation import load_carmen_posed, paper_split
@@ -47,8 +48,10 @@ def main() -> None:
     print(f"{len(posed)} scans, {split.n_train} training samples, {len(split.test_y)} "
           f"test samples ({args.removed:.0%} of every scan removed); load {t_load:.1f} s")
     print(table(rows, ["method", "auc", "train_s", "query_s", "paper_auc", "paper_s"]))
-    save_result("campus_removed" + ("_quick" if args.quick else ""),
-                {"removed": args.removed, "seed": args.seed, "rows": rows})
+    name = "campus_removed" + ("_quick" if args.quick else "")
+    save_result(name, {"removed": args.removed, "seed": args.seed, "rows": rows})
+    bar_chart(rows, "method", Path(__file__).parent / "results" / f"{name}.png",
+              f"Freiburg campus, {args.removed:.0%} of every scan removed")
 
 
 if __name__ == "__main__":

@@ -179,3 +179,23 @@ def figure(path: Path, *grid: int, dpi: int = 110, **subplots_kw):
         fig.savefig(path, dpi=dpi)
     finally:
         plt.close(fig)
+
+
+def bar_chart(rows: list[dict], label: str, path: Path, title: str,
+              time_key: str = "train_s") -> None:
+    """AUC (left) and time (right, log scale) per method, as horizontal bars."""
+    names = [str(r[label]) for r in rows]
+    y = np.arange(len(rows))
+    with figure(path, 1, 2, figsize=(11, 0.35 * len(rows) + 1.5), sharey=True) as (fig, axes):
+        axes[0].barh(y, [r["auc"] for r in rows], color="C0")
+        lo = min(r["auc"] for r in rows)
+        axes[0].set_xlim(max(0.0, lo - 0.02), 1.0)
+        axes[0].set_xlabel("AUC")
+        axes[1].barh(y, [max(r[time_key], 1e-3) for r in rows], color="C1")
+        axes[1].set_xscale("log")
+        axes[1].set_xlabel(f"{time_key.replace('_s', '')} time [s]")
+        axes[0].set_yticks(y, names, fontsize=8)
+        axes[0].invert_yaxis()
+        for ax in axes:
+            ax.grid(alpha=0.3, axis="x")
+        fig.suptitle(title)

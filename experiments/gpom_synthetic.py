@@ -20,6 +20,7 @@ import numpy as np
 from common import (
     GaussianProcessMap,
     add_pool_args,
+    bar_chart,
     make_features,
     run_pool,
     save_result,
@@ -80,8 +81,10 @@ def main() -> None:
     rows = run_pool(job, jobs, args.workers)
     print(f"{rows[0]['train_samples']} training samples, {rows[0]['test_points']} test points")
     print(table(rows, ["method", "auc", "fit_s", "query_s", "paper_auc", "paper_s"]))
-    save_result("gpom_synthetic" + ("_quick" if args.quick else ""),
-                {"seed": args.seed, "rows": rows})
+    name = "gpom_synthetic" + ("_quick" if args.quick else "")
+    save_result(name, {"seed": args.seed, "rows": rows})
+    bar_chart(rows, "method", Path(__file__).parent / "results" / f"{name}.png",
+              "Synthetic world: GPOM vs Hilbert maps", time_key="fit_s")
 
 
 if __name__ == "__main__":
