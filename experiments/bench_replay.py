@@ -33,14 +33,14 @@ LOGS = {"intel": ("intel/intel.clf.bz2", "intel/intel.relations"),
 
 def adaptation_pass(backend) -> dict:
     """Seconds for one SGD pass over every keyframe (points, then Gaussian inputs), each
-    on a copy of the final map; the marginals are computed once beforehand."""
+    on a copy of the final map; the marginals are computed once beforehand. A negative
+    ``min_shift`` makes ``adapt`` take every keyframe, moved or not."""
     t = time.perf_counter()
     backend.keyframe_covariances()
     out = {"marginals_s": time.perf_counter() - t, "keyframes": len(backend.keyframes)}
     final = backend.hmap
     for name, distribution in (("points_s", False), ("gaussian_s", True)):
         backend.hmap = copy.deepcopy(final)
-        backend._trained_at = [p.copy() for p in backend.keyframe_poses()]
         t = time.perf_counter()
         backend.adapt(passes=1, min_shift=-1.0, distribution=distribution)
         out[name] = time.perf_counter() - t

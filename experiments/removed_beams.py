@@ -68,7 +68,7 @@ def job(level: float, method: str, seed: int, quick: bool, snapshots: bool) -> d
     split = _split(level, seed, quick)
     row: dict = {"removed": level, "method": method, "n_train": split.n_train,
                  "n_test": len(split.test_y)}
-    shots = []
+    shots, bounds = [], None
     t = time.perf_counter()
     if method in FEATURES:
         X = np.vstack([x for x, _ in split.train]) if method == "nystroem" else None
@@ -103,7 +103,7 @@ def job(level: float, method: str, seed: int, quick: bool, snapshots: bool) -> d
     row.update(auc=auc, train_s=train_s, query_s=query_s)
     if shots:
         row["snapshots"] = shots
-        row["bounds"] = _bounds(split)
+        row["bounds"] = bounds
     return row
 
 

@@ -273,11 +273,11 @@ class MappingBackend:
 
     def _train(self, k: int) -> None:
         kf = self.keyframes[k]
-        self._trained_at.append(self.keyframe_poses()[k].copy())
+        pose = self.keyframe_poses()[k].copy()
+        self._trained_at.append(pose)
         if not len(kf.samples):
             return
         t0 = time.perf_counter()
-        pose = self.keyframe_poses()[k]
         self.hmap.partial_fit(self._world_samples(k, pose), kf.samples.labels)
         self.timing["mapping"] += time.perf_counter() - t0
 

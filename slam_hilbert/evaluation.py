@@ -6,6 +6,7 @@ score the map by ROC AUC on the held-out beams' occupied / free samples.
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -110,8 +111,6 @@ def false_closures(run_dir: str | Path, log_path: str | Path, max_trans: float =
     """Loop closures of a replay (``run_dir``'s metrics.json and keyframes.tum) whose
     measured relative pose is off the simulated log's ground truth by more than
     ``max_trans`` m or ``max_rot_deg`` degrees."""
-    import json
-
     from .geometry import between, interpolate_poses
     from .io.mcap_log import index_log
     from .io.tum import read_tum

@@ -50,12 +50,10 @@ def _hermite_rule_table(orders: np.ndarray) -> tuple[np.ndarray, ...]:
     """Concatenated Gauss–Hermite rules for per-input, per-axis ``orders`` ``(N, D)``:
     (rule of each input, rule start offsets, nodes ``(M, D)``, weights ``(M,)``)."""
     code = np.zeros(len(orders), dtype=np.int64)
-    for d in range(orders.shape[1]):  # orders are < 64: one integer per combination
-        code = code * 64 + orders[:, d]
-    codes, rule_of = np.unique(code, return_inverse=True)
-    dim = orders.shape[1]
-    rules = [gauss_hermite_rule(tuple(int(c) // 64 ** (dim - 1 - d) % 64 for d in range(dim)))
-             for c in codes]
+    for d in range(orders.shape[1]):  # orders are < 64: one integer per combination, as
+        code = code * 64 + orders[:, d]  # np.unique(axis=0) sorts rows far more slowly
+    _, first, rule_of = np.unique(code, return_index=True, return_inverse=True)
+    rules = [gauss_hermite_rule(tuple(int(o) for o in orders[i])) for i in first]
     start = np.cumsum([0] + [len(w) for _, w in rules])
     return (rule_of.ravel(), start, np.vstack([z for z, _ in rules]),
             np.concatenate([w for _, w in rules]))
@@ -835,6 +833,7 @@ def _lattice_expected_rows(means, factors, rule_of, rule_start, nodes, weights, 
     side = 2 * reach + 1
     size = side**dim
     acc = np.zeros(size)
+    seen = np.zeros(size, np.bool_)  # cells of the window this input has reached
     touched = np.empty(size, np.int64)
     cap = 0
     for i in range(n):
@@ -876,7 +875,8 @@ def _lattice_expected_rows(means, factors, rule_of, rule_start, nodes, weights, 
                 w = 0
                 for a in range(dim):
                     w = w * side + (cell[a] - mean_cell[a] + reach)
-                if acc[w] == 0.0:
+                if not seen[w]:
+                    seen[w] = True
                     touched[nt] = w
                     nt += 1
                 acc[w] += weights[q] * sparse_kernel_of_r2(r2, table)
@@ -892,6 +892,7 @@ def _lattice_expected_rows(means, factors, rule_of, rule_start, nodes, weights, 
             cols[k] = col
             vals[k] = acc[w]
             acc[w] = 0.0
+            seen[w] = False
             k += 1
     return rows[:k].copy(), keys[:k].copy(), cols[:k].copy(), vals[:k].copy()
 
