@@ -48,11 +48,16 @@ def adaptation_pass(backend) -> dict:
     return out
 
 
+def _offset(text: str) -> float | str:
+    return text if text == "auto" else float(text)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--log", choices=sorted(LOGS), default="intel")
-    ap.add_argument("--odom-time-offset", type=float, default=0.0,
-                    help="input.odom_time_offset in s (FR079: -0.14, see odom_lag.py)")
+    ap.add_argument("--odom-time-offset", type=_offset, default="auto",
+                    help="input.odom_time_offset: seconds, or 'auto' (estimated from the "
+                         "scans; see odom_lag.py)")
     args = ap.parse_args()
     cfg = RunConfig()
     cfg.input.odom_time_offset = args.odom_time_offset
@@ -73,6 +78,8 @@ def main() -> None:
         r = relations_error(times, poses, read_relations(rel))
     print(f"{args.log}: {m['scans']} scans, {m['keyframes']} keyframes, "
           f"{m['loop_closures']} loop closures; conversion {t_convert:.1f} s")
+    print(f"odometry time offset {m['odom_time_offset_s']:+.3f} s "
+          f"({args.odom_time_offset}); odometry repairs {m['repaired'] or 'none'}")
     print(f"replay {wall:.1f} s for a {duration:.0f} s recording: {duration / wall:.1f}x real time")
     for stage, sec in sorted(m["stage_s"].items(), key=lambda kv: -kv[1]):
         print(f"  {stage:<22s} {sec:7.1f} s")
@@ -83,7 +90,8 @@ def main() -> None:
           f"Gaussian inputs {adapt['gaussian_s']:.1f} s, point inputs {adapt['points_s']:.1f} s "
           f"(ratio {adapt['gaussian_s'] / adapt['points_s']:.1f}); marginals "
           f"{adapt['marginals_s']:.1f} s")
-    suffix = f"_offset{args.odom_time_offset:+.2f}" if args.odom_time_offset else ""
+    suffix = ("" if args.odom_time_offset == "auto"
+              else f"_offset{float(args.odom_time_offset):+.2f}")
     save_result(f"bench_replay_{args.log}{suffix}",
                 {"odom_time_offset": args.odom_time_offset, "wall_s": wall,
                  "recording_s": duration, "metrics": m, "relations": r,

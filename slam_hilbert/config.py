@@ -97,7 +97,8 @@ class InputConfig:
     odom_topic: str | None = None
     reorder_window: int = 256
     max_odom_gap: float = 5.0
-    odom_time_offset: float = 0.0  # s added to scan stamps to look up odometry
+    odom_time_offset: float | str = "auto"  # s added to scan stamps for odometry, or "auto"
+    odom_repair_reversing: bool = True  # re-sign forward steps reported with negative speed
 
 
 @dataclass

@@ -65,3 +65,28 @@ def relations_error(times: np.ndarray, poses: np.ndarray, relations: np.ndarray,
             "trans_sq_mean_m2": float((trans**2).mean()),
             "rot_sq_mean_deg2": float((rot**2).mean()),
             "count": int(ok.sum()), "left_out": int((~ok).sum())}
+
+
+def odometry_offset_errors(relations: np.ndarray, odom_times: np.ndarray,
+                           odom_poses: np.ndarray, offsets: np.ndarray,
+                           max_span: float = 3.0) -> np.ndarray:
+    """Mean rotational error (deg) of odometry alone on the relations shorter than
+    ``max_span`` s, with odometry looked up at the relation stamps + each offset (s).
+
+    Over short spans odometry drift is small, so a laser/odometry clock offset dominates
+    the error in turns: the minimum over ``offsets`` is the offset the relations support.
+    """
+    from .geometry import between, interpolate_poses
+
+    rel = np.asarray(relations, dtype=np.float64)
+    ot = np.asarray(odom_times, dtype=np.float64)
+    r = rel[(rel[:, 1] - rel[:, 0] < max_span) & (rel[:, 0] > ot[0] + 1)
+            & (rel[:, 1] < ot[-1] - 1)]
+    if not len(r):
+        raise InputError(f"no relation shorter than {max_span} s inside the odometry track")
+    out = []
+    for off in np.asarray(offsets, dtype=np.float64):
+        e = between(r[:, 2:5], between(interpolate_poses(r[:, 0] + off, ot, odom_poses),
+                                       interpolate_poses(r[:, 1] + off, ot, odom_poses)))
+        out.append(float(np.degrees(np.abs(e[:, 2])).mean()))
+    return np.asarray(out)

@@ -27,6 +27,7 @@ from .io.mcap_log import ReadStats, ScanRecord, index_log, read_log, read_world
 from .io.tum import write_tum
 from .render import rasterize, save_png
 from .sim import World
+from .slam.odom_lag import estimate_odom_time_offset
 
 log = logging.getLogger(__name__)
 
@@ -58,15 +59,18 @@ def run_replay(log_path: str | Path, out_dir: str | Path, cfg: RunConfig,
     (out / "config.toml").write_text(to_toml(cfg.to_dict()))
     t_start = time.perf_counter()
     stats = ReadStats()
-    idx = index_log(log_path, cfg.input.scan_topic, cfg.input.odom_topic, stats)
+    idx = index_log(log_path, cfg.input.scan_topic, cfg.input.odom_topic, stats,
+                    repair_reversing=cfg.input.odom_repair_reversing)
     backend = MappingBackend(cfg, make_map(cfg))
     t_io = time.perf_counter() - t_start
+    t = time.perf_counter()
+    offset = resolve_odom_time_offset(log_path, idx, cfg)
+    t_offset = time.perf_counter() - t
     try:
         t = time.perf_counter()
         for i, rec in enumerate(read_log(log_path, reorder_window=cfg.input.reorder_window,
                                          max_odom_gap=cfg.input.max_odom_gap, stats=stats,
-                                         index=idx,
-                                         odom_time_offset=cfg.input.odom_time_offset)):
+                                         index=idx, odom_time_offset=offset)):
             backend.step(rec)
             if progress:
                 progress(i + 1, stats.scans)
@@ -79,22 +83,44 @@ def run_replay(log_path: str | Path, out_dir: str | Path, cfg: RunConfig,
     finally:
         stage = dict(backend.timing)
         stage["io"] = t_io + max(0.0, t_loop - sum(backend.timing.values()))
+        stage["odometry offset estimate"] = t_offset
         metrics = _write_outputs(out, backend, idx, stats, cfg, time.perf_counter() - t_start,
-                                 stage)
+                                 stage, {"odom_time_offset_s": offset})
     if on_finish:
         on_finish(backend)
     return metrics
 
 
+def resolve_odom_time_offset(log_path: str | Path, idx, cfg: RunConfig) -> float:
+    """``input.odom_time_offset`` in seconds: the configured number, or with ``"auto"`` the
+    estimate from the log's own scans (``slam.odom_lag``), zero when it is not reliable."""
+    value = cfg.input.odom_time_offset
+    if not isinstance(value, str):
+        return float(value)
+    if value != "auto":
+        raise ConfigError(f"input.odom_time_offset must be seconds or 'auto', not {value!r}")
+    records = read_log(log_path, reorder_window=cfg.input.reorder_window,
+                       max_odom_gap=cfg.input.max_odom_gap, index=idx)
+    est = estimate_odom_time_offset(records, idx.odom_times, idx.odom_poses)
+    if not est.reliable:
+        log.info("odometry time offset: no clear estimate from %d scan pairs; using 0 s",
+                 est.pairs)
+        return 0.0
+    log.info("odometry time offset: %+.3f s (from %d scan pairs in turns)", est.offset,
+             est.pairs)
+    return est.offset
+
+
 def _write_outputs(out: Path, backend: MappingBackend, idx, stats, cfg: RunConfig,
-                   wall: float, stage: dict) -> dict:
+                   wall: float, stage: dict, extra: dict) -> dict:
     times, poses = backend.trajectory()
     kposes = backend.keyframe_poses()
     keyscans = [kf.record for kf in backend.keyframes]
     metrics: dict = {"scans": int(stats.scans), "keyframes": len(backend.keyframes),
                      "loop_closures": len(backend.closures),
                      "samples": int(sum(len(kf.samples) for kf in backend.keyframes)),
-                     "skipped": dict(stats.skipped), "log_truncated": stats.truncated,
+                     "skipped": dict(stats.skipped), "repaired": dict(stats.repaired),
+                     "log_truncated": stats.truncated,
                      "poses": cfg.poses, "slam_counts": dict(backend.counts),
                      "stage_s": {k: round(v, 3) for k, v in stage.items()},
                      "map_train_s": round(stage.get("mapping", 0.0), 3),
@@ -130,6 +156,7 @@ def _write_outputs(out: Path, backend: MappingBackend, idx, stats, cfg: RunConfi
                 fw.transform(t, "base_link", rec.scan.frame_id or "laser", rec.mount)
                 fw.scan(t, rec.scan.ranges, rec.scan.angle_min, rec.scan.angle_increment,
                         rec.scan.frame_id or "laser")
+    metrics.update(extra)
     metrics["wall_time_s"] = round(wall, 3)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics

@@ -50,6 +50,7 @@ class CarmenLog:
     scans: list[CarmenScan] = field(default_factory=list)
     odom_times: np.ndarray = field(default_factory=lambda: np.empty(0))
     odom_poses: np.ndarray = field(default_factory=lambda: np.empty((0, 3)))
+    odom_velocities: np.ndarray = field(default_factory=lambda: np.empty((0, 2)))  # tv, rv
     params: dict[str, str] = field(default_factory=dict)
     skipped: Counter = field(default_factory=Counter)
 
@@ -92,6 +93,7 @@ def read_carmen(path: str | Path, max_range: float | None = None) -> CarmenLog:
     out = CarmenLog(path)
     odom_t: list[float] = []
     odom_p: list[tuple[float, float, float]] = []
+    odom_v: list[tuple[float, float]] = []
     pending: list[tuple[int, list[str], str]] = []
     try:
         with open_text(path) as fh:
@@ -108,9 +110,10 @@ def read_carmen(path: str | Path, max_range: float | None = None) -> CarmenLog:
                         raise LogFormatError(
                             f"{path}:{lineno}: ODOM needs x y theta tv rv accel ipc_timestamp"
                         )
-                    v = _floats(tok[1:4] + tok[7:8], path, lineno, "ODOM")
+                    v = _floats(tok[1:6] + tok[7:8], path, lineno, "ODOM")
                     odom_p.append((v[0], v[1], v[2]))
-                    odom_t.append(v[3])
+                    odom_v.append((v[3], v[4]))
+                    odom_t.append(v[5])
                 elif kind in ("FLASER", "RLASER", "ROBOTLASER1"):
                     pending.append((lineno, tok, kind))
                 else:
@@ -124,6 +127,7 @@ def read_carmen(path: str | Path, max_range: float | None = None) -> CarmenLog:
         out.scans.append(_parse_laser(tok, kind, path, lineno, mr))
     out.odom_times = np.asarray(odom_t, dtype=np.float64)
     out.odom_poses = np.asarray(odom_p, dtype=np.float64).reshape(-1, 3)
+    out.odom_velocities = np.asarray(odom_v, dtype=np.float64).reshape(-1, 2)
     if out.skipped:
         log.info("%s: skipped message types %s", path, dict(out.skipped))
     return out

@@ -50,8 +50,9 @@ def carmen_to_mcap(src: str | Path, out: str | Path, pose_source: str = "auto",
         w.write_mount(float(stamps.min()), mount)
         w.write_metadata("slam_hilbert.carmen", {"source": str(src), "pose_source": pose_source})
         if pose_source == "odom":
-            for t, p in zip(lg.odom_times, lg.odom_poses, strict=True):
-                w.write_odometry(float(t), p)
+            for t, p, v in zip(lg.odom_times, lg.odom_poses, lg.odom_velocities,
+                               strict=True):
+                w.write_odometry(float(t), p, velocity=(float(v[0]), float(v[1])))
         for s, t in zip(lg.scans, stamps, strict=True):
             if pose_source == "laser":
                 w.write_odometry(float(t), compose(s.laser_pose, unmount))

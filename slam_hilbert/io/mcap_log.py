@@ -26,6 +26,7 @@ from ..errors import LogFormatError, TopicError
 from ..geometry import wrap_angle
 from ..scan import LaserScan
 from .files import McapFile, read_magic
+from .odometry import resign_reversing
 from .ros2_msgs import (
     LASER_SCAN,
     MSGDEFS,
@@ -119,11 +120,13 @@ class ReadStats:
 
     scans: int = 0
     skipped: Counter = field(default_factory=Counter)
+    repaired: Counter = field(default_factory=Counter)
     truncated: bool = False
 
     def summary(self) -> str:
         parts = [f"{self.scans} scans"]
         parts += [f"{n} skipped ({why})" for why, n in sorted(self.skipped.items())]
+        parts += [f"{n} repaired ({why})" for why, n in sorted(self.repaired.items())]
         if self.truncated:
             parts.append("file ends early")
         return ", ".join(parts)
@@ -239,8 +242,13 @@ class LogIndex:
 
 
 def index_log(path: str | Path, scan_topic: str | None = None,
-              odom_topic: str | None = None, stats: ReadStats | None = None) -> LogIndex:
-    """First pass: choose topics and load the (small) odometry, TF and ground-truth tracks."""
+              odom_topic: str | None = None, stats: ReadStats | None = None,
+              repair_reversing: bool = True) -> LogIndex:
+    """First pass: choose topics and load the (small) odometry, TF and ground-truth tracks.
+
+    With ``repair_reversing``, odometry steps that move forward while the message reports
+    a negative forward velocity are re-signed (``odometry.resign_reversing``), counted in
+    ``stats.repaired``."""
     path = Path(path)
     stats = stats if stats is not None else ReadStats()
     channels = list_channels(path)
@@ -261,9 +269,9 @@ def index_log(path: str | Path, scan_topic: str | None = None,
     for topic, data in _messages(path, wanted, stats):
         try:
             if topic in (odom_t, GROUND_TRUTH_TOPIC):
-                t, _, _, pose = decode_odometry(data, f"{path} {topic}")
+                t, _, _, pose, speed = decode_odometry(data, f"{path} {topic}")
                 if topic == odom_t:
-                    odom.append((t, *pose))
+                    odom.append((t, *pose, speed))
                 if topic == GROUND_TRUTH_TOPIC:
                     gt.append((t, *pose))
             elif topic == "/tf_static":
@@ -273,15 +281,22 @@ def index_log(path: str | Path, scan_topic: str | None = None,
             elif topic == "/tf":
                 for t, parent, child, pose in decode_tf(data, f"{path} {topic}"):
                     if parent == "odom" and child == "base_link":
-                        tf.append((t, *pose))
+                        tf.append((t, *pose, 0.0))
         except LogFormatError as exc:
             stats.skipped["undecodable odometry/tf"] += 1
             log.debug("%s", exc)
     attachments = _attachments(path)
-    track = np.asarray(odom if odom_t else tf, dtype=np.float64).reshape(-1, 4)
+    track = np.asarray(odom if odom_t else tf, dtype=np.float64).reshape(-1, 5)
     if len(track) == 0:
         raise TopicError(f"{path}: no odometry messages on {odom_t or '/tf odom→base_link'}")
-    times, poses = _sorted_track(track, stats, "odometry")
+    times, columns = _sorted_track(track, stats, "odometry")
+    poses = columns[:, :3]
+    if repair_reversing:
+        poses, n = resign_reversing(poses, columns[:, 3])
+        if n:
+            stats.repaired["odometry steps moving forward while reversing"] += n
+            log.warning("%s: %d odometry steps advance while the velocity is negative "
+                        "(a driver integrating |v|); re-signed them", path, n)
     gtrack = np.asarray(gt, dtype=np.float64).reshape(-1, 4)
     gtimes, gposes = _sorted_track(gtrack, stats, "ground truth")
     return LogIndex(path, scan_t, odom_t or "/tf", times, poses, np.asarray(mount, float),

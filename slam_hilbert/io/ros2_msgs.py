@@ -203,10 +203,14 @@ def encode_odometry(stamp: float, frame_id: str, child_frame_id: str, pose: np.n
 _U32 = struct.Struct("<I")
 _STAMP = struct.Struct("<iI")
 _POSE7 = struct.Struct("<7d")
+_F64 = struct.Struct("<d")
+_TWIST_OFFSET = 8 * (7 + 36)  # Pose (7 doubles), then its 6x6 covariance
 
 
-def decode_odometry(data: bytes, what: str = "Odometry") -> tuple[float, str, str, np.ndarray]:
-    """(stamp, frame_id, child_frame_id, pose (x, y, yaw)); offsets computed directly."""
+def decode_odometry(data: bytes, what: str = "Odometry"
+                    ) -> tuple[float, str, str, np.ndarray, float]:
+    """(stamp, frame_id, child_frame_id, pose (x, y, yaw), forward velocity m/s);
+    offsets computed directly."""
     try:
         if data[1] != 1:
             raise LogFormatError(f"{what}: not little-endian CDR")
@@ -220,11 +224,12 @@ def decode_odometry(data: bytes, what: str = "Odometry") -> tuple[float, str, st
         off += 4 + n2
         off += (-(off - 4)) % 8
         x, y, _z, qx, qy, qz, qw = _POSE7.unpack_from(data, off)
+        (vx,) = _F64.unpack_from(data, off + _TWIST_OFFSET)  # after pose and its covariance
     except (struct.error, IndexError) as exc:
         raise LogFormatError(f"{what}: message is truncated") from exc
     stamp = sec + nsec * 1e-9
     yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-    return stamp, frame, child, np.array([x, y, yaw])
+    return stamp, frame, child, np.array([x, y, yaw]), vx
 
 
 def encode_tf(transforms: list[tuple[float, str, str, np.ndarray]]) -> bytes:
