@@ -48,6 +48,13 @@ def test_offset_recovers_a_known_odometry_shift(sim_log, tmp_path, shift):
     assert resolve_odom_time_offset(log, idx, RunConfig()) == est.offset  # "auto" default
 
 
+def test_too_few_turns_give_no_estimate(sim_log):
+    idx = index_log(sim_log)
+    few = list(read_log(sim_log, index=idx))[:25]  # fewer pairs than min_pairs
+    est = estimate_odom_time_offset(few, idx.odom_times, idx.odom_poses)
+    assert not est.reliable and est.pairs < 30
+
+
 def test_offset_setting_is_seconds_or_auto(sim_log):
     cfg = RunConfig()
     cfg.input.odom_time_offset = -0.05

@@ -143,3 +143,22 @@ def test_ate_alignment_removes_a_rigid_offset():
     gt = np.column_stack([np.cos(t), np.sin(t), t])
     moved = compose(np.array([3.0, -1.0, 0.7]), gt)
     assert ate_rms(t, moved, t, gt) < 1e-9
+
+
+@pytest.mark.realdata
+@pytest.mark.slow
+@pytest.mark.parametrize("name,target_m", [("fr079/fr079", 0.06), ("intel/intel", 0.035)])
+def test_raw_public_logs_meet_the_relations_targets(shared_data, tmp_path, name, target_m):
+    """Raw CARMEN log → MCAP → replay with defaults, scored by the published relations
+    (Kümmerle 2009): translational mean within target, rotational mean ≤ 1.5°."""
+    from slam_hilbert.io.carmen import read_relations
+    from slam_hilbert.io.convert import carmen_to_mcap
+    from slam_hilbert.io.tum import read_tum
+
+    log = tmp_path / "log.mcap"
+    carmen_to_mcap(shared_data / f"{name}.clf.bz2", log)
+    m = run_replay(log, tmp_path / "run", RunConfig())
+    times, poses = read_tum(tmp_path / "run" / "trajectory.tum")
+    r = relations_error(times, poses, read_relations(shared_data / f"{name}.relations"))
+    assert r["left_out"] == 0 and m["loop_closures"] > 50
+    assert r["trans_mean_m"] <= target_m and r["rot_mean_deg"] <= 1.5

@@ -43,9 +43,11 @@ def estimate_odom_time_offset(records: Iterable[ScanRecord], odom_times: np.ndar
     ``records``: scans in stamp order with the odometry looked up at offset zero;
     ``odom_times`` / ``odom_poses``: the odometry track (s; x, y, θ). Candidate offsets
     span ±``max_offset`` s in ``step``; a pair counts when the odometry turns by at least
-    ``min_turn`` rad between its scans. At most ``max_pairs`` pairs (evenly spread) are
-    matched. The estimate is ``reliable`` with at least ``min_pairs`` matched pairs and a
-    clear minimum: its cost below 80 % of the median cost over the candidates.
+    ``min_turn`` rad between its scans. The estimate is the best candidate: ``step`` is
+    its resolution (on logs without an offset, sub-step refinement only adds noise). At
+    most ``max_pairs`` pairs (evenly spread) are matched. It is ``reliable`` with at least
+    ``min_pairs`` matched pairs and a clear minimum: a cost below 80 % of the median cost
+    over the candidates.
     """
     offsets = np.round(np.arange(-max_offset, max_offset + 1e-9, step), 6)
     stamps, clouds = [], []
@@ -78,14 +80,9 @@ def estimate_odom_time_offset(records: Iterable[ScanRecord], odom_times: np.ndar
     diff = np.degrees(np.abs(wrap_angle(turn[:, used] - np.asarray(measured)[None, :])))
     cost = np.minimum(diff, clip_deg).mean(1)
     best = int(np.argmin(cost))
-    offset = float(offsets[best])
-    if 0 < best < len(offsets) - 1:  # parabola through the minimum and its neighbours
-        c0, c1, c2 = cost[best - 1 : best + 2]
-        den = c0 - 2 * c1 + c2
-        if den > 0:
-            offset += float(np.clip(0.5 * (c0 - c2) / den, -0.5, 0.5)) * step
+    offset = float(offsets[best])  # to the grid: finer steps are below what pairs resolve
     reliable = len(used) >= min_pairs and cost[best] < 0.8 * float(np.median(cost))
-    return OffsetEstimate(round(offset, 4), offsets, cost, len(used), bool(reliable))
+    return OffsetEstimate(offset, offsets, cost, len(used), bool(reliable))
 
 
 def _odometry_rotation(t1: np.ndarray, t2: np.ndarray, times: np.ndarray,
