@@ -1,10 +1,11 @@
-"""Replay benchmark: the full Intel log through SLAM + online mapping, per stage.
+"""Replay benchmark: a full raw log (Intel, or FR079) through SLAM + online mapping, per stage.
 
     python experiments/bench_replay.py [--log intel|fr079]
 
 Converts the raw CARMEN log to MCAP, replays it with the default configuration, and
-prints wall time against the recording's length, the per-stage breakdown (I/O, scan
-matching, graph + loop closure, mapping) and the relations error. Then times one
+prints wall time against the recording's length, the per-stage breakdown (disjoint:
+I/O, tracking of non-keyframe scans, keyframe matching, loop verification, graph
+updates, mapping, adaptation, offset estimate) and the relations error. Then times one
 adaptation pass over all keyframes at their final poses: point inputs (the baseline)
 and Gaussian inputs from the marginal covariances (the loop-closure adaptation).
 """
@@ -83,7 +84,6 @@ def main() -> None:
     print(f"replay {wall:.1f} s for a {duration:.0f} s recording: {duration / wall:.1f}x real time")
     for stage, sec in sorted(m["stage_s"].items(), key=lambda kv: -kv[1]):
         print(f"  {stage:<22s} {sec:7.1f} s")
-    print("  (graph+matching contains matching and loop verification)")
     print(f"relations ({r['count']}): {r['trans_mean_m']:.4f} ± {r['trans_std_m']:.4f} m, "
           f"{r['rot_mean_deg']:.3f} ± {r['rot_std_deg']:.3f} deg")
     print(f"one adaptation pass over all {adapt['keyframes']} keyframes: "

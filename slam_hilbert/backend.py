@@ -140,9 +140,11 @@ class MappingBackend:
             self._given.append(rec.odom_pose.copy())
         else:
             t0 = time.perf_counter()
+            matched = self.timing["keyframe matching"] + self.timing["loop verification"]
             self._add_to_graph(k, kf)
             closures = self._search_loops(k) if len(pts) else []
-            self.timing["graph+matching"] += time.perf_counter() - t0
+            matched = self.timing["keyframe matching"] + self.timing["loop verification"] - matched
+            self.timing["graph"] += time.perf_counter() - t0 - matched
         self._train(k)
         if closures and self.cfg.map.adapt == "passes":
             self.adapt(self.cfg.map.adapt_passes)
@@ -150,7 +152,8 @@ class MappingBackend:
 
     def _track(self, rec: ScanRecord, k: int, delta: np.ndarray) -> np.ndarray:
         """Pose of a scan between keyframes relative to keyframe ``k``: matched against the
-        local map when the fit is good, else the odometry increment ``delta``."""
+        local map (the same ICP + search as keyframes) when the match converges on more
+        than ``match_min_inliers`` of the scan, else the odometry increment ``delta``."""
         t0 = time.perf_counter()
         if self._tracking_map is None or self._tracking_map[0] != k:
             g = self.graph
@@ -161,12 +164,29 @@ class MappingBackend:
         pts = transform_points(rec.mount, rec.scan.endpoints())
         if target is not None and len(pts) >= 30:
             kp = self.graph.pose(k)
-            res = icp(pts, target, compose(kp, delta), max_distance=0.3)
-            if _good_fit(res, self.cfg.slam):
+            res = self._match(pts, target, compose(kp, delta), 0.3, "tracking searches")
+            if res.converged and res.inlier_fraction > self.cfg.slam.match_min_inliers:
                 delta = between(kp, res.pose)
                 self.counts["tracked scans"] += 1
-        self.timing["matching"] += time.perf_counter() - t0
+        self.timing["tracking"] += time.perf_counter() - t0
         return delta
+
+    def _match(self, points: np.ndarray, target: PointMap, guess: np.ndarray,
+               max_distance: float, counter: str):
+        """ICP from the odometry guess; when the fit is poor (odometry priors can be
+        degrees off in fast turns, or slip), a coarse correlative search then ICP again,
+        keeping whichever fit explains more of the scan."""
+        s = self.cfg.slam
+        res = icp(points, target, guess, max_distance=max_distance)
+        if s.front_search_xy > 0 and not _good_fit(res, s):
+            start, _ = correlative_match(points, target.points, guess, s.front_search_xy,
+                                         s.front_search_theta, coarse=0.05, fine=None)
+            alt = icp(points, target, start, max_distance=max_distance)
+            self.counts[counter] += 1
+            if alt.converged and (alt.inlier_fraction, -alt.rms) > (res.inlier_fraction,
+                                                                    -res.rms):
+                res = alt
+        return res
 
     def _odometry_cov(self, d: np.ndarray) -> np.ndarray:
         s = self.cfg.slam
@@ -191,20 +211,10 @@ class MappingBackend:
         local = self._points_in_map(range(lo, k), g.poses())
         t0 = time.perf_counter()
         if len(local) >= 30 and len(kf.points) >= 30:
-            target = PointMap(local)
-            res = icp(kf.points, target, guess, max_distance=s.icp_max_distance)
-            if s.front_search_xy > 0 and not _good_fit(res, s):
-                # odometry priors can be degrees off in fast turns: search, then refine,
-                # and keep whichever fit explains more of the scan
-                start, _ = correlative_match(kf.points, local, guess, s.front_search_xy,
-                                             s.front_search_theta, coarse=0.05, fine=None)
-                alt = icp(kf.points, target, start, max_distance=s.icp_max_distance)
-                self.counts["front-end searches"] += 1
-                if alt.converged and (alt.inlier_fraction, -alt.rms) > (res.inlier_fraction,
-                                                                        -res.rms):
-                    res = alt
-            self.timing["matching"] += time.perf_counter() - t0
-            if res.converged and res.inlier_fraction > 0.5:
+            res = self._match(kf.points, PointMap(local), guess, s.icp_max_distance,
+                              "front-end searches")
+            self.timing["keyframe matching"] += time.perf_counter() - t0
+            if res.converged and res.inlier_fraction > s.match_min_inliers:
                 # a degenerate match still fixes the directions it constrains; its
                 # covariance hands the others (along a corridor) to odometry
                 meas = between(g.pose(k - 1), res.pose)

@@ -67,6 +67,7 @@ class SlamConfig:
     track_scans: bool = True  # match scans between keyframes too (trajectory.tum)
     front_min_inliers: float = 0.85  # ICP fits below this (or above the rms) get the search
     front_max_rms: float = 0.03
+    match_min_inliers: float = 0.5  # a converged match on more of the scan is used
     odom_trans_noise: float = 0.1  # sigma per metre travelled
     odom_rot_noise: float = 0.1  # sigma per radian turned
     odom_min_sigma_xy: float = 0.02
