@@ -64,8 +64,12 @@ def _summary(metrics: dict, out: str) -> str:
         if auc is not None else "AUC / trajectory error: the log has no ground-truth world",
         f"wall time {metrics['wall_time_s']:.2f} s (map training {metrics['map_train_s']:.2f} s)",
     ]
-    if metrics.get("skipped"):
-        lines.append(f"skipped: {metrics['skipped']}")
+    if metrics.get("odom_time_offset_s"):
+        lines.append(f"odometry looked up {metrics['odom_time_offset_s']:+.3f} s from the "
+                     "scan stamps ([input] odom_time_offset)")
+    for what in ("skipped", "repaired"):
+        if metrics.get(what):
+            lines.append(f"{what}: {metrics[what]}")
     lines.append(f"outputs in {out}/")
     return "\n".join(lines)
 

@@ -3,6 +3,8 @@ relations of the real logs."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -10,7 +12,13 @@ from slam_hilbert.config import RunConfig
 from slam_hilbert.errors import ConfigError
 from slam_hilbert.io.carmen import read_relations
 from slam_hilbert.io.convert import carmen_to_mcap
-from slam_hilbert.io.mcap_log import LogWriter, index_log, read_log
+from slam_hilbert.io.mcap_log import (
+    GROUND_TRUTH_TOPIC,
+    WORLD_ATTACHMENT,
+    LogWriter,
+    index_log,
+    read_log,
+)
 from slam_hilbert.metrics import odometry_offset_errors
 from slam_hilbert.replay import resolve_odom_time_offset
 from slam_hilbert.sim import SimConfig, simulate
@@ -18,10 +26,14 @@ from slam_hilbert.slam.odom_lag import estimate_odom_time_offset
 
 
 def _shift_odometry(src, dst, shift: float) -> None:
-    """Copy a log with every odometry message stamped ``shift`` s late."""
+    """Copy a simulated log with every odometry message stamped ``shift`` s late (scans,
+    ground truth and the world unchanged)."""
     idx = index_log(src)
     with LogWriter(dst) as w:
         w.write_mount(idx.odom_times[0], idx.mount)
+        w.write_attachment(WORLD_ATTACHMENT, idx.attachments[WORLD_ATTACHMENT])
+        for t, p in zip(idx.ground_truth_times, idx.ground_truth_poses, strict=True):
+            w.write_odometry(t, p, topic=GROUND_TRUTH_TOPIC, frame_id="map")
         for t, p in zip(idx.odom_times, idx.odom_poses, strict=True):
             w.write_odometry(t + shift, p)
         for rec in read_log(src, index=idx):
@@ -78,3 +90,27 @@ def test_offset_matches_the_relations_on_real_logs(shared_data, tmp_path, name):
                                  idx.odom_times, idx.odom_poses, offsets)
     assert est.reliable
     assert est.offset == pytest.approx(offsets[np.argmin(err)], abs=0.02)
+
+
+def test_replay_applies_and_reports_the_estimated_offset(sim_log, tmp_path, capsys):
+    """End to end through the command line: a log whose odometry runs 0.12 s late maps
+    as the original does (ATE and AUC against the simulator's truth) with the default
+    "auto"; forced to zero, the map lands off the true world (the first keyframe is
+    anchored at the odometry pose of 0.12 s earlier)."""
+    from slam_hilbert.cli import main
+
+    log = tmp_path / "late.mcap"
+    _shift_odometry(sim_log, log, 0.12)
+    assert main(["replay", str(log), "--out", str(tmp_path / "auto")]) == 0
+    assert "+0.120 s" in capsys.readouterr().out
+    zero_cfg = tmp_path / "zero.toml"
+    zero_cfg.write_text("[input]\nodom_time_offset = 0.0\n")
+    assert main(["replay", str(log), "--out", str(tmp_path / "zero"),
+                 "--config", str(zero_cfg)]) == 0
+    assert main(["replay", str(sim_log), "--out", str(tmp_path / "orig")]) == 0
+    auto, zero, orig = (json.loads((tmp_path / d / "metrics.json").read_text())
+                        for d in ("auto", "zero", "orig"))
+    assert auto["odom_time_offset_s"] == pytest.approx(0.12)
+    assert auto["ate_rms_m"] == pytest.approx(orig["ate_rms_m"], abs=1e-3)
+    assert auto["auc"] == pytest.approx(orig["auc"], abs=1e-3) and auto["auc"] > 0.99
+    assert zero["auc"] < auto["auc"] - 0.05
