@@ -22,7 +22,7 @@ from slam_hilbert.io.mcap_log import (
 from slam_hilbert.metrics import odometry_offset_errors
 from slam_hilbert.replay import resolve_odom_time_offset
 from slam_hilbert.sim import SimConfig, simulate
-from slam_hilbert.slam.odom_lag import estimate_odom_time_offset
+from slam_hilbert.slam.odom_lag import _PairPicker, estimate_odom_time_offset
 
 
 def _shift_odometry(src, dst, shift: float) -> None:
@@ -58,6 +58,30 @@ def test_offset_recovers_a_known_odometry_shift(sim_log, tmp_path, shift):
     assert est.reliable and est.pairs >= 30
     assert est.offset == pytest.approx(shift, abs=0.02)
     assert resolve_odom_time_offset(log, idx, RunConfig()) == est.offset  # "auto" default
+
+
+def test_fast_laser_pairs_scans_far_enough_apart(tmp_path):
+    """At 40 Hz consecutive scans turn by well under the 2° a pair needs; pairing each
+    scan with the first one 0.15 s later still recovers the shift."""
+    src, log = tmp_path / "fast.mcap", tmp_path / "fast_late.mcap"
+    simulate(src, SimConfig(seed=6, duration=40.0, scan_rate=40.0, odom_rate=50.0))
+    _shift_odometry(src, log, -0.08)
+    idx = index_log(log)
+    est = estimate_odom_time_offset(read_log(log, index=idx), idx.odom_times, idx.odom_poses)
+    assert est.reliable and est.offset == pytest.approx(-0.08, abs=0.02)
+
+
+def test_pair_picker_stays_bounded_and_spread():
+    times = np.linspace(0.0, 1000.0, 2001)
+    poses = np.column_stack([np.zeros_like(times), np.zeros_like(times), 0.5 * times])
+    picker = _PairPicker(np.array([0.0]), times, poses, np.radians(2.0), max_pairs=50)
+    cloud = np.zeros((1, 2))
+    for t in np.arange(0.0, 999.0, 0.2):  # 4,995 pairs, all turning (0.1 rad each)
+        picker.offer(t, t + 0.2, cloud, cloud)
+        assert len(picker.kept) <= 101
+    pairs = picker.pairs()
+    t1 = np.array([p[0] for p in pairs])
+    assert len(pairs) == 50 and t1.min() < 50.0 and t1.max() > 900.0
 
 
 def test_too_few_turns_give_no_estimate(sim_log):

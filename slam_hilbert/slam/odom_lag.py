@@ -10,6 +10,7 @@ best with the matched rotations (a robust mean of the absolute differences).
 from __future__ import annotations
 
 import logging
+from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -35,54 +36,96 @@ class OffsetEstimate:
 
 def estimate_odom_time_offset(records: Iterable[ScanRecord], odom_times: np.ndarray,
                               odom_poses: np.ndarray, max_offset: float = 0.3,
-                              step: float = 0.01, min_turn: float = np.radians(2.0),
-                              max_pairs: int = 400, min_pairs: int = 30,
-                              clip_deg: float = 3.0) -> OffsetEstimate:
-    """Estimate the odometry time offset from consecutive scan pairs taken in turns.
+                              step: float = 0.01, min_gap: float = 0.15,
+                              min_turn: float = np.radians(2.0), max_pairs: int = 400,
+                              min_pairs: int = 30, clip_deg: float = 3.0) -> OffsetEstimate:
+    """Estimate the odometry time offset from scan pairs taken in turns.
 
     ``records``: scans in stamp order with the odometry looked up at offset zero;
-    ``odom_times`` / ``odom_poses``: the odometry track (s; x, y, θ). Candidate offsets
-    span ±``max_offset`` s in ``step``; a pair counts when the odometry turns by at least
-    ``min_turn`` rad between its scans. The estimate is the best candidate: ``step`` is
-    its resolution (on logs without an offset, sub-step refinement only adds noise). At
-    most ``max_pairs`` pairs (evenly spread) are matched. It is ``reliable`` with at least
-    ``min_pairs`` matched pairs and a clear minimum: a cost below 80 % of the median cost
-    over the candidates.
+    ``odom_times`` / ``odom_poses``: the odometry track (s; x, y, θ). Each scan is paired
+    with the first scan at least ``min_gap`` s later (so fast lasers give pairs as wide as
+    slow ones); a pair counts when the odometry turns by at least ``min_turn`` rad between
+    its scans at some candidate offset (±``max_offset`` s in ``step``). At most
+    ``max_pairs`` of them, spread evenly over the log, are matched; memory stays bounded
+    on long logs (the kept pairs are thinned by halves as the log goes on). The estimate
+    is the best candidate: ``step`` is its resolution (on logs without an offset,
+    sub-step refinement only adds noise). It is ``reliable`` with at least ``min_pairs``
+    matched pairs and a clear minimum: a cost below 80 % of the median cost over the
+    candidates.
     """
     offsets = np.round(np.arange(-max_offset, max_offset + 1e-9, step), 6)
-    stamps, clouds = [], []
+    picker = _PairPicker(offsets, odom_times, odom_poses, min_turn, max_pairs)
+    recent: deque[tuple[float, np.ndarray]] = deque()
     for rec in records:
-        stamps.append(rec.scan.stamp)
-        clouds.append(transform_points(rec.mount, rec.scan.endpoints()))
-    stamps_a = np.asarray(stamps)
-    zero = OffsetEstimate(0.0, offsets, np.zeros(len(offsets)), 0, False)
-    if len(stamps_a) < 2:
-        return zero
-    t1, t2 = stamps_a[:-1], stamps_a[1:]
-    turn = np.stack([_odometry_rotation(t1 + d, t2 + d, odom_times, odom_poses)
-                     for d in offsets])  # (offsets, pairs)
-    turning = np.flatnonzero(np.abs(turn).max(0) >= min_turn)
-    if len(turning) > max_pairs:
-        turning = turning[np.linspace(0, len(turning) - 1, max_pairs).astype(int)]
-    measured, used = [], []
-    for i in turning:
-        a, b = clouds[i], clouds[i + 1]
+        t, cloud = rec.scan.stamp, transform_points(rec.mount, rec.scan.endpoints())
+        while recent and recent[0][0] + min_gap <= t:
+            t0, c0 = recent.popleft()
+            picker.offer(t0, t, c0, cloud)
+        recent.append((t, cloud))
+    pairs = picker.pairs()
+    measured, turns = [], []
+    for t1, t2, a, b, turn in pairs:
         if len(a) < 30 or len(b) < 30:
             continue
-        guess = between(*interpolate_poses(np.array([t1[i], t2[i]]), odom_times, odom_poses))
+        guess = between(*interpolate_poses(np.array([t1, t2]), odom_times, odom_poses))
         res = icp(b, PointMap(a), guess, max_distance=0.3)
         if res.converged and not res.degenerate and res.inlier_fraction >= 0.8 \
                 and res.rms <= 0.03:
             measured.append(res.pose[2])
-            used.append(i)
-    if len(used) < 2:
-        return zero
-    diff = np.degrees(np.abs(wrap_angle(turn[:, used] - np.asarray(measured)[None, :])))
+            turns.append(turn)
+    if len(measured) < 2:
+        return OffsetEstimate(0.0, offsets, np.zeros(len(offsets)), len(measured), False)
+    diff = np.degrees(np.abs(wrap_angle(np.array(turns).T - np.asarray(measured)[None, :])))
     cost = np.minimum(diff, clip_deg).mean(1)
     best = int(np.argmin(cost))
-    offset = float(offsets[best])  # to the grid: finer steps are below what pairs resolve
-    reliable = len(used) >= min_pairs and cost[best] < 0.8 * float(np.median(cost))
-    return OffsetEstimate(offset, offsets, cost, len(used), bool(reliable))
+    reliable = len(measured) >= min_pairs and cost[best] < 0.8 * float(np.median(cost))
+    return OffsetEstimate(float(offsets[best]), offsets, cost, len(measured), bool(reliable))
+
+
+class _PairPicker:
+    """Keeps an evenly spread, bounded subset of the scan pairs taken in turns.
+
+    Pairs are judged in batches (the odometry's heading change at every candidate
+    offset, vectorised); every ``stride``-th turning pair is kept, and when more than
+    twice ``max_pairs`` are held, every other one is dropped and the stride doubles."""
+
+    def __init__(self, offsets: np.ndarray, times: np.ndarray, poses: np.ndarray,
+                 min_turn: float, max_pairs: int, batch: int = 512) -> None:
+        self.offsets, self.times, self.poses = offsets, times, poses
+        self.min_turn, self.max_pairs, self.batch = min_turn, max_pairs, batch
+        self.pending: list[tuple[float, float, np.ndarray, np.ndarray]] = []
+        self.kept: list[tuple] = []
+        self.stride, self.seen = 1, 0
+
+    def offer(self, t1: float, t2: float, a: np.ndarray, b: np.ndarray) -> None:
+        self.pending.append((t1, t2, a, b))
+        if len(self.pending) >= self.batch:
+            self._judge()
+
+    def _judge(self) -> None:
+        if not self.pending:
+            return
+        t1 = np.array([p[0] for p in self.pending])
+        t2 = np.array([p[1] for p in self.pending])
+        turn = np.stack([_odometry_rotation(t1 + d, t2 + d, self.times, self.poses)
+                         for d in self.offsets], axis=1)  # (pairs, offsets)
+        for i in np.flatnonzero(np.abs(turn).max(1) >= self.min_turn):
+            if self.seen % self.stride == 0:
+                self.kept.append((*self.pending[i], turn[i]))
+            self.seen += 1
+            if len(self.kept) > 2 * self.max_pairs:
+                self.kept = self.kept[::2]
+                self.stride *= 2
+        self.pending = []
+
+    def pairs(self) -> list[tuple]:
+        """The kept pairs ``(t1, t2, cloud1, cloud2, turn per offset)``, at most
+        ``max_pairs``, evenly spread."""
+        self._judge()
+        if len(self.kept) > self.max_pairs:
+            pick = np.linspace(0, len(self.kept) - 1, self.max_pairs).astype(int)
+            return [self.kept[i] for i in pick]
+        return self.kept
 
 
 def _odometry_rotation(t1: np.ndarray, t2: np.ndarray, times: np.ndarray,
