@@ -246,6 +246,12 @@ def test_reversing_odometry_is_re_signed_back_onto_the_true_path():
     same, n0 = resign_reversing(truth, v)  # a healthy track is left alone
     assert n0 == 0 and np.array_equal(same, truth)
     assert resign_reversing(buggy, np.zeros(len(v)))[1] == 0  # no velocities: no repair
+    # a twist filled in the odometry frame: forward along +x, backing up along -x, then
+    # forward along -x (heading π) — vx < 0 in the last two, a mix the |v| defect never gives
+    heading = np.r_[np.zeros(41), np.full(20, np.pi)]
+    v_world = np.r_[0.0, np.full(20, 0.5), np.full(40, -0.5)]
+    track = np.column_stack([np.cumsum(v_world * 0.1), np.zeros(61), heading])
+    assert resign_reversing(track, v_world)[1] == 0
 
 
 def test_carmen_velocities_reach_the_repair(tmp_path):
