@@ -29,7 +29,7 @@ from .slam.loop_closure import (
     verify,
 )
 from .slam.pose_graph import PoseGraph
-from .slam.scan_matching import PointMap, correlative_match, icp
+from .slam.scan_matching import MatchResult, PointMap, correlative_match, icp
 from .uncertainty import sample_covariances
 
 log = logging.getLogger(__name__)
@@ -140,15 +140,19 @@ class MappingBackend:
             self._given.append(rec.odom_pose.copy())
         else:
             t0 = time.perf_counter()
-            matched = self.timing["keyframe matching"] + self.timing["loop verification"]
+            matching = self._matching_time()
             self._add_to_graph(k, kf)
             closures = self._search_loops(k) if len(pts) else []
-            matched = self.timing["keyframe matching"] + self.timing["loop verification"] - matched
-            self.timing["graph"] += time.perf_counter() - t0 - matched
+            # graph work alone: matching and verification are timed as their own stages
+            self.timing["graph"] += time.perf_counter() - t0 - (self._matching_time()
+                                                                 - matching)
         self._train(k)
         if closures and self.cfg.map.adapt == "passes":
             self.adapt(self.cfg.map.adapt_passes)
         return StepResult(k, closures)
+
+    def _matching_time(self) -> float:
+        return self.timing["keyframe matching"] + self.timing["loop verification"]
 
     def _track(self, rec: ScanRecord, k: int, delta: np.ndarray) -> np.ndarray:
         """Pose of a scan between keyframes relative to keyframe ``k``: matched against the
@@ -172,7 +176,7 @@ class MappingBackend:
         return delta
 
     def _match(self, points: np.ndarray, target: PointMap, guess: np.ndarray,
-               max_distance: float, counter: str):
+               max_distance: float, counter: str) -> MatchResult:
         """ICP from the odometry guess; when the fit is poor (odometry priors can be
         degrees off in fast turns, or slip), a coarse correlative search then ICP again,
         keeping whichever fit explains more of the scan."""
