@@ -333,7 +333,7 @@ def read_log(path: str | Path, scan_topic: str | None = None, odom_topic: str | 
     """Stream the scans of an MCAP log in stamp order with their odometry poses.
 
     Odometry is interpolated at scan stamp + ``odom_time_offset`` seconds (for logs whose
-    odometry and laser clocks disagree; see ``estimate_odom_time_offset``).
+    odometry and laser clocks disagree; ``slam.odom_lag`` estimates it from the scans).
 
     Scans outside the odometry track, inside an odometry gap longer than ``max_odom_gap``
     seconds, older than the reorder window allows, or malformed are skipped and counted
