@@ -84,7 +84,7 @@ class MappingBackend:
         self.counts: Counter = Counter()
         self.timing: Counter = Counter()
         self._cooldown = 0
-        self._tracking_map: tuple[int, PointMap | None] | None = None
+        self._local: tuple[tuple[int, int], PointMap | None] | None = None
         self._trained_at: list[np.ndarray] = []  # pose each keyframe last trained the map at
 
     # ---- poses -----------------------------------------------------------------------
@@ -151,6 +151,17 @@ class MappingBackend:
             self.adapt(self.cfg.map.adapt_passes)
         return StepResult(k, closures)
 
+    def _local_map(self, last: int) -> PointMap | None:
+        """The returns of keyframes ``last - local_window + 1 … last`` at their current
+        poses (None below 30 points), cached until the graph changes: the scans tracked
+        after keyframe k and keyframe k + 1 itself are matched against the same map."""
+        key = (last, self.graph.revision)
+        if self._local is None or self._local[0] != key:
+            ids = range(max(0, last - self.cfg.slam.local_window + 1), last + 1)
+            pts = self._points_in_map(ids, self.graph.poses())
+            self._local = (key, PointMap(pts) if len(pts) >= 30 else None)
+        return self._local[1]
+
     def _matching_time(self) -> float:
         return self.timing["keyframe matching"] + self.timing["loop verification"]
 
@@ -159,12 +170,7 @@ class MappingBackend:
         local map (the same ICP + search as keyframes) when the match converges on more
         than ``match_min_inliers`` of the scan, else the odometry increment ``delta``."""
         t0 = time.perf_counter()
-        if self._tracking_map is None or self._tracking_map[0] != k:
-            g = self.graph
-            ids = range(max(0, k - self.cfg.slam.local_window + 1), k + 1)
-            pts = self._points_in_map(ids, g.poses())
-            self._tracking_map = (k, PointMap(pts) if len(pts) >= 30 else None)
-        target = self._tracking_map[1]
+        target = self._local_map(k)
         pts = transform_points(rec.mount, rec.scan.endpoints())
         if target is not None and len(pts) >= 30:
             kp = self.graph.pose(k)
@@ -211,11 +217,10 @@ class MappingBackend:
         guess = compose(g.pose(k - 1), d_odo)
         g.add_keyframe(k, guess)
         odo_cov = self._odometry_cov(d_odo)
-        lo = max(0, k - s.local_window)
-        local = self._points_in_map(range(lo, k), g.poses())
         t0 = time.perf_counter()
-        if len(local) >= 30 and len(kf.points) >= 30:
-            res = self._match(kf.points, PointMap(local), guess, s.icp_max_distance,
+        local = self._local_map(k - 1)
+        if local is not None and len(kf.points) >= 30:
+            res = self._match(kf.points, local, guess, s.icp_max_distance,
                               "front-end searches")
             self.timing["keyframe matching"] += time.perf_counter() - t0
             if res.converged and res.inlier_fraction > s.match_min_inliers:

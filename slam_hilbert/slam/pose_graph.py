@@ -47,6 +47,7 @@ class PoseGraph:
         self._estimate: np.ndarray = np.zeros((0, 3))
         self._marginals: dict[int, np.ndarray] = {}
         self.n_factors = 0
+        self.revision = 0  # counts updates: anything derived from the estimate keys on it
 
     @property
     def size(self) -> int:
@@ -87,6 +88,7 @@ class PoseGraph:
         n = est.size()
         self._estimate = np.array([_vec(est.atPose2(k)) for k in range(n)]).reshape(-1, 3)
         self._marginals.clear()
+        self.revision += 1
 
     def pose(self, k: int) -> np.ndarray:
         return self._estimate[k].copy()
