@@ -60,7 +60,7 @@ class KeyframeConfig:
 class SlamConfig:
     """Front end, loop closure and pose-graph parameters (metres, radians)."""
 
-    local_window: int = 10  # keyframes in the scan-matching local map
+    local_window: int = 20  # keyframes in the scan-matching local map
     icp_max_distance: float = 0.5
     front_search_xy: float = 0.2  # m: coarse correlative search before ICP (0 = off)
     front_search_theta: float = 0.3  # rad
