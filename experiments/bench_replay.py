@@ -23,7 +23,6 @@ from common import require, save_result
 from slam_hilbert.config import RunConfig
 from slam_hilbert.io.carmen import read_relations
 from slam_hilbert.io.convert import carmen_to_mcap
-from slam_hilbert.io.mcap_log import index_log
 from slam_hilbert.io.tum import read_tum
 from slam_hilbert.metrics import relations_error
 from slam_hilbert.replay import run_replay
@@ -68,8 +67,6 @@ def main() -> None:
         t = time.perf_counter()
         carmen_to_mcap(clf, mcap)
         t_convert = time.perf_counter() - t
-        idx = index_log(mcap)
-        duration = float(idx.odom_times[-1] - idx.odom_times[0])
         out = Path(tmp) / "run"
         adapt: dict = {}
         m = run_replay(mcap, out, cfg, on_finish=lambda b: adapt.update(
@@ -77,6 +74,7 @@ def main() -> None:
         wall = m["wall_time_s"]  # the replay alone, outputs included
         times, poses = read_tum(out / "trajectory.tum")
         r = relations_error(times, poses, read_relations(rel))
+        duration = float(times[-1] - times[0])  # the scans' span: the recording
     print(f"{args.log}: {m['scans']} scans, {m['keyframes']} keyframes, "
           f"{m['loop_closures']} loop closures; conversion {t_convert:.1f} s")
     print(f"odometry time offset {m['odom_time_offset_s']:+.3f} s "

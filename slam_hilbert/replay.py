@@ -74,8 +74,8 @@ def run_replay(log_path: str | Path, out_dir: str | Path, cfg: RunConfig,
             backend.step(rec)
             if progress:
                 progress(i + 1, stats.scans)
-        t_loop = time.perf_counter() - t
         backend.finish()
+        t_loop = time.perf_counter() - t  # the final rebuild's time is in "mapping"
     except SlamHilbertError as exc:
         log.error("replay stopped early: %s; writing what was computed", exc)
         stats.skipped["stopped early"] += 1

@@ -7,18 +7,13 @@ import json
 
 import numpy as np
 import pytest
+from worlds import copy_log
 
 from slam_hilbert.config import RunConfig
 from slam_hilbert.errors import ConfigError
 from slam_hilbert.io.carmen import read_relations
 from slam_hilbert.io.convert import carmen_to_mcap
-from slam_hilbert.io.mcap_log import (
-    GROUND_TRUTH_TOPIC,
-    WORLD_ATTACHMENT,
-    LogWriter,
-    index_log,
-    read_log,
-)
+from slam_hilbert.io.mcap_log import index_log, read_log
 from slam_hilbert.metrics import odometry_offset_errors
 from slam_hilbert.replay import resolve_odom_time_offset
 from slam_hilbert.sim import SimConfig, simulate
@@ -26,20 +21,9 @@ from slam_hilbert.slam.odom_lag import _PairPicker, estimate_odom_time_offset
 
 
 def _shift_odometry(src, dst, shift: float) -> None:
-    """Copy a simulated log with every odometry message stamped ``shift`` s late (scans,
-    ground truth and the world unchanged)."""
+    """Copy a simulated log with every odometry message stamped ``shift`` s late."""
     idx = index_log(src)
-    with LogWriter(dst) as w:
-        w.write_mount(idx.odom_times[0], idx.mount)
-        w.write_attachment(WORLD_ATTACHMENT, idx.attachments[WORLD_ATTACHMENT])
-        for t, p in zip(idx.ground_truth_times, idx.ground_truth_poses, strict=True):
-            w.write_odometry(t, p, topic=GROUND_TRUTH_TOPIC, frame_id="map")
-        for t, p in zip(idx.odom_times, idx.odom_poses, strict=True):
-            w.write_odometry(t + shift, p)
-        for rec in read_log(src, index=idx):
-            s = rec.scan
-            w.write_scan(s.stamp, s.ranges, s.angle_min, s.angle_increment, s.range_min,
-                         s.range_max)
+    copy_log(src, dst, idx.odom_times + shift, idx.odom_poses)
 
 
 @pytest.fixture(scope="module")

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from worlds import copy_log
 
 from slam_hilbert.config import RunConfig
 from slam_hilbert.evaluation import ate_rms, false_closures
@@ -121,18 +122,9 @@ def test_truncated_log_and_odometry_gap_still_write_every_output(tmp_path):
         assert (tmp_path / "cut" / name).exists()
     # an odometry gap: scans inside it are skipped and counted, the rest mapped
     idx = index_log(log)
-    from slam_hilbert.io.mcap_log import LogWriter, read_log
-
     gap = tmp_path / "gap.mcap"
-    with LogWriter(gap) as w:
-        w.write_mount(idx.odom_times[0], idx.mount)
-        for t, p in zip(idx.odom_times, idx.odom_poses, strict=True):
-            if not 1010.0 < t < 1020.0:
-                w.write_odometry(t, p)
-        for rec in read_log(log, index=idx):
-            s = rec.scan
-            w.write_scan(s.stamp, s.ranges, s.angle_min, s.angle_increment, s.range_min,
-                         s.range_max)
+    outside = ~((idx.odom_times > 1010.0) & (idx.odom_times < 1020.0))
+    copy_log(log, gap, idx.odom_times[outside], idx.odom_poses[outside])
     m = _replay(tmp_path, gap, name="gap")
     assert m["skipped"]["inside an odometry gap"] > 50
     assert json.loads((tmp_path / "gap" / "metrics.json").read_text())["scans"] == m["scans"]

@@ -11,3 +11,29 @@ def disc_world(n: int, seed: int, radius: float = 2.0):
     X = rng.uniform(-5, 5, (n, 2))
     y = (np.hypot(X[:, 0], X[:, 1]) < radius).astype(float)
     return X, y
+
+
+def copy_log(src, dst, odom_times: np.ndarray, odom_poses: np.ndarray) -> None:
+    """Copy a (simulated) log with its odometry replaced by the given track; mounting,
+    world, ground truth and scans unchanged."""
+    from slam_hilbert.io.mcap_log import (
+        GROUND_TRUTH_TOPIC,
+        WORLD_ATTACHMENT,
+        LogWriter,
+        index_log,
+        read_log,
+    )
+
+    idx = index_log(src)
+    with LogWriter(dst) as w:
+        w.write_mount(idx.odom_times[0], idx.mount)
+        if WORLD_ATTACHMENT in idx.attachments:
+            w.write_attachment(WORLD_ATTACHMENT, idx.attachments[WORLD_ATTACHMENT])
+        for t, p in zip(idx.ground_truth_times, idx.ground_truth_poses, strict=True):
+            w.write_odometry(t, p, topic=GROUND_TRUTH_TOPIC, frame_id="map")
+        for t, p in zip(odom_times, odom_poses, strict=True):
+            w.write_odometry(t, p)
+        for rec in read_log(src, index=idx):
+            s = rec.scan
+            w.write_scan(s.stamp, s.ranges, s.angle_min, s.angle_increment, s.range_min,
+                         s.range_max)
