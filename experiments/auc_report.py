@@ -6,13 +6,11 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
-TESTS = Path(__file__).resolve().parent.parent / "tests"
-sys.path.insert(0, str(TESTS))
+from slam_hilbert.evaluation import grid_auc, hilbert_auc, intel_quick_auc, simulated_split
 
-from auc_cases import grid_auc, hilbert_auc, intel_quick_auc, simulated_split  # noqa: E402
+TESTS = Path(__file__).resolve().parent.parent / "tests"
 
 
 def main() -> None:

@@ -17,8 +17,8 @@ from pathlib import Path
 from common import save_result
 
 from slam_hilbert.evaluation import data_root
+from slam_hilbert.io import ReadStats, index_log, read_log
 from slam_hilbert.io.convert import carmen_to_mcap
-from slam_hilbert.io.mcap_log import ReadStats, index_log, read_log
 from slam_hilbert.sim import SimConfig, simulate
 
 

@@ -25,13 +25,14 @@ from slam_hilbert.io.carmen import read_relations
 from slam_hilbert.io.convert import carmen_to_mcap
 from slam_hilbert.io.tum import read_tum
 from slam_hilbert.metrics import relations_error
-from slam_hilbert.replay import run_replay
+from slam_hilbert.pipeline import run_replay
+from slam_hilbert.slam.system import SlamSystem
 
 LOGS = {"intel": ("intel/intel.clf.bz2", "intel/intel.relations"),
         "fr079": ("fr079/fr079.clf.bz2", "fr079/fr079.relations")}
 
 
-def adaptation_pass(backend) -> dict:
+def adaptation_pass(backend: SlamSystem) -> dict:
     """Seconds for one SGD pass over every keyframe (points, then Gaussian inputs), each
     on a copy of the final map; the marginals are computed once beforehand. A negative
     ``min_shift`` makes ``adapt`` take every keyframe, moved or not."""
@@ -42,7 +43,7 @@ def adaptation_pass(backend) -> dict:
     for name, distribution in (("points_s", False), ("gaussian_s", True)):
         backend.hmap = copy.deepcopy(final)
         t = time.perf_counter()
-        backend.adapt(passes=1, min_shift=-1.0, distribution=distribution)
+        backend.mapper.adapt(passes=1, min_shift=-1.0, distribution=distribution)
         out[name] = time.perf_counter() - t
     backend.hmap = final
     return out

@@ -10,9 +10,17 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
-from common import bar_chart, grid_counts, require, save_result, table, timed_auc, train_online
+from common import (
+    bar_chart,
+    grid_counts,
+    require,
+    result_paths,
+    save_result,
+    table,
+    timed_auc,
+    train_online,
+)
 
 from slam_hilbert import HilbertMap, SparseFeatures
 from slam_hilbert.evaluation import load_carmen_posed, paper_split
@@ -48,9 +56,9 @@ def main() -> None:
     print(f"{len(posed)} scans, {split.n_train} training samples, {len(split.test_y)} "
           f"test samples ({args.removed:.0%} of every scan removed); load {t_load:.1f} s")
     print(table(rows, ["method", "auc", "train_s", "query_s", "paper_auc", "paper_s"]))
-    name = "campus_removed" + ("_quick" if args.quick else "")
-    save_result(name, {"removed": args.removed, "seed": args.seed, "rows": rows})
-    bar_chart(rows, "method", Path(__file__).parent / "results" / f"{name}.png",
+    paths = result_paths("campus_removed", args.quick)
+    save_result(paths.name, {"removed": args.removed, "seed": args.seed, "rows": rows})
+    bar_chart(rows, "method", paths.png,
               f"Freiburg campus, {args.removed:.0%} of every scan removed")
 
 

@@ -9,17 +9,12 @@ import subprocess
 import sys
 import time
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from slam_hilbert import (
-    FourierFeatures,
-    HilbertMap,
-    NystroemFeatures,
-    OccupancyGrid,
-    SparseFeatures,
-)
+from slam_hilbert import HilbertMap, OccupancyGrid, features
 from slam_hilbert.evaluation import Split, data_root
 from slam_hilbert.geometry import transform_points
 from slam_hilbert.metrics import roc_auc
@@ -36,15 +31,32 @@ def require(rel: str) -> Path:
 
 
 def make_features(kind: str, X: np.ndarray | None = None, **kw):
-    """Default-parameter features of each kind (Nyström is fitted on ``X``)."""
-    if kind == "sparse":
-        return SparseFeatures(**kw)
-    if kind == "fourier":
-        return FourierFeatures(**{"n_components": 10000, **kw})
-    if kind == "nystroem":
-        f = NystroemFeatures(**{"n_components": 1000, **kw})
-        return f.fit(X) if X is not None else f
-    raise ValueError(kind)
+    """Default-parameter features of each kind (the package's factory); Nyström is fitted
+    on ``X`` when given."""
+    f = features.make_features(kind, **kw)
+    return f.fit(X) if kind == "nystroem" and X is not None else f
+
+
+@dataclass(frozen=True)
+class ResultPaths:
+    """Where an experiment's results go: ``NAME`` (``NAME_quick`` for ``--quick``)."""
+
+    name: str
+
+    @property
+    def json(self) -> Path:
+        return RESULTS / f"{self.name}.json"
+
+    @property
+    def png(self) -> Path:
+        return RESULTS / f"{self.name}.png"
+
+    def figure(self, suffix: str) -> Path:
+        return RESULTS / f"{self.name}_{suffix}.png"
+
+
+def result_paths(name: str, quick: bool = False) -> ResultPaths:
+    return ResultPaths(name + ("_quick" if quick else ""))
 
 
 def train_online(hmap: HilbertMap, split: Split) -> float:

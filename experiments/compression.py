@@ -19,7 +19,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from common import figure, grid_counts, require, save_result, table, timed_auc
+from common import figure, grid_counts, require, result_paths, save_result, table, timed_auc
 
 from slam_hilbert import HilbertMap, SparseFeatures
 from slam_hilbert.evaluation import load_carmen_posed, paper_split
@@ -77,9 +77,9 @@ def main() -> None:
                "bytes_per_sample_hilbert": final["npz_bytes"] / final["samples"]}
     print(table(rows, ["map", "data", "samples", "nonzero", "npz_bytes", "query_bytes", "auc"]))
     print(summary)
-    name = "compression" + ("_quick" if args.quick else "")
-    save_result(name, {"seed": args.seed, "rows": rows, "summary": summary})
-    _plot(rows, Path(__file__).parent / "results" / f"{name}.png")
+    paths = result_paths("compression", args.quick)
+    save_result(paths.name, {"seed": args.seed, "rows": rows, "summary": summary})
+    _plot(rows, paths.png)
 
 
 def _plot(rows: list[dict], path: Path) -> None:

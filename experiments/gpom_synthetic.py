@@ -12,9 +12,7 @@ it is O(n³); the Hilbert maps use all samples, one pass, defaults (``--quick``:
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 from common import (
@@ -22,16 +20,15 @@ from common import (
     add_pool_args,
     bar_chart,
     make_features,
+    result_paths,
     run_pool,
     save_result,
     table,
 )
 
 from slam_hilbert import HilbertMap, OccupancyGrid
+from slam_hilbert.evaluation import simulated_split
 from slam_hilbert.metrics import roc_auc
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from auc_cases import simulated_split
 
 PAPER = {"gpom": (1.00, 38.0), "sparse": (1.00, 3.2), "fourier": (0.98, 1.2),
          "nystroem": (0.98, 6.9)}
@@ -81,9 +78,9 @@ def main() -> None:
     rows = run_pool(job, jobs, args.workers)
     print(f"{rows[0]['train_samples']} training samples, {rows[0]['test_points']} test points")
     print(table(rows, ["method", "auc", "fit_s", "query_s", "paper_auc", "paper_s"]))
-    name = "gpom_synthetic" + ("_quick" if args.quick else "")
-    save_result(name, {"seed": args.seed, "rows": rows})
-    bar_chart(rows, "method", Path(__file__).parent / "results" / f"{name}.png",
+    paths = result_paths("gpom_synthetic", args.quick)
+    save_result(paths.name, {"seed": args.seed, "rows": rows})
+    bar_chart(rows, "method", paths.png,
               "Synthetic world: GPOM vs Hilbert maps", time_key="fit_s")
 
 

@@ -17,6 +17,7 @@ from common import (
     grid_counts,
     make_features,
     require,
+    result_paths,
     save_result,
     table,
     timed_auc,
@@ -74,7 +75,7 @@ def main() -> None:
                         "auc_max": float(a.max())})
     print("\nover seeds", seeds)
     print(table(summary, ["method", "auc_mean", "auc_min", "auc_max"]))
-    save_result("intel_features" + ("_quick" if args.quick else ""),
+    save_result(result_paths("intel_features", args.quick).name,
                 {"seeds": seeds, "rows": all_rows, "summary": summary})
 
 

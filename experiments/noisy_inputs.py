@@ -17,16 +17,17 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import add_pool_args, figure, run_pool, save_result, table
+from common import add_pool_args, figure, result_paths, run_pool, save_result, table
 
 from slam_hilbert import HilbertMap, NystroemFeatures, OccupancyGrid
+from slam_hilbert.demo import demo_log
 from slam_hilbert.evaluation import ground_truth_samples, world_test_points
-from slam_hilbert.io.mcap_log import index_log, read_log, read_world
+from slam_hilbert.io import index_log, read_log, read_world
 from slam_hilbert.metrics import roc_auc
 from slam_hilbert.scan import SamplingConfig
 from slam_hilbert.sim import World
 
-DEMO = Path(__file__).resolve().parent.parent / "data" / "demo.mcap"
+DEMO = demo_log()
 
 
 def job(gamma: float, sigma: float, seed: int, quick: bool) -> list[dict]:
@@ -100,10 +101,10 @@ def main() -> None:
                  f"{mc[0]['feature_s'] / cf['feature_s']:.1f}x the closed form's time"
                  if mc else "no Monte Carlo size up to n = 50 comes within 0.002 AUC")
         print(line)
-    name = "noisy_inputs" + ("_quick" if args.quick else "")
-    save_result(name, {"sigma": args.sigma, "seed": args.seed, "gammas": args.gammas,
+    paths = result_paths("noisy_inputs", args.quick)
+    save_result(paths.name, {"sigma": args.sigma, "seed": args.seed, "gammas": args.gammas,
                        "rows": rows})
-    _plot(rows, Path(__file__).parent / "results" / f"{name}.png")
+    _plot(rows, paths.png)
 
 
 def _plot(rows: list[dict], path: Path) -> None:

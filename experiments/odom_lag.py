@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 from common import require, save_result, table
 
+from slam_hilbert.io import index_log, read_log
 from slam_hilbert.io.carmen import read_relations
 from slam_hilbert.io.convert import carmen_to_mcap
-from slam_hilbert.io.mcap_log import index_log, read_log
 from slam_hilbert.metrics import odometry_offset_errors
 from slam_hilbert.slam.odom_lag import estimate_odom_time_offset
 

@@ -25,6 +25,7 @@ from common import (
     grid_counts,
     make_features,
     require,
+    result_paths,
     run_pool,
     save_result,
     table,
@@ -133,13 +134,12 @@ def main() -> None:
     rows.sort(key=lambda r: (r["removed"], -r["auc"]))
     print(table(rows, ["removed", "method", "auc", "train_s", "query_s", "anchor"]))
     print(f"total {wall:.0f} s with {args.workers} workers")
-    name = "removed_beams" + ("_quick" if args.quick else "")
-    save_result(name, {"seed": args.seed, "levels": list(levels), "workers": args.workers,
-                       "wall_s": wall, "rows": rows})
-    out = Path(__file__).parent / "results"
-    _plot_auc(rows, out / f"{name}.png")
+    paths = result_paths("removed_beams", args.quick)
+    save_result(paths.name, {"seed": args.seed, "levels": list(levels), "workers": args.workers,
+                             "wall_s": wall, "rows": rows})
+    _plot_auc(rows, paths.png)
     if shots:
-        _plot_snapshots(shots, out / f"{name}_snapshots.png")
+        _plot_snapshots(shots, paths.figure("snapshots"))
 
 
 def _plot_auc(rows: list[dict], path: Path) -> None:

@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from common import save_result, table
+from common import result_paths, save_result, table
 
 HERE = Path(__file__).resolve().parent
 # (script, takes --quick); the order puts the benchmarks first, then the paper's sections
@@ -45,7 +45,7 @@ def main() -> None:
     total = time.perf_counter() - total
     print(table(rows, ["script", "seconds", "exit_code"]))
     print(f"total {total / 60:.1f} min")
-    save_result("run_all" + ("_quick" if args.quick else ""), {"rows": rows, "total_s": total})
+    save_result(result_paths("run_all", args.quick).name, {"rows": rows, "total_s": total})
     sys.exit(max((r["exit_code"] for r in rows), default=0))
 
 

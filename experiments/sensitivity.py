@@ -17,7 +17,16 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import add_pool_args, figure, make_features, require, run_pool, save_result, table
+from common import (
+    add_pool_args,
+    figure,
+    make_features,
+    require,
+    result_paths,
+    run_pool,
+    save_result,
+    table,
+)
 
 from slam_hilbert import HilbertMap
 from slam_hilbert.evaluation import load_carmen_posed, paper_split
@@ -43,9 +52,10 @@ def job(kind: str, width: float, sweep: str, quick: bool, seed: int) -> list:
     phis = [proto.featurize(x) for x, _ in split.train]
     feature_s = time.perf_counter() - t
     defaults = HilbertMap(proto.features)
-    settings = {"width": [("width", width, defaults.alpha_, defaults.l1_ratio)],
+    alpha0 = defaults.effective_alpha
+    settings = {"width": [("width", width, alpha0, defaults.l1_ratio)],
                 "alpha": [("alpha", a, a, defaults.l1_ratio) for a in ALPHAS],
-                "l1_ratio": [("l1_ratio", r, defaults.alpha_, r) for r in L1_RATIOS]}[sweep]
+                "l1_ratio": [("l1_ratio", r, alpha0, r) for r in L1_RATIOS]}[sweep]
     rows = []
     for param, value, alpha, l1 in settings:
         m = HilbertMap(proto.features, alpha=alpha, l1_ratio=l1, random_state=seed)
@@ -74,9 +84,9 @@ def main() -> None:
     rows.sort(key=lambda r: (r["features"], r["param"], r["value"]))
     print(table(rows, ["features", "param", "value", "auc", "nonzero_weights", "sgd_s"]))
     print(f"total {wall:.0f} s with {args.workers} workers")
-    name = "sensitivity" + ("_quick" if args.quick else "")
-    save_result(name, {"seed": args.seed, "wall_s": wall, "rows": rows})
-    _plot(rows, Path(__file__).parent / "results" / f"{name}.png")
+    paths = result_paths("sensitivity", args.quick)
+    save_result(paths.name, {"seed": args.seed, "wall_s": wall, "rows": rows})
+    _plot(rows, paths.png)
 
 
 def _plot(rows: list[dict], path: Path) -> None:

@@ -17,7 +17,16 @@ from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
-from common import add_pool_args, figure, make_features, require, run_pool, save_result, table
+from common import (
+    add_pool_args,
+    figure,
+    make_features,
+    require,
+    result_paths,
+    run_pool,
+    save_result,
+    table,
+)
 
 from slam_hilbert import HilbertMap
 from slam_hilbert.evaluation import load_carmen_posed, paper_split
@@ -35,7 +44,7 @@ def objective(m: HilbertMap, phi, y: np.ndarray) -> float:
     f = np.asarray(phi @ w).ravel() + m.intercept_
     touch = (np.bincount(phi.indices, minlength=phi.shape[1]) / phi.shape[0]
              if sp.issparse(phi) else None)
-    return logistic_objective(f, y, w, m.alpha_, m.l1_ratio, touch)
+    return logistic_objective(f, y, w, m.effective_alpha, m.l1_ratio, touch)
 
 
 def job(kind: str, n_samples: int, seed: int, quick: bool) -> dict:
@@ -86,10 +95,10 @@ def main() -> None:
     print(f"{results[0]['samples']} samples, {ITERATIONS} iterations")
     print(table(rows, ["features", "mode", "final objective", "sgd_s", "paper_s", "auc",
                        "feature_s"]))
-    name = "sgd_convergence" + ("_quick" if args.quick else "")
-    save_result(name, {"seed": args.seed, "iterations": ITERATIONS, "results": results,
+    paths = result_paths("sgd_convergence", args.quick)
+    save_result(paths.name, {"seed": args.seed, "iterations": ITERATIONS, "results": results,
                        "rows": rows})
-    _plot(results, Path(__file__).parent / "results" / f"{name}.png")
+    _plot(results, paths.png)
 
 
 def _plot(results: list[dict], path: Path) -> None:

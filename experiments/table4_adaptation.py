@@ -18,28 +18,28 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import figure, require, save_result, table
+from common import figure, require, result_paths, save_result, table
 
-from slam_hilbert.backend import MappingBackend
 from slam_hilbert.config import RunConfig
 from slam_hilbert.geometry import compose, transform_points
+from slam_hilbert.io import read_log
 from slam_hilbert.io.convert import carmen_to_mcap
-from slam_hilbert.io.mcap_log import read_log
+from slam_hilbert.mapping import make_map
 from slam_hilbert.metrics import roc_auc
-from slam_hilbert.replay import make_map
+from slam_hilbert.slam.system import SlamSystem
 from slam_hilbert.uncertainty import sample_covariances
 
 PAPER = {"before": 0.54, "1 pass": 0.86, "2 passes": 0.89, "3 passes": 0.90,
          "5 passes": 0.91, "only after, 5 passes": 0.93}
 
 
-def run_backend(log: Path, loops: bool, max_scans: int | None) -> MappingBackend:
+def run_backend(log: Path, loops: bool, max_scans: int | None) -> SlamSystem:
     cfg = RunConfig()
-    cfg.map.adapt = "none"
-    cfg.slam.final_map = "online"
+    cfg.adaptation.mode = "none"
+    cfg.adaptation.final_map = "online"
     if not loops:
-        cfg.slam.loop_radius = -1e9  # no candidate is ever close enough
-    b = MappingBackend(cfg, make_map(cfg))
+        cfg.loop_closure.enabled = False
+    b = SlamSystem(cfg, make_map(cfg))
     for i, rec in enumerate(read_log(log)):
         if max_scans and i >= max_scans:
             break
@@ -80,7 +80,7 @@ def main() -> None:
     X = np.vstack([pts(k, ka) for k in train])
     y = np.concatenate([kfs[k].samples.labels for k in train])
     C = np.concatenate([sample_covariances(ka[k], covs[k], kfs[k].mount, kfs[k].samples,
-                                           cfg.map.range_sigma)[1] for k in train])
+                                           cfg.adaptation.range_sigma)[1] for k in train])
     rows = [{"map": "before", "auc": roc_auc(yt, stale.occupancy(Xt)), "paper": 0.54}]
     for inputs in ("point", "gaussian"):
         probe = copy.deepcopy(stale)
@@ -92,7 +92,7 @@ def main() -> None:
                               (5, "5 passes")):
             t = time.perf_counter()
             if done == 0:
-                probe.rewarm(phi, cfg.map.adapt_rewarm_clock)
+                probe.rewarm(phi, cfg.adaptation.rewarm_clock)
             probe.partial_fit_features(phi, y, np.ones(len(y)), passes=passes - done)
             done = passes
             rows.append({"map": f"before + corrected, {label} ({inputs})",
@@ -104,10 +104,10 @@ def main() -> None:
     print(f"{len(kfs)} keyframes, {len(after.closures)} loop closures; test: "
           f"{test.sum()} keyframes, {len(yt)} samples")
     print(table(rows, ["map", "auc", "paper", "seconds"]))
-    save_result("table4_adaptation" + ("_quick" if args.quick else ""),
+    save_result(result_paths("table4_adaptation", args.quick).name,
                 {"seed": args.seed, "rows": rows, "keyframes": len(kfs),
                  "closures": len(after.closures)})
-    _plot(rows, Path(__file__).parent / "results" / "table4_adaptation.png")
+    _plot(rows, result_paths("table4_adaptation").png)
 
 
 def _plot(rows: list[dict], path: Path) -> None:

@@ -16,11 +16,11 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from common import add_pool_args, run_pool, save_result, table
+from common import add_pool_args, result_paths, run_pool, save_result, table
 
 from slam_hilbert.config import RunConfig
 from slam_hilbert.evaluation import false_closures
-from slam_hilbert.replay import run_replay
+from slam_hilbert.pipeline import run_replay
 from slam_hilbert.sim import SimConfig, simulate
 
 
@@ -29,7 +29,7 @@ def job(world: str, seed: int, duration: float) -> dict:
         log = Path(tmp) / "log.mcap"
         simulate(log, SimConfig(world=world, seed=seed, duration=duration))
         cfg = RunConfig()
-        cfg.map.adapt = "none"  # the trajectory does not depend on the map
+        cfg.adaptation.mode = "none"  # the trajectory does not depend on the map
         m = run_replay(log, Path(tmp) / "run", cfg)
         return {"world": world, "seed": seed, "ate_rms_m": m["ate_rms_m"],
                 "loop_closures": m["loop_closures"],
@@ -53,7 +53,7 @@ def main() -> None:
                "median_ratio": float(np.median(ate["twin_rooms"] / ate["distinct_rooms"])),
                "false_closures": int(sum(r["false_closures"] for r in rows))}
     print(summary)
-    save_result("twin_rooms" + ("_quick" if args.quick else ""),
+    save_result(result_paths("twin_rooms", args.quick).name,
                 {"seeds": list(seeds), "duration_s": duration, "rows": rows,
                  "summary": summary})
 

@@ -1,21 +1,27 @@
-"""``slam-hilbert`` command line: demo, simulate, convert, replay, evaluate, render."""
+"""``slam-hilbert`` command line: demo, simulate, convert, replay, evaluate, render.
+
+One small function per sub-command; the work is done by library functions. Errors of the
+project (bad file, topic, config) and of the operating system are caught in ``main`` and
+printed as one line with exit status 1 (the traceback with ``-v``).
+"""
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from .errors import SlamHilbertError
 
-DEMO_LOG = Path(__file__).resolve().parent.parent / "data" / "demo.mcap"
+log = logging.getLogger("slam_hilbert.cli")
 
 
-def _progress(desc: str):
-    """A progress callback: tqdm when installed and on a terminal, else sparse log lines."""
+def _progress(desc: str) -> tuple[Callable[[int, int], None], Any]:
+    """A progress callback: tqdm when installed and on a terminal, else sparse lines."""
     try:
         from tqdm import tqdm
 
@@ -34,28 +40,8 @@ def _progress(desc: str):
     return update, bar
 
 
-def cmd_replay(args: argparse.Namespace, log_path: Path | None = None) -> dict:
-    from .config import load_config
-    from .replay import run_replay
-
-    cfg = load_config(args.config)
-    if getattr(args, "poses", None):
-        cfg.poses = args.poses
-    if getattr(args, "scan_topic", None):
-        cfg.input.scan_topic = args.scan_topic
-    if getattr(args, "odom_topic", None):
-        cfg.input.odom_topic = args.odom_topic
-    path = log_path or Path(args.log)
-    update, bar = _progress("replay")
-    try:
-        metrics = run_replay(path, args.out, cfg, update)
-    finally:
-        if bar is not None:
-            bar.close()
-    return metrics
-
-
-def _summary(metrics: dict, out: str) -> str:
+def summary(metrics: dict, out: str | Path) -> str:
+    """The lines printed after a replay."""
     auc = metrics.get("auc")
     lines = [
         f"scans {metrics['scans']}, keyframes {metrics['keyframes']}, "
@@ -74,25 +60,111 @@ def _summary(metrics: dict, out: str) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="slam-hilbert", description=__doc__)
-    parser.add_argument("-v", "--verbose", action="store_true")
+def _replay(log_path: Path, args: argparse.Namespace) -> int:
+    from .config import load_config
+    from .pipeline import run_replay
+
+    cfg = load_config(args.config)
+    if getattr(args, "poses", None):
+        cfg.poses = args.poses
+    if getattr(args, "scan_topic", None):
+        cfg.input.scan_topic = args.scan_topic
+    if getattr(args, "odom_topic", None):
+        cfg.input.odom_topic = args.odom_topic
+    update, bar = _progress("replay")
+    try:
+        metrics = run_replay(log_path, args.out, cfg, update)
+    finally:
+        if bar is not None:
+            bar.close()
+    print(summary(metrics, args.out))
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from .demo import demo_log
+
+    return _replay(demo_log(), args)
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    return _replay(Path(args.log), args)
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from .io.files import check_output_file
+    from .sim import SimConfig, simulate
+
+    check_output_file(args.out)
+    info = simulate(args.out, SimConfig(world=args.world, seed=args.seed,
+                                        duration=args.duration))
+    print(f"wrote {args.out}: {info['scans']} scans in world {info['world']}")
+    return 0
+
+
+def cmd_convert(args: argparse.Namespace) -> int:
+    from .io.convert import carmen_to_mcap
+    from .io.files import check_output_file
+
+    check_output_file(args.out)
+    info = carmen_to_mcap(args.log, args.out, args.pose_source)
+    print(f"wrote {args.out}: {info['scans']} scans, odometry from {info['odometry']}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from .evaluation import evaluate_run
+
+    res = evaluate_run(args.dir, args.relations)
+    print(f"relations ({res['count']}): translation {res['trans_mean_m']:.4f} ± "
+          f"{res['trans_std_m']:.4f} m, rotation {res['rot_mean_deg']:.3f} ± "
+          f"{res['rot_std_deg']:.3f} deg")
+    return 0
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    from .io.files import check_output_file
+    from .render import render_map_file
+
+    check_output_file(args.out)
+    render_map_file(args.map, args.out, args.resolution)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"{text} must be > 0")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="slam-hilbert", description=__doc__.split("\n")[0])
+    parser.add_argument("-v", "--verbose", action="store_true",
+                        help="log progress details; full tracebacks on errors")
     sub = parser.add_subparsers(dest="cmd", required=True)
 
     p = sub.add_parser("demo", help="replay the bundled demo log end to end")
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--config", default=None)
+    p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("simulate", help="write a simulated MCAP log")
     p.add_argument("--out", required=True)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--world", default="office")
-    p.add_argument("--duration", type=float, default=180.0)
+    p.add_argument("--duration", type=_positive_float, default=180.0)
+    p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("convert", help="convert a CARMEN log to MCAP")
     p.add_argument("log")
     p.add_argument("--out", required=True)
     p.add_argument("--pose-source", choices=["auto", "scan", "odom", "laser"], default="auto")
+    p.set_defaults(func=cmd_convert)
 
     p = sub.add_parser("replay", help="map an MCAP log")
     p.add_argument("log")
@@ -102,77 +174,41 @@ def main(argv: list[str] | None = None) -> int:
                    help="slam (default) or the log's own poses")
     p.add_argument("--scan-topic", default=None)
     p.add_argument("--odom-topic", default=None)
+    p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("evaluate", help="relations metric of a run's trajectory")
     p.add_argument("dir")
     p.add_argument("--relations", required=True)
+    p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("render", help="render a trained map at any resolution")
     p.add_argument("map")
     p.add_argument("--out", required=True)
-    p.add_argument("--resolution", type=float, default=0.05)
+    p.add_argument("--resolution", type=_positive_float, default=0.05)
+    p.set_defaults(func=cmd_render)
+    return parser
 
-    args = parser.parse_args(argv)
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     try:
-        return _dispatch(args)
-    except SlamHilbertError as exc:
-        print(f"slam-hilbert: error: {exc}", file=sys.stderr)
+        return args.func(args)
+    except (SlamHilbertError, OSError) as exc:
+        if args.verbose:
+            log.exception("failed")
+        print(f"slam-hilbert: error: {_one_line(exc)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("slam-hilbert: interrupted", file=sys.stderr)
         return 130
 
 
-def _dispatch(args: argparse.Namespace) -> int:
-    if args.cmd == "demo":
-        if not DEMO_LOG.exists():
-            raise SlamHilbertError(f"demo log {DEMO_LOG} is missing")
-        args.poses = None
-        metrics = cmd_replay(args, DEMO_LOG)
-        print(_summary(metrics, args.out))
-    elif args.cmd == "replay":
-        print(_summary(cmd_replay(args), args.out))
-    elif args.cmd == "simulate":
-        from .sim import SimConfig, simulate
-
-        info = simulate(args.out, SimConfig(world=args.world, seed=args.seed,
-                                            duration=args.duration))
-        print(f"wrote {args.out}: {info['scans']} scans in world {info['world']}")
-    elif args.cmd == "convert":
-        from .io.convert import carmen_to_mcap
-
-        info = carmen_to_mcap(args.log, args.out, args.pose_source)
-        print(f"wrote {args.out}: {info['scans']} scans, odometry from {info['odometry']}")
-    elif args.cmd == "evaluate":
-        from .io.carmen import read_relations
-        from .io.tum import read_tum
-        from .metrics import relations_error
-
-        d = Path(args.dir)
-        times, poses = read_tum(d / "trajectory.tum")
-        res = relations_error(times, poses, read_relations(args.relations))
-        mpath = d / "metrics.json"
-        metrics = json.loads(mpath.read_text()) if mpath.exists() else {}
-        metrics["relations"] = res
-        mpath.write_text(json.dumps(metrics, indent=2))
-        print(f"relations ({res['count']}): translation {res['trans_mean_m']:.4f} ± "
-              f"{res['trans_std_m']:.4f} m, rotation {res['rot_mean_deg']:.3f} ± "
-              f"{res['rot_std_deg']:.3f} deg")
-    elif args.cmd == "render":
-        from .hilbert_map import load_map
-        from .render import rasterize, save_png
-
-        hmap = load_map(args.map)
-        b = hmap.map_metadata_.get("bounds")
-        if b is None:
-            pos = hmap.features.center_positions(
-                hmap.coef_.nonzero()[0]) if hasattr(hmap.features, "center_positions") else None
-            if pos is None or not len(pos):
-                raise SlamHilbertError(f"{args.map}: cannot infer the map's extent")
-            b = (pos[:, 0].min(), pos[:, 0].max(), pos[:, 1].min(), pos[:, 1].max())
-        save_png(rasterize(hmap.occupancy, tuple(b), args.resolution), args.out,
-                 f"Hilbert map at {args.resolution} m")
-        print(f"wrote {args.out}")
-    return 0
+def _one_line(exc: BaseException) -> str:
+    if isinstance(exc, OSError) and not isinstance(exc, SlamHilbertError):
+        where = f"{exc.filename}: " if exc.filename else ""
+        text = f"{where}{exc.strerror or exc}"
+    else:
+        text = str(exc)
+    return " ".join(text.split())

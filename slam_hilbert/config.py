@@ -1,151 +1,345 @@
-"""Run configuration: plain dataclasses with working defaults, overridable from TOML.
+"""Run configuration: one dataclass per component, defaults that work, overridable from TOML.
 
-Every run writes the configuration it used (``config.toml``) next to its outputs.
+Every value is checked for type, range and allowed choices when a file is read (and again
+when a run starts, for configurations built in Python), so a bad value fails before the
+first scan with one line naming the section, the key, the value and what is allowed.
+Every run writes the configuration it used (``config.toml``); it reads back unchanged.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
+import math
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from .errors import ConfigError
 
+log = logging.getLogger(__name__)
+
+ROBUST_KERNELS = ("cauchy", "huber")
+
+
+# ---- value checks: each returns what is allowed when the value is not ------------------
+def _positive(v: Any) -> str | None:
+    return None if v > 0 else "must be > 0"
+
+
+def _non_negative(v: Any) -> str | None:
+    return None if v >= 0 else "must be >= 0"
+
+
+def _ratio(v: Any) -> str | None:
+    return None if 0.0 <= v <= 1.0 else "must be in [0, 1]"
+
+
+def _at_least(n: int) -> Callable[[Any], str | None]:
+    return lambda v: None if v >= n else f"must be >= {n}"
+
+
+def _one_of(*choices: str) -> Callable[[Any], str | None]:
+    return lambda v: None if v in choices else "must be one of " + ", ".join(choices)
+
+
+def _floors(v: Any) -> str | None:
+    return None if all(x >= 0 for x in v) else "must be three numbers >= 0"
+
+
+def _offset(v: Any) -> str | None:
+    return None if not isinstance(v, str) or v == "auto" else 'must be seconds or "auto"'
+
+
+def _kind(v: Any) -> str | None:
+    from .features import CONFIGURABLE_KINDS
+
+    return _one_of(*CONFIGURABLE_KINDS)(v)
+
+
+def _f(default: Any, check: Callable[[Any], str | None] | None = None, doc: str = "") -> Any:
+    """A config field with its value check and a short note (units, meaning); ``None``
+    values are not range-checked (they select the class default)."""
+    return field(default=default, metadata={"check": check, "doc": doc})
+
+
+@dataclass
+class InputConfig:
+    """Reading the log and conditioning its odometry."""
+
+    scan_topic: str | None = None
+    odom_topic: str | None = None
+    reorder_window: int = _f(256, _at_least(1), "scans held to restore stamp order")
+    max_odom_gap: float = _f(5.0, _positive, "s: scans inside a longer odometry gap skipped")
+    odom_time_offset: float | str = _f("auto", _offset, "s added to scan stamps, or auto")
+    odom_repair_reversing: bool = _f(True, doc="re-sign forward steps with negative speed")
+
 
 @dataclass
 class FeatureConfig:
     """Feature map of the Hilbert map (kind: sparse | fourier | nystroem)."""
 
-    kind: str = "sparse"
-    radius: float = 0.5  # sparse: support radius (m)
-    spacing_ratio: float = 0.5  # sparse: lattice spacing / radius
-    n_components: int | None = None  # fourier (10000) / nystroem (1000)
-    gamma: float | None = None  # fourier (4) / nystroem (2): RBF exp(-gamma |x - x'|^2)
+    kind: str = _f("sparse", _kind)
+    radius: float = _f(0.5, _positive, "sparse: support radius (m)")
+    spacing_ratio: float = _f(0.5, _positive, "sparse: lattice spacing / radius")
+    n_components: int | None = _f(None, _at_least(1), "fourier (10000) / nystroem (1000)")
+    gamma: float | None = _f(None, _positive, "fourier (4) / nystroem (2): exp(-γ|x-x'|²)")
 
 
 @dataclass
 class MapConfig:
-    """SGD and sampling parameters of the map."""
+    """The SGD estimator (``HilbertMap``'s parameters)."""
 
-    alpha: float | None = None
-    l1_ratio: float = 0.15
+    alpha: float | None = _f(None, _positive, "elastic-net strength (1e-3 sparse, 1e-4 dense)")
+    l1_ratio: float = _f(0.15, _ratio)
+    schedule: str = _f("auto", _one_of("auto", "local", "global"))
     average: bool = True
-    free_per_metre: float = 1.0
-    hit_margin: float = 0.1
-    no_return_length: float = 2.0
-    render_resolution: float = 0.05  # m per pixel of map.png / the Foxglove grid
-    seed: int = 0
-    # loop-closure adaptation: re-present moved keyframes at their corrected poses
-    adapt: str = "passes"  # passes | none
-    adapt_passes: int = 1
-    adapt_distribution: bool = True  # Gaussian inputs from the pose marginals
-    adapt_min_shift: float = 0.05  # m (or rad): keyframes that moved less are left alone
-    adapt_rewarm_clock: float = 20.0  # weights touched restart their clock at most here
-    adapt_max_sigma: float = 0.3  # m: Gaussian inputs wider than this are scaled down to it
-    range_sigma: float = 0.01  # m: sensor range noise in the point covariances
+    average_start: float = _f(0.0, _non_negative)
+    fit_intercept: bool = False
+    t0: float | None = _f(None, _positive, "learning-rate offset; unset = calibrated")
+    calibration_samples: int = _f(2000, _at_least(1))
+    seed: int = _f(0, _non_negative, "seeds the map, the features and the sampling")
+
+
+@dataclass
+class SamplesConfig:
+    """Training samples drawn from each keyframe's beams (metres)."""
+
+    free_per_metre: float = _f(1.0, _non_negative)
+    hit_margin: float = _f(0.1, _non_negative)
+    no_return_length: float = _f(2.0, _non_negative)
+
+
+@dataclass
+class AdaptationConfig:
+    """Loop-closure adaptation (re-presenting moved keyframes) and the final map."""
+
+    mode: str = _f("passes", _one_of("passes", "none"))
+    passes: int = _f(1, _at_least(1))
+    distribution: bool = _f(True, doc="Gaussian inputs from the pose marginals")
+    min_shift: float = _f(0.05, _non_negative, "m (or rad): keyframes that moved less stay")
+    rewarm_clock: float = _f(20.0, _non_negative, "touched weights restart their clock here")
+    max_sigma: float = _f(0.3, _positive, "m: wider Gaussian inputs are scaled down to it")
+    range_sigma: float = _f(0.01, _non_negative, "m: sensor range noise")
+    final_map: str = _f("rebuild", _one_of("rebuild", "online"))
 
 
 @dataclass
 class KeyframeConfig:
     """When a scan becomes a keyframe (whichever comes first)."""
 
-    distance: float = 0.5  # m travelled
-    rotation: float = 0.35  # rad turned
-    interval: float = 10.0  # s elapsed
+    distance: float = _f(0.5, _positive, "m travelled")
+    rotation: float = _f(0.35, _positive, "rad turned")
+    interval: float = _f(10.0, _positive, "s elapsed")
 
 
 @dataclass
-class SlamConfig:
-    """Front end, loop closure and pose-graph parameters (metres, radians)."""
+class FrontendConfig:
+    """Scan matching of keyframes and tracked scans against the local map; odometry noise."""
 
-    local_window: int = 20  # keyframes in the scan-matching local map
-    icp_max_distance: float = 0.5
-    front_search_xy: float = 0.2  # m: coarse correlative search before ICP (0 = off)
-    front_search_theta: float = 0.3  # rad
-    track_scans: bool = True  # match scans between keyframes too (trajectory.tum)
-    front_min_inliers: float = 0.85  # ICP fits below this (or above the rms) get the search
-    front_max_rms: float = 0.03
-    match_min_inliers: float = 0.5  # a converged match on more of the scan is used
-    odom_trans_noise: float = 0.1  # sigma per metre travelled
-    odom_rot_noise: float = 0.1  # sigma per radian turned
-    odom_min_sigma_xy: float = 0.02
-    odom_min_sigma_theta: float = 0.01
-    match_cov_scale: float = 4.0  # inflation of ICP covariances (they are optimistic)
-    odometry_factor_with_match: bool = True  # keep the odometry factor beside a match
-    loop_min_separation: int = 30  # keyframes between a closure's ends
-    loop_radius: float = 3.0  # m: scans this close can overlap
-    loop_gate_sigmas: float = 3.0
-    loop_min_score: float = 0.55
-    loop_max_rms: float = 0.06
-    loop_min_inliers: float = 0.6
-    loop_submap_half: int = 5
-    loop_consistency_chi2: float = 14.2  # 3-dof chi-square, 99.7 %
-    loop_prior_floor: tuple[float, float, float] = (0.2, 0.2, 0.05)
-    loop_max_candidates: int = 2
-    loop_search_max_xy: float = 2.5  # m: cap of the verification search half-width
-    loop_search_max_theta: float = 0.6  # rad
-    loop_cooldown: int = 3  # keyframes after a closure before searching again
-    extra_iterations: int = 3
-    robust: str = "cauchy"
-    final_map: str = "rebuild"  # rebuild | online
+    local_window: int = _f(20, _at_least(1), "keyframes in the local map")
+    icp_max_distance: float = _f(0.5, _positive)
+    search_xy: float = _f(0.2, _non_negative, "m: correlative search before ICP (0 = off)")
+    search_theta: float = _f(0.3, _non_negative, "rad")
+    track_scans: bool = _f(True, doc="match scans between keyframes too")
+    good_fit_inliers: float = _f(0.85, _ratio, "ICP fits below this get the search")
+    good_fit_rms: float = _f(0.03, _positive, "m: ... or above this")
+    match_min_inliers: float = _f(0.5, _ratio, "a converged match on more of the scan is used")
+    odom_trans_noise: float = _f(0.1, _non_negative, "sigma per metre travelled")
+    odom_rot_noise: float = _f(0.1, _non_negative, "sigma per radian turned")
+    odom_min_sigma_xy: float = _f(0.02, _positive)
+    odom_min_sigma_theta: float = _f(0.01, _positive)
+    odometry_factor_with_match: bool = _f(True, doc="keep the odometry factor beside a match")
 
 
 @dataclass
-class InputConfig:
-    scan_topic: str | None = None
-    odom_topic: str | None = None
-    reorder_window: int = 256
-    max_odom_gap: float = 5.0
-    odom_time_offset: float | str = "auto"  # s added to scan stamps for odometry, or "auto"
-    odom_repair_reversing: bool = True  # re-sign forward steps reported with negative speed
+class LoopClosureConfig:
+    """Loop-closure candidates, verification and consistency (metres, radians)."""
+
+    enabled: bool = True
+    min_separation: int = _f(30, _at_least(1), "keyframes between a closure's ends")
+    radius: float = _f(3.0, _positive, "m: scans this close can overlap")
+    gate_sigmas: float = _f(3.0, _non_negative)
+    min_score: float = _f(0.55, _ratio)
+    max_rms: float = _f(0.06, _positive)
+    min_inliers: float = _f(0.6, _ratio)
+    submap_half: int = _f(5, _non_negative)
+    consistency_chi2: float = _f(14.2, _positive, "3-dof chi-square, 99.7 %")
+    prior_floor: tuple[float, float, float] = _f((0.2, 0.2, 0.05), _floors)
+    max_candidates: int = _f(2, _at_least(1))
+    search_max_xy: float = _f(2.5, _positive, "m: cap of the verification half-width")
+    search_max_theta: float = _f(0.6, _positive, "rad")
+    cooldown: int = _f(3, _non_negative, "keyframes after a closure before searching again")
+
+
+@dataclass
+class GraphConfig:
+    """The iSAM2 pose graph."""
+
+    robust: str = _f("cauchy", _one_of(*ROBUST_KERNELS), "robust kernel of loop factors")
+    match_cov_scale: float = _f(4.0, _positive, "inflation of ICP covariances (optimistic)")
+    extra_iterations: int = _f(3, _non_negative, "relinearisations after a closure")
+
+
+@dataclass
+class OutputConfig:
+    """What a run writes besides the map itself."""
+
+    render_resolution: float = _f(0.05, _positive, "m per pixel of map.png / Foxglove grid")
 
 
 @dataclass
 class RunConfig:
+    poses: str = _f("slam", _one_of("slam", "given"))
+    input: InputConfig = field(default_factory=InputConfig)
     features: FeatureConfig = field(default_factory=FeatureConfig)
     map: MapConfig = field(default_factory=MapConfig)
+    sampling: SamplesConfig = field(default_factory=SamplesConfig)
+    adaptation: AdaptationConfig = field(default_factory=AdaptationConfig)
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
-    input: InputConfig = field(default_factory=InputConfig)
-    slam: SlamConfig = field(default_factory=SlamConfig)
-    poses: str = "slam"  # slam | given
+    frontend: FrontendConfig = field(default_factory=FrontendConfig)
+    loop_closure: LoopClosureConfig = field(default_factory=LoopClosureConfig)
+    graph: GraphConfig = field(default_factory=GraphConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    def validate(self) -> RunConfig:
+        """Check every value (type, range, choice); raises ``ConfigError`` naming the first
+        bad one. Returns ``self``."""
+        _validate(self, "")
+        return self
+
+
+def _validate(obj: Any, where: str) -> None:
+    for f in dataclasses.fields(obj):
+        val = getattr(obj, f.name)
+        key = f"{where}{f.name}"
+        if dataclasses.is_dataclass(val):
+            _validate(val, f"[{f.name}] ")
+            continue
+        _check_type(f, val, key)
+        check = f.metadata.get("check")
+        if check is not None and val is not None:
+            problem = check(val)
+            if problem:
+                raise ConfigError(f"config {key} = {_toml_value(val)}: {problem}")
+
+
+def _check_type(f: dataclasses.Field, val: Any, key: str) -> None:
+    ftype = str(f.type)
+    if val is None:
+        if "None" not in ftype:
+            raise ConfigError(f"config {key}: a value is required ({ftype})")
+        return
+    if ftype.startswith("tuple"):
+        if not (isinstance(val, tuple) and all(_is_number(v) for v in val)):
+            raise ConfigError(f"config {key} = {val!r}: expected {ftype}")
+        return
+    allowed = {t.strip() for t in ftype.split("|")}
+    kind = {bool: "bool", int: "int", float: "float", str: "str"}.get(type(val))
+    if kind not in allowed:
+        raise ConfigError(f"config {key} = {_toml_value(val)}: expected {ftype}")
+    if kind == "float" and not math.isfinite(val):
+        raise ConfigError(f"config {key} = {val!r}: must be finite")
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+# Keys of the layout before components had their own sections: read with a warning.
+_LEGACY = {
+    ("map", "free_per_metre"): ("sampling", "free_per_metre"),
+    ("map", "hit_margin"): ("sampling", "hit_margin"),
+    ("map", "no_return_length"): ("sampling", "no_return_length"),
+    ("map", "render_resolution"): ("output", "render_resolution"),
+    ("map", "adapt"): ("adaptation", "mode"),
+    ("map", "adapt_passes"): ("adaptation", "passes"),
+    ("map", "adapt_distribution"): ("adaptation", "distribution"),
+    ("map", "adapt_min_shift"): ("adaptation", "min_shift"),
+    ("map", "adapt_rewarm_clock"): ("adaptation", "rewarm_clock"),
+    ("map", "adapt_max_sigma"): ("adaptation", "max_sigma"),
+    ("map", "range_sigma"): ("adaptation", "range_sigma"),
+    ("slam", "final_map"): ("adaptation", "final_map"),
+    ("slam", "front_search_xy"): ("frontend", "search_xy"),
+    ("slam", "front_search_theta"): ("frontend", "search_theta"),
+    ("slam", "front_min_inliers"): ("frontend", "good_fit_inliers"),
+    ("slam", "front_max_rms"): ("frontend", "good_fit_rms"),
+    ("slam", "robust"): ("graph", "robust"),
+    ("slam", "match_cov_scale"): ("graph", "match_cov_scale"),
+    ("slam", "extra_iterations"): ("graph", "extra_iterations"),
+}
+_FRONTEND_KEYS = {f.name for f in dataclasses.fields(FrontendConfig)}
+
+
+def _legacy_key(section: str, key: str) -> tuple[str, str] | None:
+    if (section, key) in _LEGACY:
+        return _LEGACY[(section, key)]
+    if section == "slam" and key in _FRONTEND_KEYS:
+        return "frontend", key
+    if section == "slam" and key.startswith("loop_"):
+        return "loop_closure", key[len("loop_"):]
+    return None
+
+
+def _migrate(data: dict[str, Any], path: str) -> dict[str, Any]:
+    """Move keys of the old flat layout (``[slam]``, adaptation under ``[map]``) to their
+    sections, logging each; anything else is left for the unknown-key check."""
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in data.items()}
+    for section in ("slam", "map"):
+        table = out.get(section)
+        if not isinstance(table, dict):
+            continue
+        for key in list(table):
+            new = _legacy_key(section, key)
+            if new is None:
+                continue
+            log.warning("%s: [%s] %s is now [%s] %s", path, section, key, *new)
+            out.setdefault(new[0], {})[new[1]] = table.pop(key)
+        if section == "slam" and not table:
+            del out["slam"]
+    return out
 
 
 def _apply(obj: Any, values: dict[str, Any], where: str) -> None:
     fields = {f.name: f for f in dataclasses.fields(obj)}
     for key, val in values.items():
+        name = f"{where}{key}"
         if key not in fields:
-            raise ConfigError(f"{where}: unknown field {key!r} (known: {sorted(fields)})")
+            raise ConfigError(f"config {name}: unknown key (known: {', '.join(sorted(fields))})")
         cur = getattr(obj, key)
         if dataclasses.is_dataclass(cur):
             if not isinstance(val, dict):
-                raise ConfigError(f"{where}.{key}: expected a table")
-            _apply(cur, val, f"{where}.{key}")
+                raise ConfigError(f"config {key}: expected a table [{key}]")
+            _apply(cur, val, f"[{key}] ")
             continue
         ftype = str(fields[key].type)
         if ftype.startswith("tuple"):
             if not isinstance(val, list) or len(val) != len(cur):
-                raise ConfigError(f"{where}.{key}: expected a list of {len(cur)} numbers")
-            setattr(obj, key, tuple(float(v) for v in val))
-            continue
-        allowed = {t.strip() for t in ftype.split("|")}
-        kind = {bool: "bool", int: "int", float: "float", str: "str"}.get(type(val))
-        if kind == "int" and "float" in allowed and "int" not in allowed:
-            val, kind = float(val), "float"
-        if kind not in allowed:
-            raise ConfigError(f"{where}.{key}: expected {fields[key].type}, got {val!r}")
+                raise ConfigError(f"config {name} = {val!r}: expected a list of {len(cur)} "
+                                  "numbers")
+            val = tuple(val)
+        elif isinstance(val, int) and not isinstance(val, bool) and "float" in ftype \
+                and "int" not in ftype:
+            val = float(val)
         setattr(obj, key, val)
 
 
-def load_config(path: str | Path | None = None) -> RunConfig:
-    """Defaults, overridden by the TOML file at ``path`` if given."""
+def config_from_dict(data: dict[str, Any], where: str = "config") -> RunConfig:
+    """A validated ``RunConfig`` from a nested dict (a parsed TOML file)."""
     cfg = RunConfig()
+    _apply(cfg, _migrate(data, where), "")
+    return cfg.validate()
+
+
+def load_config(path: str | Path | None = None) -> RunConfig:
+    """Defaults, overridden by the TOML file at ``path`` if given; validated."""
     if path is None:
-        return cfg
+        return RunConfig()
     try:
         with open(path, "rb") as fh:
             data = tomllib.load(fh)
@@ -153,8 +347,10 @@ def load_config(path: str | Path | None = None) -> RunConfig:
         raise ConfigError(f"{path}: cannot read ({exc.strerror})") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: invalid TOML ({exc})") from exc
-    _apply(cfg, data, str(path))
-    return cfg
+    try:
+        return config_from_dict(data, str(path))
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
 
 
 def to_toml(data: dict[str, Any]) -> str:

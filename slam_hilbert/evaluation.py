@@ -112,7 +112,7 @@ def false_closures(run_dir: str | Path, log_path: str | Path, max_trans: float =
     measured relative pose is off the simulated log's ground truth by more than
     ``max_trans`` m or ``max_rot_deg`` degrees."""
     from .geometry import between, interpolate_poses
-    from .io.mcap_log import index_log
+    from .io.mcap_index import index_log
     from .io.tum import read_tum
 
     idx = index_log(log_path)
@@ -125,6 +125,31 @@ def false_closures(run_dir: str | Path, log_path: str | Path, max_trans: float =
         e = between(between(gt[c["from"]], gt[c["to"]]), np.array(c["relative_pose"]))
         bad += bool(np.hypot(e[0], e[1]) > max_trans or abs(e[2]) > np.radians(max_rot_deg))
     return bad
+
+
+def evaluate_run(run_dir: str | Path, relations_path: str | Path) -> dict:
+    """Relations error (Kümmerle et al. 2009) of ``run_dir/trajectory.tum``, also added to
+    ``run_dir/metrics.json`` (created if missing) under ``relations``."""
+    from .io.carmen import read_relations
+    from .io.run_outputs import write_json
+    from .io.tum import read_tum
+    from .metrics import relations_error
+
+    d = Path(run_dir)
+    if not d.is_dir():
+        raise InputError(f"{d}: no such run folder")
+    if not (d / "trajectory.tum").is_file():
+        raise InputError(f"{d}: no trajectory.tum (not a replay's output folder)")
+    times, poses = read_tum(d / "trajectory.tum")
+    res = relations_error(times, poses, read_relations(relations_path))
+    mpath = d / "metrics.json"
+    try:
+        metrics = json.loads(mpath.read_text()) if mpath.exists() else {}
+    except ValueError as exc:
+        raise InputError(f"{mpath}: not valid JSON ({exc})") from exc
+    metrics["relations"] = res
+    write_json(mpath, metrics)
+    return res
 
 
 def load_carmen_posed(path: str | Path, max_range: float | None = None) -> list[PosedScan]:
@@ -206,3 +231,74 @@ def ate_rms(times: np.ndarray, poses: np.ndarray, gt_times: np.ndarray,
     ref = interpolate_poses(times[inside], gt_times, gt_poses)
     aligned = align_se2(poses[inside], ref)
     return float(np.sqrt(np.mean(np.sum((aligned[:, :2] - ref[:, :2]) ** 2, axis=1))))
+
+
+# ---- regression cases: the map-quality figures guarded by tests/test_regression_auc.py
+# (and printed by experiments/auc_report.py); each returns an AUC against independent truth
+def simulated_split(seed: int = 0):
+    """Training samples (every 6th demo scan at its true pose) and test points labelled
+    by the simulator's geometry (within 0.1 m of a wall = occupied, beyond 0.25 m free):
+    ``(train [(X, y)], X_test, y_test)``."""
+    from .demo import demo_log
+    from .io.mcap_index import index_log, read_world
+    from .io.mcap_reader import read_log
+    from .sim import World
+
+    rng = np.random.default_rng(seed)
+    demo = demo_log()
+    idx = index_log(demo)
+    world = World.from_json(read_world(idx))
+    recs = list(read_log(demo, index=idx))
+    gt = (idx.ground_truth_times, idx.ground_truth_poses)
+    train = ground_truth_samples(recs[::6], *gt, SamplingConfig(), rng)
+    Xt, yt = world_test_points(world, recs[3::24], *gt, rng)
+    return train, Xt, yt
+
+
+REGRESSION_FEATURES = {"sparse": {}, "fourier": {"n_components": 2000},
+                       "nystroem": {"n_components": 300}}
+
+
+def hilbert_auc(train, Xt: np.ndarray, yt: np.ndarray, kind: str,
+                shuffle_labels: bool = False) -> float:
+    """A default Hilbert map of ``kind`` (``REGRESSION_FEATURES``) trained one scan per
+    call; ``shuffle_labels`` breaks it on purpose (a guard must catch that)."""
+    from .features import make_features
+    from .hilbert_map import HilbertMap
+    from .metrics import roc_auc
+
+    features = make_features(kind, **REGRESSION_FEATURES[kind])
+    if kind == "nystroem":
+        features.fit(np.vstack([x for x, _ in train]))
+    m = HilbertMap(features)
+    rng = np.random.default_rng(1)
+    for x, y in train:
+        m.partial_fit(x, rng.permutation(y) if shuffle_labels else y)
+    return roc_auc(yt, m.occupancy(Xt))
+
+
+def grid_auc(train, Xt: np.ndarray, yt: np.ndarray, resolution: float = 0.1) -> float:
+    """The count-grid baseline on the same samples."""
+    from .grid_map import OccupancyGrid
+    from .metrics import roc_auc
+
+    g = OccupancyGrid(resolution)
+    for x, y in train:
+        g.add_points(x, y)
+    return roc_auc(yt, g.occupancy(Xt))
+
+
+def intel_quick_auc() -> float | None:
+    """Sparse map on the Intel corrected log, paper protocol, seed 0 (None without data)."""
+    from .features import SparseFeatures
+    from .hilbert_map import HilbertMap
+    from .metrics import roc_auc
+
+    path = data_root() / "intel" / "intel.gfs.log"
+    if not path.exists():
+        return None
+    split = paper_split(load_carmen_posed(path), seed=0)
+    m = HilbertMap(SparseFeatures())
+    for x, y in split.train:
+        m.partial_fit(x, y)
+    return roc_auc(split.test_y, m.occupancy(split.test_X))

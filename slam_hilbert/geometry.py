@@ -49,19 +49,24 @@ def transform_points(pose: np.ndarray, pts: np.ndarray) -> np.ndarray:
 def interpolate_poses(t: np.ndarray, times: np.ndarray, poses: np.ndarray) -> np.ndarray:
     """SE(2) interpolation of a pose track (``times`` increasing) at stamps ``t``.
 
-    Translation is linear; heading is interpolated along the shortest arc. Stamps outside
-    the track are clamped to its ends (callers decide whether to skip them).
+    Stamp t uses the interval ``times[i-1] <= t <= times[i]`` with i the first index where
+    ``times[i] >= t``; translation is linear, heading follows the shortest arc. Stamps
+    outside the track are clamped to its ends (callers decide whether to skip them).
     """
     t = np.asarray(t, dtype=np.float64)
-    i = np.clip(np.searchsorted(times, t, side="right") - 1, 0, len(times) - 2)
     if len(times) == 1:
         return np.repeat(poses[:1], len(t), axis=0)
-    dt = times[i + 1] - times[i]
-    u = np.clip(np.where(dt > 0, (t - times[i]) / np.where(dt > 0, dt, 1.0), 0.0), 0.0, 1.0)
-    p0, p1 = poses[i], poses[i + 1]
+    j = np.searchsorted(times, t)
+    i = np.clip(j, 1, len(times) - 1)
+    t0, t1 = times[i - 1], times[i]
+    dt = t1 - t0
+    u = np.clip(np.where(dt > 0, (t - t0) / np.where(dt > 0, dt, 1.0), 0.0), 0.0, 1.0)
+    p0, p1 = poses[i - 1], poses[i]
     out = np.empty((len(t), 3))
     out[:, :2] = p0[:, :2] + u[:, None] * (p1[:, :2] - p0[:, :2])
     out[:, 2] = wrap_angle(p0[:, 2] + u * wrap_angle(p1[:, 2] - p0[:, 2]))
+    out[j == 0] = poses[0]  # at or before the first stamp: the track's ends as they are
+    out[j == len(times)] = poses[-1]
     return out
 
 

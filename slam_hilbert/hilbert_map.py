@@ -18,16 +18,20 @@ import scipy.sparse as sp
 from ._jit import warn_if_interpreted
 from .errors import InputError, NotFittedError, SlamHilbertError
 from .features import FEATURE_CLASSES, Features, SparseFeatures
-from .sgd import logistic_objective, sgd_csr_pass, sgd_dense_pass
+from .params import ParamsMixin
+from .sgd import SGDState, logistic_objective, sgd_csr_pass, sgd_dense_pass
 from .validation import as_covariances, as_labels, as_points, as_weights
 
 log = logging.getLogger(__name__)
 
 MAP_FORMAT_VERSION = 1
 _ETA0_GRID = (0.03, 0.1, 0.3, 1.0, 3.0, 10.0)
+# names of the SGD state's arrays in map files (format 1)
+_FILE_KEYS = {"weights": "weights_", "average": "avg_", "clock": "clock_",
+              "l1_total": "l1_total_", "l1_applied": "l1_applied_", "counters": "state_"}
 
 
-class HilbertMap:
+class HilbertMap(ParamsMixin):
     """Continuous occupancy map: logistic regression on kernel features, learned by SGD.
 
     Parameters
@@ -79,19 +83,24 @@ class HilbertMap:
 
     # ---- hyper-parameters resolved ---------------------------------------------------------
     @property
-    def alpha_(self) -> float:
+    def effective_alpha(self) -> float:
+        """``alpha``, or its default for the feature kind when unset."""
         if self.alpha is not None:
             return float(self.alpha)
         return 1e-3 if self.features.sparse_output else 1e-4
 
     @property
-    def local_clock_(self) -> bool:
+    def uses_local_clock(self) -> bool:
+        """Whether each weight has its own learning-rate clock (``schedule``)."""
         if self.schedule == "auto":
             return bool(self.features.sparse_output)
         return self.schedule == "local"
 
     def _validate_params(self) -> None:
-        if self.alpha_ <= 0:
+        """Checked at every fit, so parameters set after construction are checked too."""
+        if not isinstance(self.features, Features):
+            raise InputError("features must be a Features instance (e.g. SparseFeatures())")
+        if not self.effective_alpha > 0:
             raise InputError("alpha must be > 0 (it sets the learning rate 1/(alpha(t0+t)))")
         if not 0.0 <= self.l1_ratio <= 1.0:
             raise InputError("l1_ratio must be in [0, 1]")
@@ -99,48 +108,44 @@ class HilbertMap:
             raise InputError("schedule must be 'auto', 'local' or 'global'")
         if self.schedule == "local" and not self.features.sparse_output:
             raise InputError("schedule='local' needs sparse features")
+        if self.t0 is not None and not self.t0 > 0:
+            raise InputError("t0 must be > 0 (or None to calibrate it)")
+        if self.average_start < 0 or self.calibration_samples < 1 or self.query_batch < 1:
+            raise InputError("average_start must be >= 0, calibration_samples and "
+                             "query_batch >= 1")
 
     # ---- state ---------------------------------------------------------------------------
     @property
     def is_fitted(self) -> bool:
-        return hasattr(self, "weights_")
+        return hasattr(self, "sgd_")
 
     def reset(self) -> HilbertMap:
         """Forget all learned weights (keeps the features and t0)."""
-        for name in ("weights_", "avg_", "clock_", "l1_total_", "l1_applied_", "state_"):
-            self.__dict__.pop(name, None)
+        self.__dict__.pop("sgd_", None)
         return self
 
     def _ensure_state(self, n_features: int) -> None:
         if not self.is_fitted:
-            self.weights_ = np.zeros(n_features)
-            self.avg_ = np.zeros(n_features)
-            self.clock_ = np.zeros(n_features)
-            self.l1_total_ = np.zeros(n_features)
-            self.l1_applied_ = np.zeros(n_features)
-            self.state_ = np.zeros(3)  # global t, intercept, cumulative global L1
+            self.sgd_ = SGDState.zeros(n_features)
             self._rng = np.random.default_rng(self.random_state)
-            return
-        grow = n_features - len(self.weights_)
-        if grow > 0:
-            for name in ("weights_", "avg_", "clock_", "l1_total_", "l1_applied_"):
-                setattr(self, name, np.concatenate([getattr(self, name), np.zeros(grow)]))
+        else:
+            self.sgd_.grow(n_features)
 
     @property
     def coef_(self) -> np.ndarray:
         """The weights queries use (averaged when ``average``)."""
         if not self.is_fitted:
             raise NotFittedError("HilbertMap is not fitted; call partial_fit or fit first")
-        return self.avg_ if self.average else self.weights_
+        return self.sgd_.average if self.average else self.sgd_.weights
 
     @property
     def intercept_(self) -> float:
-        return float(self.state_[1]) if self.is_fitted else 0.0
+        return float(self.sgd_.counters[1]) if self.is_fitted else 0.0
 
     @property
     def n_updates_(self) -> int:
         """Number of SGD steps taken (samples processed, all passes)."""
-        return int(self.state_[0]) if self.is_fitted else 0
+        return int(self.sgd_.counters[0]) if self.is_fitted else 0
 
     # ---- training ------------------------------------------------------------------------
     def featurize(
@@ -207,7 +212,7 @@ class HilbertMap:
         if n == 0:
             raise InputError("partial_fit got an empty batch")
         self._ensure_state(phi.shape[1])
-        if self.t0_ is None:
+        if self._t0 is None:
             self._calibrate_t0(phi, y, sample_weight)
         for _ in range(passes):
             order = self._rng.permutation(n).astype(np.int64)
@@ -221,27 +226,22 @@ class HilbertMap:
         if not self.is_fitted:
             return
         self._ensure_state(phi.shape[1])  # corrected data may reach new lattice cells
-        if self.local_clock_ and sp.issparse(phi):
+        st = self.sgd_
+        if self.uses_local_clock and sp.issparse(phi):
             cols = np.unique(phi.indices)
-            self.clock_[cols] = np.minimum(self.clock_[cols], clock)
+            st.clock[cols] = np.minimum(st.clock[cols], clock)
         else:
-            self.state_[0] = min(self.state_[0], clock)
+            st.counters[0] = min(st.counters[0], clock)
 
     @property
-    def t0_(self) -> float | None:
+    def _t0(self) -> float | None:
+        """``t0``, or the calibrated value once the first batch has set it."""
         return self.t0 if self.t0 is not None else getattr(self, "_t0_calibrated", None)
 
-    def _run(
-        self,
-        phi,
-        y,
-        sw,
-        order,
-        arrays: dict[str, np.ndarray] | None = None,
-        t0: float | None = None,
-    ) -> None:
-        a = arrays if arrays is not None else self.__dict__
-        t0v = float(t0 if t0 is not None else self.t0_)
+    def _run(self, phi, y, sw, order, state: SGDState | None = None,
+             t0: float | None = None) -> None:
+        a = state if state is not None else self.sgd_
+        t0v = float(t0 if t0 is not None else self._t0)
         if sp.issparse(phi):
             phi = phi.tocsr()
             sgd_csr_pass(
@@ -251,16 +251,16 @@ class HilbertMap:
                 y,
                 sw,
                 order,
-                a["weights_"],
-                a["avg_"],
-                a["clock_"],
-                a["l1_total_"],
-                a["l1_applied_"],
-                a["state_"],
-                self.alpha_,
+                a.weights,
+                a.average,
+                a.clock,
+                a.l1_total,
+                a.l1_applied,
+                a.counters,
+                self.effective_alpha,
                 float(self.l1_ratio),
                 t0v,
-                self.local_clock_,
+                self.uses_local_clock,
                 bool(self.average),
                 float(self.average_start),
                 bool(self.fit_intercept),
@@ -271,11 +271,11 @@ class HilbertMap:
                 y,
                 sw,
                 order,
-                a["weights_"],
-                a["avg_"],
-                a["l1_applied_"],
-                a["state_"],
-                self.alpha_,
+                a.weights,
+                a.average,
+                a.l1_applied,
+                a.counters,
+                self.effective_alpha,
                 float(self.l1_ratio),
                 t0v,
                 bool(self.average),
@@ -291,23 +291,21 @@ class HilbertMap:
         sub, ys, ws = phi[idx], y[idx], sw[idx]
         best = (np.inf, _ETA0_GRID[0])
         for eta0 in _ETA0_GRID:
-            arrays = {
-                name: getattr(self, name).copy()
-                for name in ("weights_", "avg_", "clock_", "l1_total_", "l1_applied_", "state_")
-            }
-            t0 = 1.0 / (self.alpha_ * eta0)
-            self._run(sub, ys, ws, np.arange(k, dtype=np.int64), arrays, t0)
-            wq = arrays["avg_"] if self.average else arrays["weights_"]
-            f = np.asarray(sub @ wq).ravel() + arrays["state_"][1]
+            trial = self.sgd_.copy()
+            t0 = 1.0 / (self.effective_alpha * eta0)
+            self._run(sub, ys, ws, np.arange(k, dtype=np.int64), trial, t0)
+            wq = trial.average if self.average else trial.weights
+            f = np.asarray(sub @ wq).ravel() + trial.counters[1]
             touch = (
                 np.bincount(sub.indices, minlength=sub.shape[1]) / k
                 if sp.issparse(sub)
                 else np.ones(sub.shape[1])
             )
-            obj = logistic_objective(f, ys, wq[: sub.shape[1]], self.alpha_, self.l1_ratio, touch)
+            obj = logistic_objective(f, ys, wq[: sub.shape[1]], self.effective_alpha,
+                                     self.l1_ratio, touch)
             if obj < best[0]:
                 best = (obj, eta0)
-        self._t0_calibrated = 1.0 / (self.alpha_ * best[1])
+        self._t0_calibrated = 1.0 / (self.effective_alpha * best[1])
         log.debug("calibrated eta0=%g (t0=%g) on %d samples", best[1], self._t0_calibrated, k)
 
     def fit(
@@ -389,22 +387,13 @@ class HilbertMap:
             touch = np.bincount(phi.indices, minlength=phi.shape[1]) / len(X)
         else:
             touch = np.ones(phi.shape[1])
-        return logistic_objective(f, y, w[: phi.shape[1]], self.alpha_, self.l1_ratio, touch)
+        return logistic_objective(f, y, w[: phi.shape[1]], self.effective_alpha, self.l1_ratio,
+                                  touch)
 
     # ---- persistence ---------------------------------------------------------------------
     def hyper_parameters(self) -> dict[str, Any]:
-        return {
-            "alpha": self.alpha,
-            "l1_ratio": self.l1_ratio,
-            "schedule": self.schedule,
-            "average": self.average,
-            "average_start": self.average_start,
-            "fit_intercept": self.fit_intercept,
-            "t0": self.t0,
-            "calibration_samples": self.calibration_samples,
-            "random_state": self.random_state,
-            "query_batch": self.query_batch,
-        }
+        """The constructor parameters other than ``features`` (as map files store them)."""
+        return {k: v for k, v in self.get_params(deep=False).items() if k != "features"}
 
     def save(self, path: str | Path, extra: dict[str, Any] | None = None) -> None:
         """Write everything needed to query (and keep training) the map to an ``.npz``."""
@@ -413,13 +402,13 @@ class HilbertMap:
         arrays: dict[str, Any] = {
             f"features.{k}": np.asarray(v) for k, v in self.features.state().items()
         }
-        for name in ("weights_", "avg_", "clock_", "l1_total_", "l1_applied_", "state_"):
-            arrays[f"sgd.{name}"] = getattr(self, name)
+        for name, value in self.sgd_.arrays().items():
+            arrays[f"sgd.{_FILE_KEYS[name]}"] = value
         meta = {
             "format_version": MAP_FORMAT_VERSION,
             "feature_kind": self.features.kind,
             "hyper_parameters": self.hyper_parameters(),
-            "t0": self.t0_,
+            "t0": self._t0,
             "rng_state": self._rng.bit_generator.state,
             "extra": extra or {},
         }
@@ -434,15 +423,27 @@ def load_map(path: str | Path) -> HilbertMap:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
         meta = json.loads(str(data["meta"]))
-    except (OSError, ValueError, KeyError) as exc:
+    except OSError as exc:
+        raise SlamHilbertError(f"{path}: cannot read ({exc.strerror or exc})") from exc
+    except Exception as exc:  # a damaged zip surfaces as many types (BadZipFile, EOF, …)
         raise SlamHilbertError(f"{path}: not a slam_hilbert map file ({exc})") from exc
     if meta.get("format_version") != MAP_FORMAT_VERSION:
         raise SlamHilbertError(f"{path}: unsupported map format {meta.get('format_version')}")
+    try:
+        return _map_from_arrays(data, meta)
+    except SlamHilbertError:
+        raise
+    except Exception as exc:  # arrays missing or of the wrong shape
+        raise SlamHilbertError(f"{path}: damaged map file ({type(exc).__name__}: {exc})"
+                               ) from exc
+
+
+def _map_from_arrays(data: dict[str, np.ndarray], meta: dict[str, Any]) -> HilbertMap:
     fstate = {k.split(".", 1)[1]: v for k, v in data.items() if k.startswith("features.")}
     features = FEATURE_CLASSES[meta["feature_kind"]].from_state(fstate)
     hmap = HilbertMap(features, **meta["hyper_parameters"])
-    for name in ("weights_", "avg_", "clock_", "l1_total_", "l1_applied_", "state_"):
-        setattr(hmap, name, np.array(data[f"sgd.{name}"], dtype=np.float64))
+    hmap.sgd_ = SGDState.from_arrays({name: data[f"sgd.{key}"]
+                                      for name, key in _FILE_KEYS.items()})
     hmap._rng = np.random.default_rng(hmap.random_state)
     if "rng_state" in meta:
         hmap._rng.bit_generator.state = meta["rng_state"]

@@ -55,6 +55,10 @@ class LatticeIndex:
     def n_cells(self) -> int:
         return self.n_blocks * self.cells_per_block
 
+    def search_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(sorted packed block keys, their block ids): what compiled lookups search."""
+        return self._sorted_keys, self._sorted_ids
+
     def _pack(self, bcoords: np.ndarray) -> np.ndarray:
         key = np.zeros(bcoords.shape[0], dtype=np.int64)
         for d in range(self.dim):

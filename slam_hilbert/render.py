@@ -68,3 +68,22 @@ def save_png(raster: Raster, path: str | Path, title: str = "",
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def render_map_file(map_path: str | Path, out: str | Path, resolution: float) -> Raster:
+    """Render a saved map (``map.npz``) over its stored bounds (or, for maps saved without
+    them, the extent of its nonzero sparse features) into a PNG at ``resolution`` m."""
+    from .errors import SlamHilbertError
+    from .hilbert_map import load_map
+
+    hmap = load_map(map_path)
+    b = hmap.map_metadata_.get("bounds")
+    if b is None:
+        pos = (hmap.features.center_positions(hmap.coef_.nonzero()[0])
+               if hasattr(hmap.features, "center_positions") else None)
+        if pos is None or not len(pos):
+            raise SlamHilbertError(f"{map_path}: cannot infer the map's extent")
+        b = (pos[:, 0].min(), pos[:, 0].max(), pos[:, 1].min(), pos[:, 1].max())
+    raster = rasterize(hmap.occupancy, tuple(b), resolution)
+    save_png(raster, out, f"Hilbert map at {resolution} m")
+    return raster

@@ -45,6 +45,16 @@ class LaserScan:
         return np.column_stack([r * np.cos(a), r * np.sin(a)])
 
 
+@dataclass
+class ScanRecord:
+    """One scan with the odometry pose of base_link at its stamp (odometry frame) and the
+    laser's mounting on base_link, both ``(x, y, θ)``: what a reader hands the SLAM side."""
+
+    scan: LaserScan
+    odom_pose: np.ndarray
+    mount: np.ndarray
+
+
 @dataclass(frozen=True)
 class SamplingConfig:
     """How training samples are drawn from a beam (lengths in metres)."""

@@ -18,9 +18,57 @@ clock. Kernels are written once and compiled with numba when available (``_jit``
 
 from __future__ import annotations
 
+from dataclasses import dataclass, fields
+
 import numpy as np
 
 from ._jit import jit
+
+
+@dataclass
+class SGDState:
+    """Everything SGD learns, one entry per feature (arrays grow with lazy lattices):
+    ``weights`` (current), ``average`` (ASGD running mean), ``clock`` (per-weight
+    learning-rate clock), ``l1_total`` / ``l1_applied`` (cumulative L1 penalty), and
+    ``counters`` = [global t, intercept, cumulative global L1]. The compiled passes update
+    the arrays in place."""
+
+    weights: np.ndarray
+    average: np.ndarray
+    clock: np.ndarray
+    l1_total: np.ndarray
+    l1_applied: np.ndarray
+    counters: np.ndarray
+
+    @classmethod
+    def zeros(cls, n_features: int) -> SGDState:
+        return cls(*(np.zeros(n_features) for _ in range(5)), np.zeros(3))
+
+    @property
+    def n_features(self) -> int:
+        return len(self.weights)
+
+    def grow(self, n_features: int) -> None:
+        """Extend the per-feature arrays with zeros to ``n_features`` entries."""
+        extra = n_features - self.n_features
+        if extra > 0:
+            for name in self.per_feature_names():
+                setattr(self, name, np.concatenate([getattr(self, name), np.zeros(extra)]))
+
+    def copy(self) -> SGDState:
+        return SGDState(*(getattr(self, f.name).copy() for f in fields(self)))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Name → array, for saving."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> SGDState:
+        return cls(*(np.array(arrays[f.name], dtype=np.float64) for f in fields(cls)))
+
+    @staticmethod
+    def per_feature_names() -> tuple[str, ...]:
+        return ("weights", "average", "clock", "l1_total", "l1_applied")
 
 
 @jit

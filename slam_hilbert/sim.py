@@ -233,7 +233,8 @@ def laser_ranges(world: World, sensor_pose: np.ndarray, cfg: SimConfig,
 
 def simulate(out: str | Path, cfg: SimConfig | None = None) -> dict:
     """Drive the robot and write an MCAP log in the input layout; returns a summary."""
-    from .io.mcap_log import WORLD_ATTACHMENT, LogWriter
+    from .io.mcap_index import WORLD_ATTACHMENT
+    from .io.mcap_writer import LogWriter
 
     cfg = cfg or SimConfig()
     if cfg.world not in WORLDS:

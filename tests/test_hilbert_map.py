@@ -145,3 +145,27 @@ def test_sample_weights_scale_the_update():
     X, y = disc_world(200, seed=10)
     a = HilbertMap(SparseFeatures(radius=1.0), t0=1e4).partial_fit(X, y, sample_weight=0 * y)
     assert np.all(a.coef_ == 0)
+
+
+def test_parameters_follow_the_scikit_learn_protocol():
+    """get_params / set_params reach nested feature parameters; ``clone`` gives an
+    unfitted copy that learns the same map from the same data."""
+    sklearn_base = pytest.importorskip("sklearn.base")
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-2, 2, (400, 2))
+    y = (np.hypot(X[:, 0], X[:, 1]) < 1.0).astype(float)
+    m = HilbertMap(SparseFeatures(radius=0.6), alpha=2e-3, random_state=3)
+    params = m.get_params()
+    assert params["alpha"] == 2e-3 and params["features__radius"] == 0.6
+    m.set_params(l1_ratio=0.3, features__radius=0.7)
+    assert m.l1_ratio == 0.3 and m.features.radius == 0.7
+    with pytest.raises(InputError, match="no parameter 'gamma'"):
+        m.set_params(gamma=1.0)
+    m.set_params(features__radius=0.6).fit(X, y, epochs=2)
+    c = sklearn_base.clone(m)
+    assert not c.is_fitted and not c.features.is_fitted and c.features is not m.features
+    c.fit(X, y, epochs=2)
+    np.testing.assert_array_equal(c.occupancy(X), m.occupancy(X))
+    bad = HilbertMap(SparseFeatures()).set_params(l1_ratio=3.0)
+    with pytest.raises(InputError, match="l1_ratio"):
+        bad.fit(X, y)  # parameters are checked at fit, whenever they were set

@@ -11,7 +11,8 @@ import json
 from pathlib import Path
 
 import pytest
-from auc_cases import grid_auc, hilbert_auc, intel_quick_auc, simulated_split
+
+from slam_hilbert.evaluation import grid_auc, hilbert_auc, intel_quick_auc, simulated_split
 
 BASELINES = json.loads((Path(__file__).parent / "auc_baselines.json").read_text())["cases"]
 

@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
+from slam_hilbert.demo import demo_log
 from slam_hilbert.geometry import compose, interpolate_poses, transform_points
-from slam_hilbert.io.mcap_log import index_log, read_log, read_world
+from slam_hilbert.io import index_log, read_log, read_world
 from slam_hilbert.sim import WORLDS, SimConfig, World, simulate
 
-DEMO = Path(__file__).resolve().parent.parent / "data" / "demo.mcap"
+DEMO = demo_log()
 
 
 def test_raycast_is_exact_on_a_box():

@@ -16,7 +16,7 @@ def disc_world(n: int, seed: int, radius: float = 2.0):
 def copy_log(src, dst, odom_times: np.ndarray, odom_poses: np.ndarray) -> None:
     """Copy a (simulated) log with its odometry replaced by the given track; mounting,
     world, ground truth and scans unchanged."""
-    from slam_hilbert.io.mcap_log import (
+    from slam_hilbert.io import (
         GROUND_TRUTH_TOPIC,
         WORLD_ATTACHMENT,
         LogWriter,
@@ -37,3 +37,20 @@ def copy_log(src, dst, odom_times: np.ndarray, odom_poses: np.ndarray) -> None:
             s = rec.scan
             w.write_scan(s.stamp, s.ranges, s.angle_min, s.angle_increment, s.range_min,
                          s.range_max)
+
+
+def write_small_log(path, stamps, n_beams=10, odom_span=(0.0, 10.0), extra=None,
+                    chunk_size=1 << 20) -> None:
+    """A tiny MCAP log: odometry x = t every 0.05 s over ``odom_span``, a laser mounted
+    0.2 m ahead, a scan of ``n_beams`` ranges 1–2 m at each of ``stamps``; ``extra(writer)``
+    may add more (damaged) messages."""
+    from slam_hilbert.io import LogWriter
+
+    with LogWriter(path, chunk_size=chunk_size) as w:
+        w.write_mount(0.0, np.array([0.2, 0.0, 0.0]))
+        for t in np.arange(odom_span[0], odom_span[1] + 1e-9, 0.05):
+            w.write_odometry(t, np.array([t, 0.0, 0.0]))
+        for t in stamps:
+            w.write_scan(t, np.linspace(1, 2, n_beams), -0.5, 0.1, 0.1, 10.0)
+        if extra:
+            extra(w)

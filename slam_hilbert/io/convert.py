@@ -10,7 +10,7 @@ import numpy as np
 from ..errors import InputError
 from ..geometry import compose, inverse
 from .carmen import read_carmen
-from .mcap_log import LogWriter
+from .mcap_writer import LogWriter
 
 log = logging.getLogger(__name__)
 

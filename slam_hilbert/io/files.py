@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..errors import LogFormatError
+from ..errors import InputError, LogFormatError
 
 
 def read_magic(path: str | Path, n: int) -> bytes:
@@ -14,6 +14,17 @@ def read_magic(path: str | Path, n: int) -> bytes:
             return fh.read(n)
     except OSError as exc:
         raise LogFormatError(f"{path}: cannot open ({exc.strerror})") from exc
+
+
+def check_output_file(path: str | Path) -> Path:
+    """``path`` as a file to be written: an error naming it if it is a folder or its
+    folder does not exist (checked before any work is done)."""
+    p = Path(path)
+    if p.is_dir():
+        raise InputError(f"{p}: is a folder; --out takes a file name")
+    if not p.parent.is_dir():
+        raise InputError(f"{p}: folder {p.parent} does not exist")
+    return p
 
 
 class McapFile:

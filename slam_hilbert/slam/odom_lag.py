@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import between, interpolate_poses, transform_points, wrap_angle
-from ..io.mcap_log import ScanRecord
+from ..scan import ScanRecord
 from .scan_matching import PointMap, icp
 
 log = logging.getLogger(__name__)

@@ -11,6 +11,7 @@ import logging
 import gtsam
 import numpy as np
 
+from ..config import GraphConfig
 from ..errors import SlamHilbertError
 
 log = logging.getLogger(__name__)
@@ -34,20 +35,30 @@ class PoseGraph:
     """Incremental pose graph over keyframe indices 0, 1, 2, …"""
 
     def __init__(self, relinearize_threshold: float = 0.01, robust: str = "cauchy",
-                 robust_k: float = 1.0) -> None:
+                 robust_k: float = 1.0, match_cov_scale: float = 1.0,
+                 closure_iterations: int = 0) -> None:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(relinearize_threshold)
         params.relinearizeSkip = 1
         params.setFactorization("QR")  # robust to the ill-conditioning of corridor matches
         self.isam = gtsam.ISAM2(params)
+        if robust not in ("cauchy", "huber"):
+            raise SlamHilbertError(f"robust kernel must be cauchy or huber, not {robust!r}")
         self.robust = robust
         self.robust_k = robust_k
+        self.match_cov_scale = match_cov_scale
+        self.closure_iterations = closure_iterations  # extra relinearisations after a loop
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         self._estimate: np.ndarray = np.zeros((0, 3))
         self._marginals: dict[int, np.ndarray] = {}
         self.n_factors = 0
         self.revision = 0  # counts updates: anything derived from the estimate keys on it
+
+    @classmethod
+    def from_config(cls, cfg: GraphConfig) -> PoseGraph:
+        return cls(robust=cfg.robust, match_cov_scale=cfg.match_cov_scale,
+                   closure_iterations=cfg.extra_iterations)
 
     @property
     def size(self) -> int:
@@ -73,6 +84,12 @@ class PoseGraph:
             noise = gtsam.noiseModel.Robust.Create(est, noise)
         self._graph.add(gtsam.BetweenFactorPose2(i, j, _pose(measured), noise))
         self.n_factors += 1
+
+    def add_match(self, i: int, j: int, measured: np.ndarray, icp_cov: np.ndarray,
+                  robust: bool = False) -> None:
+        """A scan-match factor: ICP covariances are optimistic, so they enter the graph
+        inflated by ``match_cov_scale``."""
+        self.add_between(i, j, measured, icp_cov * self.match_cov_scale, robust)
 
     def update(self, extra_iterations: int = 0) -> None:
         """Fold pending factors and values into iSAM2 (plus extra relinearisation steps)."""

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 from worlds import copy_log
 
+from slam_hilbert.conditioning import resolve_odom_time_offset
 from slam_hilbert.config import RunConfig
 from slam_hilbert.errors import ConfigError
+from slam_hilbert.io import index_log, read_log
 from slam_hilbert.io.carmen import read_relations
 from slam_hilbert.io.convert import carmen_to_mcap
-from slam_hilbert.io.mcap_log import index_log, read_log
 from slam_hilbert.metrics import odometry_offset_errors
-from slam_hilbert.replay import resolve_odom_time_offset
 from slam_hilbert.sim import SimConfig, simulate
 from slam_hilbert.slam.odom_lag import _PairPicker, estimate_odom_time_offset
 
@@ -41,7 +41,7 @@ def test_offset_recovers_a_known_odometry_shift(sim_log, tmp_path, shift):
     est = estimate_odom_time_offset(read_log(log, index=idx), idx.odom_times, idx.odom_poses)
     assert est.reliable and est.pairs >= 30
     assert est.offset == pytest.approx(shift, abs=0.02)
-    assert resolve_odom_time_offset(log, idx, RunConfig()) == est.offset  # "auto" default
+    assert resolve_odom_time_offset(log, idx, RunConfig().input) == est.offset  # "auto" default
 
 
 def test_fast_laser_pairs_scans_far_enough_apart(tmp_path):
@@ -78,10 +78,10 @@ def test_too_few_turns_give_no_estimate(sim_log):
 def test_offset_setting_is_seconds_or_auto(sim_log):
     cfg = RunConfig()
     cfg.input.odom_time_offset = -0.05
-    assert resolve_odom_time_offset(sim_log, index_log(sim_log), cfg) == -0.05
+    assert resolve_odom_time_offset(sim_log, index_log(sim_log), cfg.input) == -0.05
     cfg.input.odom_time_offset = "guess"
     with pytest.raises(ConfigError, match="auto"):
-        resolve_odom_time_offset(sim_log, index_log(sim_log), cfg)
+        cfg.validate()
 
 
 @pytest.mark.realdata

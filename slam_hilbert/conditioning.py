@@ -1,10 +1,28 @@
-"""Repairs of an odometry track before it is interpolated at the scans."""
+"""Input conditioning: what is done to a log's odometry before scans are placed on it.
+
+Two defects of real logs, both reported in ``metrics.json``:
+
+* odometry that integrates |v| while the robot reverses (``resign_reversing``, applied
+  when the log is indexed; ``repaired`` counts the steps);
+* a clock offset between laser and odometry (``resolve_odom_time_offset``: the configured
+  seconds, or estimated from the scans with ``"auto"``, see ``slam.odom_lag``).
+"""
 
 from __future__ import annotations
 
+import logging
+from pathlib import Path
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from ..geometry import wrap_angle
+from .config import InputConfig
+from .geometry import wrap_angle
+
+if TYPE_CHECKING:
+    from .io.mcap_index import LogIndex
+
+log = logging.getLogger(__name__)
 
 
 def resign_reversing(poses: np.ndarray, forward_velocity: np.ndarray,
@@ -41,3 +59,24 @@ def resign_reversing(poses: np.ndarray, forward_velocity: np.ndarray,
     out = poses.copy()
     out[1:, :2] = poses[0, :2] + np.cumsum(step, axis=0)
     return out, int(flip.sum())
+
+
+def resolve_odom_time_offset(log_path: str | Path, idx: LogIndex, cfg: InputConfig) -> float:
+    """``odom_time_offset`` in seconds: the configured number, or with ``"auto"`` the
+    estimate from the log's own scans (``slam.odom_lag``), zero when it is not reliable."""
+    from .io.mcap_reader import read_log
+    from .slam.odom_lag import estimate_odom_time_offset
+
+    value = cfg.odom_time_offset
+    if not isinstance(value, str):
+        return float(value)
+    records = read_log(log_path, reorder_window=cfg.reorder_window,
+                       max_odom_gap=cfg.max_odom_gap, index=idx)
+    est = estimate_odom_time_offset(records, idx.odom_times, idx.odom_poses)
+    if not est.reliable:
+        log.info("odometry time offset: no clear estimate from %d scan pairs; using 0 s",
+                 est.pairs)
+        return 0.0
+    log.info("odometry time offset: %+.3f s (from %d scan pairs in turns)", est.offset,
+             est.pairs)
+    return est.offset

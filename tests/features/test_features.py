@@ -8,7 +8,7 @@ import scipy.sparse as sp
 
 from slam_hilbert import FourierFeatures, NystroemFeatures, SparseFeatures
 from slam_hilbert.errors import InputError, NotFittedError
-from slam_hilbert.features import covariance_factors, rbf, sparse_kernel
+from slam_hilbert.features import SparseCentresFeatures, covariance_factors, rbf, sparse_kernel
 
 
 def _dense(phi):
@@ -60,7 +60,7 @@ def test_sparse_anisotropic_omega_and_given_centres_match_brute_force():
     omega = np.array([[4.0, 1.0], [1.0, 2.0]])
     C = rng.uniform(-3, 3, (400, 2))
     X = rng.uniform(-3, 3, (200, 2))
-    f = SparseFeatures(omega=omega, centers=C).fit(X)
+    f = SparseCentresFeatures(C, omega=omega).fit(X)
     phi = f.transform(X).toarray()
     d = X[:, None, :] - C[None]
     r = np.sqrt(np.einsum("nmi,ij,nmj->nm", d, omega, d))

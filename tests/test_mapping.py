@@ -3,20 +3,20 @@
 from __future__ import annotations
 
 import copy
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from slam_hilbert.backend import MappingBackend
 from slam_hilbert.config import RunConfig
+from slam_hilbert.demo import demo_log
 from slam_hilbert.evaluation import world_auc
 from slam_hilbert.geometry import compose, transform_points
-from slam_hilbert.io.mcap_log import index_log, read_log, read_world
-from slam_hilbert.replay import make_map
+from slam_hilbert.io import index_log, read_log, read_world
+from slam_hilbert.mapping import cap_spread, make_map
 from slam_hilbert.sim import World
+from slam_hilbert.slam.system import SlamSystem
 
-DEMO = Path(__file__).resolve().parent.parent / "data" / "demo.mcap"
+DEMO = demo_log()
 
 
 @pytest.mark.slow
@@ -25,9 +25,9 @@ def test_one_adaptation_pass_recovers_the_map(distribution):
     idx = index_log(DEMO)
     world = World.from_json(read_world(idx))
     cfg = RunConfig()
-    cfg.slam.final_map = "online"
-    cfg.map.adapt = "none"
-    backend = MappingBackend(cfg, make_map(cfg))
+    cfg.adaptation.final_map = "online"
+    cfg.adaptation.mode = "none"
+    backend = SlamSystem(cfg, make_map(cfg))
     for rec in read_log(DEMO, index=idx):
         backend.step(rec)
     scans = [kf.record for kf in backend.keyframes]
@@ -42,11 +42,11 @@ def test_one_adaptation_pass_recovers_the_map(distribution):
         stale.partial_fit(transform_points(compose(kf.odom_pose, kf.mount), kf.samples.points),
                           kf.samples.labels)
     backend.hmap = copy.deepcopy(stale)
-    backend._trained_at = [kf.odom_pose.copy() for kf in backend.keyframes]
-    moved = backend.adapt(passes=1, distribution=distribution)
+    backend.mapper._trained_at = [kf.odom_pose.copy() for kf in backend.keyframes]
+    moved = backend.mapper.adapt(passes=1, distribution=distribution)
     assert 0.9 * len(backend.keyframes) <= moved <= len(backend.keyframes)
     adapted = auc(backend.hmap)
-    backend.rebuild()
+    backend.mapper.rebuild()
     scratch, before = auc(backend.hmap), auc(stale)
     assert scratch - before > 0.1  # the stale map really is wrong
     assert adapted - before >= 0.9 * (scratch - before)
@@ -54,15 +54,13 @@ def test_one_adaptation_pass_recovers_the_map(distribution):
 
 def test_wide_marginals_are_narrowed_before_featurising():
     """Absolute marginals of metres would make every expected-feature row cover the map;
-    adaptation scales such inputs down to ``adapt_max_sigma`` keeping their shape."""
-    cfg = RunConfig()
-    backend = MappingBackend(cfg, make_map(cfg))
+    adaptation scales such inputs down to ``[adaptation] max_sigma`` keeping their shape."""
     rot = np.array([[np.cos(0.4), -np.sin(0.4)], [np.sin(0.4), np.cos(0.4)]])
     wide = rot @ np.diag([2.0**2, 0.5**2]) @ rot.T
     narrow = np.diag([0.1**2, 0.05**2])
-    out = backend._cap_spread(np.stack([wide, narrow]), 0.3)
+    out, narrowed = cap_spread(np.stack([wide, narrow]), 0.3)
     evals, evecs = np.linalg.eigh(out[0])
     np.testing.assert_allclose(np.sqrt(evals), [0.075, 0.3], atol=1e-12)  # ratio 4 kept
     assert abs(abs(evecs[:, 1] @ rot[:, 0]) - 1.0) < 1e-12  # same principal axis
     np.testing.assert_array_equal(out[1], narrow)
-    assert backend.counts["adaptation inputs narrowed to adapt_max_sigma"] == 1
+    assert narrowed == 1

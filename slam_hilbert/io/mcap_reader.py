@@ -1,0 +1,101 @@
+"""Streaming the scans of an MCAP log in stamp order, each with its odometry pose.
+
+Scans pass a bounded reorder window (messages may be out of order in the file) and get the
+odometry pose interpolated in SE(2) at their stamp; malformed scans and scans the
+odometry does not cover are skipped and counted by reason (``telemetry.Skip``).
+"""
+
+from __future__ import annotations
+
+import heapq
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import LogFormatError
+from ..geometry import interpolate_poses
+from ..scan import LaserScan, ScanRecord
+from ..telemetry import Skip
+from .mcap_index import LogIndex, index_log
+from .mcap_records import ReadStats, iter_messages
+from .ros2_msgs import decode_laser_scan
+
+
+def read_log(path: str | Path, scan_topic: str | None = None, odom_topic: str | None = None,
+             reorder_window: int = 256, max_odom_gap: float = 5.0,
+             stats: ReadStats | None = None, index: LogIndex | None = None,
+             odom_time_offset: float = 0.0) -> Iterator[ScanRecord]:
+    """Stream the scans of an MCAP log in stamp order with their odometry poses.
+
+    Odometry is interpolated at scan stamp + ``odom_time_offset`` seconds (for logs whose
+    odometry and laser clocks disagree; ``slam.odom_lag`` estimates it from the scans).
+
+    Scans outside the odometry track, inside an odometry gap longer than ``max_odom_gap``
+    seconds, older than the reorder window allows, or malformed are skipped and counted
+    in ``stats.skipped``.
+    """
+    path = Path(path)
+    stats = stats if stats is not None else ReadStats()
+    idx = index or index_log(path, scan_topic, odom_topic, stats)
+    heap: list[tuple[float, int, object]] = []
+    last = -np.inf
+    counter = 0
+
+    def emit(msg) -> Iterator[ScanRecord]:
+        nonlocal last
+        if msg.stamp < last:
+            stats.skipped[Skip.OUT_OF_ORDER] += 1
+            return
+        last = msg.stamp
+        rec = _to_record(msg, idx, stats, max_odom_gap, odom_time_offset)
+        if rec is not None:
+            stats.scans += 1
+            yield rec
+
+    for _topic, data in iter_messages(path, {idx.scan_topic}, stats):
+        try:
+            msg = decode_laser_scan(data, f"{path} {idx.scan_topic}")
+        except LogFormatError:
+            stats.skipped[Skip.UNDECODABLE_SCAN] += 1
+            continue
+        heapq.heappush(heap, (msg.stamp, counter, msg))
+        counter += 1
+        if len(heap) > reorder_window:
+            yield from emit(heapq.heappop(heap)[2])
+    while heap:
+        yield from emit(heapq.heappop(heap)[2])
+
+
+def _to_record(msg, idx: LogIndex, stats: ReadStats, max_gap: float,
+               offset: float = 0.0) -> ScanRecord | None:
+    n = len(msg.ranges)
+    if n == 0:
+        stats.skipped[Skip.EMPTY_SCAN] += 1
+        return None
+    if not (np.isfinite(msg.angle_increment) and msg.angle_increment != 0
+            and np.isfinite(msg.angle_min)):
+        stats.skipped[Skip.BAD_ANGLE_INCREMENT] += 1
+        return None
+    expected_max = msg.angle_min + msg.angle_increment * (n - 1)
+    if abs(expected_max - msg.angle_max) > abs(msg.angle_increment) * 0.5 + 1e-5:
+        stats.skipped[Skip.BEAM_COUNT_MISMATCH] += 1
+        return None
+    ranges = msg.ranges.astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        if not (np.isfinite(ranges) & (ranges >= msg.range_min) & (ranges <= msg.range_max)).any():
+            stats.skipped[Skip.NO_VALID_RANGE] += 1
+            return None
+    t = msg.stamp + offset
+    ot = idx.odom_times
+    if t < ot[0] or t > ot[-1]:
+        stats.skipped[Skip.OUTSIDE_ODOMETRY] += 1
+        return None
+    i = np.searchsorted(ot, t)
+    if 0 < i < len(ot) and ot[i] - ot[i - 1] > max_gap:
+        stats.skipped[Skip.ODOMETRY_GAP] += 1
+        return None
+    pose = interpolate_poses(np.array([t]), ot, idx.odom_poses)[0]
+    scan = LaserScan(msg.stamp, ranges, float(msg.angle_min), float(msg.angle_increment),
+                     float(msg.range_min), float(msg.range_max), msg.frame_id)
+    return ScanRecord(scan, pose, idx.mount)

@@ -1,0 +1,114 @@
+"""MCAP files record by record: streaming that survives damage, channel listing, read stats.
+
+A file cut short or damaged is read up to the damage (``ReadStats.truncated``); every
+message a reader skips is counted by reason in ``ReadStats.skipped``
+(``telemetry.Skip``).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mcap.reader import make_reader
+from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import StreamReader
+
+from ..errors import LogFormatError
+from .files import read_magic
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ReadStats:
+    """What a read yielded and skipped (by reason)."""
+
+    scans: int = 0
+    skipped: Counter = field(default_factory=Counter)
+    repaired: Counter = field(default_factory=Counter)
+    truncated: bool = False
+
+    def summary(self) -> str:
+        parts = [f"{self.scans} scans"]
+        parts += [f"{n} skipped ({why})" for why, n in sorted(self.skipped.items())]
+        parts += [f"{n} repaired ({why})" for why, n in sorted(self.repaired.items())]
+        if self.truncated:
+            parts.append("file ends early")
+        return ", ".join(parts)
+
+
+def iter_records(path: Path, stats: ReadStats | None) -> Iterator:
+    """All records of an MCAP file in file order; a damaged tail ends the stream."""
+    try:
+        fh = open(path, "rb")
+    except OSError as exc:
+        raise LogFormatError(f"{path}: cannot open ({exc.strerror})") from exc
+    with fh:
+        try:
+            yield from StreamReader(fh).records
+        except Exception as exc:  # damaged bytes surface as many types (struct, zstd, …)
+            if stats is not None:
+                if not stats.truncated:
+                    log.warning("%s: stopped reading at a damaged or truncated record (%s)",
+                                path, exc)
+                stats.truncated = True
+            else:
+                raise LogFormatError(f"{path}: not a readable MCAP file ({exc})") from exc
+
+
+def iter_messages(path: Path, topics: set[str], stats: ReadStats,
+              use_index: bool = False) -> Iterator[tuple[str, bytes]]:
+    """(topic, payload) of the messages on ``topics``, in file order.
+
+    Streams record by record (memory flat in log length) up to any damage; with
+    ``use_index`` an intact file's index is used instead, decompressing only the chunks
+    needed but holding the index (which grows with the log) in memory.
+    """
+    try:
+        if not use_index:
+            raise LookupError
+        with open(path, "rb") as fh:
+            reader = make_reader(fh)
+            summary = reader.get_summary()
+            if summary is not None and summary.chunk_indexes:
+                for _schema, channel, message in reader.iter_messages(
+                        topics=sorted(topics), log_time_order=False):
+                    yield channel.topic, message.data
+                return
+    except Exception:  # streaming asked for, or a damaged index: stream below
+        log.debug("%s: no usable index, streaming records", path)
+    ch_topic: dict[int, str] = {}
+    for rec in iter_records(path, stats):
+        if isinstance(rec, Channel):
+            ch_topic[rec.id] = rec.topic
+        elif isinstance(rec, Message):
+            topic = ch_topic.get(rec.channel_id)
+            if topic in topics:
+                yield topic, rec.data
+
+
+def list_channels(path: str | Path) -> dict[str, str]:
+    """Topic → schema name for every channel in the file."""
+    path = Path(path)
+    if read_magic(path, 8) != b"\x89MCAP0\r\n":
+        raise LogFormatError(f"{path}: not an MCAP file (bad magic)")
+    try:
+        with open(path, "rb") as fh:
+            summary = make_reader(fh).get_summary()
+        if summary is not None and summary.channels:
+            return {c.topic: summary.schemas[c.schema_id].name if c.schema_id else ""
+                    for c in summary.channels.values()}
+    except Exception:  # no usable summary (e.g. cut short): scan the records instead
+        pass
+    schemas: dict[int, str] = {}
+    topics: dict[str, str] = {}
+    for rec in iter_records(path, ReadStats()):
+        if isinstance(rec, Schema):
+            schemas[rec.id] = rec.name
+        elif isinstance(rec, Channel):
+            topics[rec.topic] = schemas.get(rec.schema_id, "")
+    return topics

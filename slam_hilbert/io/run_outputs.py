@@ -1,0 +1,77 @@
+"""The files of a run folder (CONTRACT.md, *Outputs*): trajectories, map file, picture,
+Foxglove MCAP, metrics and configuration."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..geometry import compose, transform_points
+from ..hilbert_map import HilbertMap
+from ..render import rasterize, save_png
+from ..scan import ScanRecord
+from .foxglove import FoxgloveWriter
+from .tum import write_tum
+
+
+def write_trajectories(out: Path, times: np.ndarray, poses: np.ndarray,
+                       key_times: np.ndarray, key_poses: np.ndarray) -> None:
+    """``trajectory.tum`` (every scan) and ``keyframes.tum`` (keyframes alone)."""
+    if len(times):
+        write_tum(out / "trajectory.tum", times, poses)
+        write_tum(out / "keyframes.tum", key_times, key_poses)
+
+
+def map_bounds(poses: np.ndarray, keyscans: list[ScanRecord], margin: float = 1.0
+               ) -> tuple[float, float, float, float]:
+    """(xmin, xmax, ymin, ymax) of the trajectory and the returns of (up to ~300 of) the
+    keyframes at ``poses``, plus ``margin`` metres."""
+    pts = [poses[:, :2]] if len(poses) else []
+    step = max(1, len(keyscans) // 300)
+    for rec, pose in zip(keyscans[::step], poses[::step], strict=True):
+        e = rec.scan.endpoints()
+        if len(e):
+            pts.append(transform_points(compose(pose, rec.mount), e))
+    allp = np.vstack(pts) if pts else np.zeros((1, 2))
+    lo, hi = allp.min(0) - margin, allp.max(0) + margin
+    return (float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
+
+
+def write_map_files(out: Path, hmap: HilbertMap, config: dict[str, Any], title: str,
+                    resolution: float, times: np.ndarray, poses: np.ndarray,
+                    key_poses: np.ndarray, keyscans: list[ScanRecord]) -> None:
+    """``map.npz`` (with the config and the bounds), ``map.png`` at ``resolution`` m per
+    pixel with the trajectory, and ``map.mcap`` for Foxglove (grid, keyframe poses, the
+    keyframes' scans placed by transforms)."""
+    bounds = map_bounds(key_poses, keyscans)
+    hmap.save(out / "map.npz", extra={"config": config, "bounds": bounds})
+    raster = rasterize(hmap.occupancy, bounds, resolution)
+    save_png(raster, out / "map.png", title, poses)
+    with FoxgloveWriter(out / "map.mcap") as fw:
+        t_end = float(times[-1]) if len(times) else 0.0
+        fw.grid(t_end, raster)
+        fw.poses(t_end, key_poses)
+        for rec, kp in zip(keyscans, key_poses, strict=True):
+            t = rec.scan.stamp
+            frame = rec.scan.frame_id or "laser"
+            fw.transform(t, "map", "base_link", kp)
+            fw.transform(t, "base_link", frame, rec.mount)
+            fw.scan(t, rec.scan.ranges, rec.scan.angle_min, rec.scan.angle_increment, frame)
+
+
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    """JSON with non-finite numbers written as null (so the file stays valid JSON)."""
+    path.write_text(json.dumps(_finite(data), indent=2))
+
+
+def _finite(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_finite(x) for x in v]
+    if isinstance(v, float) and not np.isfinite(v):
+        return None
+    return v

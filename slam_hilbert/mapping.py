@@ -1,0 +1,152 @@
+"""The map updater: online training from each keyframe, adaptation when a loop closes, and
+the final rebuild; plus ``make_map``, the Hilbert map a run configuration describes."""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable
+
+import numpy as np
+
+from .config import AdaptationConfig, RunConfig, SamplesConfig
+from .features import make_features
+from .geometry import between, compose, transform_points
+from .hilbert_map import HilbertMap
+from .scan import BeamSamples, LaserScan, SamplingConfig, sample_beams
+from .slam.keyframes import Keyframe
+from .telemetry import Count, Stage, StageTimer
+from .uncertainty import sample_covariances
+
+
+def make_map(cfg: RunConfig) -> HilbertMap:
+    """The Hilbert map of ``cfg.features`` and ``cfg.map`` (seeded by ``map.seed``)."""
+    f, m = cfg.features, cfg.map
+    params = ({"radius": f.radius, "spacing_ratio": f.spacing_ratio} if f.kind == "sparse"
+              else {"n_components": f.n_components, "gamma": f.gamma})
+    features = make_features(f.kind, random_state=m.seed, **params)
+    return HilbertMap(features, alpha=m.alpha, l1_ratio=m.l1_ratio, schedule=m.schedule,
+                      average=m.average, average_start=m.average_start,
+                      fit_intercept=m.fit_intercept, t0=m.t0,
+                      calibration_samples=m.calibration_samples, random_state=m.seed)
+
+
+def cap_spread(covs: np.ndarray, max_sigma: float) -> tuple[np.ndarray, int]:
+    """Scale covariances ``(N, D, D)`` whose largest standard deviation exceeds
+    ``max_sigma`` m down to it (shape kept); returns them and how many were scaled. Far
+    from the graph's anchor absolute marginals reach metres, which would smear a scan over
+    the whole map and make every feature row dense."""
+    sig = np.sqrt(np.clip(np.linalg.eigvalsh(covs)[:, -1], 0.0, None))
+    wide = sig > max_sigma
+    if wide.any():
+        covs = covs.copy()
+        covs[wide] *= ((max_sigma / sig[wide]) ** 2)[:, None, None]
+    return covs, int(wide.sum())
+
+
+class MapUpdater:
+    """Keeps the Hilbert map in step with the keyframes and their current poses.
+
+    ``poses`` and ``covariances`` are callables giving the current keyframe poses ``(K, 3)``
+    and body-frame marginal covariances ``(K, 3, 3)``; the updater remembers the pose each
+    keyframe last trained the map at, so only keyframes that moved are re-presented.
+    """
+
+    def __init__(self, hmap: HilbertMap, sampling: SamplesConfig, cfg: AdaptationConfig,
+                 seed: int, keyframes: list[Keyframe], poses: Callable[[], np.ndarray],
+                 covariances: Callable[[], np.ndarray] | None, counts: Counter,
+                 timer: StageTimer) -> None:
+        self.hmap = hmap
+        self.cfg = cfg
+        self.sampling = SamplingConfig(sampling.free_per_metre, sampling.hit_margin,
+                                       sampling.no_return_length)
+        self.rng = np.random.default_rng(seed)
+        self.keyframes = keyframes
+        self.poses = poses
+        self.covariances = covariances  # None: poses are given, no marginals
+        self.counts = counts
+        self.timer = timer
+        self._trained_at: list[np.ndarray] = []
+
+    def samples(self, scan: LaserScan) -> BeamSamples:
+        """Training samples of a new keyframe's scan (laser frame; seeded stream)."""
+        return sample_beams(scan, self.sampling, self.rng)
+
+    def _world_samples(self, k: int, pose: np.ndarray) -> np.ndarray:
+        kf = self.keyframes[k]
+        return transform_points(compose(pose, kf.mount), kf.samples.points)
+
+    def train(self, k: int) -> None:
+        """One SGD pass over keyframe ``k``'s samples at its current pose."""
+        kf = self.keyframes[k]
+        pose = self.poses()[k].copy()
+        self._trained_at.append(pose)
+        if not len(kf.samples):
+            return
+        with self.timer.stage(Stage.MAPPING):
+            self.hmap.partial_fit(self._world_samples(k, pose), kf.samples.labels)
+
+    def on_closure(self) -> None:
+        """After a loop closure: adapt with the configured passes (unless ``mode = none``)."""
+        if self.cfg.mode == "passes":
+            self.adapt(self.cfg.passes)
+
+    def adapt(self, passes: int = 1, min_shift: float | None = None,
+              distribution: bool | None = None) -> int:
+        """Re-present stored keyframes whose pose moved by more than ``min_shift`` since
+        they last trained the map, at their current poses, as Gaussian inputs (pose
+        marginal + sensor noise) when ``distribution``, for ``passes`` SGD passes (warm
+        start; the touched weights' learning-rate clocks are re-warmed). Returns the number
+        of keyframes re-presented."""
+        c = self.cfg
+        min_shift = c.min_shift if min_shift is None else min_shift
+        distribution = c.distribution if distribution is None else distribution
+        if not self.keyframes or not self.hmap.is_fitted:
+            return 0
+        with self.timer.stage(Stage.ADAPTATION):
+            poses = self.poses()
+            old = np.asarray(self._trained_at)
+            d = between(old, poses[: len(old)])
+            moved = np.flatnonzero((np.hypot(d[:, 0], d[:, 1]) > min_shift)
+                                   | (np.abs(d[:, 2]) > min_shift))
+            moved = [k for k in moved if len(self.keyframes[k].samples)]
+            if not moved:
+                return 0
+            use_marginals = distribution and self.covariances is not None
+            covs_pose = (self.covariances()[moved] if use_marginals
+                         else np.zeros((len(moved), 3, 3)))
+            X, C, y = [], [], []
+            for k, pc in zip(moved, covs_pose, strict=True):
+                kf = self.keyframes[k]
+                means, covs = sample_covariances(poses[k], pc, kf.mount, kf.samples,
+                                                 c.range_sigma)
+                X.append(means)
+                C.append(covs)
+                y.append(kf.samples.labels)
+                self._trained_at[k] = poses[k].copy()
+            X, C, y = np.vstack(X), np.concatenate(C), np.concatenate(y)
+            if distribution:
+                C, narrowed = cap_spread(C, c.max_sigma)
+                if narrowed:
+                    self.counts[Count.ADAPTATION_INPUTS_NARROWED] += narrowed
+            phi = self.hmap.featurize(X, C if distribution else None)
+            self.hmap.rewarm(phi, c.rewarm_clock)
+            self.hmap.partial_fit_features(phi, y, np.ones(len(y)), passes=passes)
+            self.counts[Count.ADAPTED_KEYFRAMES] += len(moved)
+        return len(moved)
+
+    def finish(self, slam: bool) -> None:
+        """End of log: with SLAM and ``final_map = "rebuild"``, retrain the map in one pass
+        over all keyframes at their final poses."""
+        if slam and self.cfg.final_map == "rebuild" and self.keyframes:
+            self.rebuild()
+
+    def rebuild(self) -> None:
+        """Retrain the map from scratch: one pass over all keyframes at their current poses
+        (the baseline that loop-closure adaptation is measured against)."""
+        with self.timer.stage(Stage.MAPPING):
+            self.hmap.reset()
+            poses = self.poses()
+            for k, kf in enumerate(self.keyframes):
+                self._trained_at[k] = poses[k].copy()
+                if len(kf.samples):
+                    self.hmap.partial_fit(self._world_samples(k, poses[k]), kf.samples.labels)

@@ -1,0 +1,146 @@
+"""The SLAM front end: keyframe selection, tracking of the scans between keyframes, local
+maps and scan matching, turned into odometry / scan-match factors of the pose graph."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+
+from ..config import FrontendConfig, KeyframeConfig
+from ..geometry import between, compose, transform_points
+from ..scan import ScanRecord
+from ..telemetry import Count, Stage, StageTimer
+from .keyframes import Keyframe, points_in_map
+from .pose_graph import PoseGraph
+from .scan_matching import MatchResult, PointMap, correlative_match, icp
+
+MIN_MATCH_POINTS = 30  # fewer returns (scan or local map) are not matched
+TRACKING_MAX_DISTANCE = 0.3  # m: ICP gate for tracked scans (close to their keyframe)
+
+
+class FrontEnd:
+    """Decides keyframes and adds each one to the graph with its best relative constraint.
+
+    ``keyframes`` is the shared store (appended to by the system); the local map of the
+    ``local_window`` latest keyframes is cached until the graph changes, so the scans
+    tracked after keyframe k and keyframe k + 1 itself are matched against the same map.
+    """
+
+    def __init__(self, cfg: FrontendConfig, keyframing: KeyframeConfig, graph: PoseGraph,
+                 keyframes: list[Keyframe], counts: Counter, timer: StageTimer) -> None:
+        self.cfg = cfg
+        self.keyframing = keyframing
+        self.graph = graph
+        self.keyframes = keyframes
+        self.counts = counts
+        self.timer = timer
+        self._local: tuple[tuple[int, int], PointMap | None] | None = None
+
+    def is_keyframe(self, rec: ScanRecord) -> bool:
+        """Whether ``rec`` moved, turned or waited enough since the last keyframe."""
+        if not self.keyframes:
+            return True
+        last = self.keyframes[-1]
+        d = between(last.odom_pose, rec.odom_pose)
+        kc = self.keyframing
+        return bool(np.hypot(d[0], d[1]) >= kc.distance or abs(d[2]) >= kc.rotation
+                    or rec.scan.stamp - last.stamp >= kc.interval)
+
+    def track(self, rec: ScanRecord, k: int, delta: np.ndarray) -> np.ndarray:
+        """Pose of a scan between keyframes relative to keyframe ``k``: matched against the
+        local map (the same ICP + search as keyframes) when the match converges on more
+        than ``match_min_inliers`` of the scan, else the odometry increment ``delta``."""
+        with self.timer.stage(Stage.TRACKING):
+            target = self.local_map(k)
+            pts = transform_points(rec.mount, rec.scan.endpoints())
+            if target is not None and len(pts) >= MIN_MATCH_POINTS:
+                kp = self.graph.pose(k)
+                res = self._match(pts, target, compose(kp, delta), TRACKING_MAX_DISTANCE,
+                                  Count.TRACKING_SEARCHES)
+                if res.converged and res.inlier_fraction > self.cfg.match_min_inliers:
+                    delta = between(kp, res.pose)
+                    self.counts[Count.TRACKED_SCANS] += 1
+        return delta
+
+    def local_map(self, last: int) -> PointMap | None:
+        """The returns of keyframes ``last - local_window + 1 … last`` at their current
+        poses (None below ``MIN_MATCH_POINTS``), cached per (last, graph revision)."""
+        key = (last, self.graph.revision)
+        if self._local is None or self._local[0] != key:
+            ids = range(max(0, last - self.cfg.local_window + 1), last + 1)
+            pts = points_in_map(self.keyframes, ids, self.graph.poses())
+            self._local = (key, PointMap(pts) if len(pts) >= MIN_MATCH_POINTS else None)
+        return self._local[1]
+
+    def _good_fit(self, res: MatchResult) -> bool:
+        """An ICP result that needs no second opinion from the correlative search."""
+        return bool(res.converged and res.inlier_fraction >= self.cfg.good_fit_inliers
+                    and res.rms <= self.cfg.good_fit_rms)
+
+    def _match(self, points: np.ndarray, target: PointMap, guess: np.ndarray,
+               max_distance: float, counter: str) -> MatchResult:
+        """ICP from the odometry guess; when the fit is poor (odometry priors can be
+        degrees off in fast turns, or slip), a coarse correlative search then ICP again,
+        keeping whichever fit explains more of the scan."""
+        s = self.cfg
+        res = icp(points, target, guess, max_distance=max_distance)
+        if s.search_xy > 0 and not self._good_fit(res):
+            start, _ = correlative_match(points, target.points, guess, s.search_xy,
+                                         s.search_theta, coarse=0.05, fine=None)
+            alt = icp(points, target, start, max_distance=max_distance)
+            self.counts[counter] += 1
+            if alt.converged and (alt.inlier_fraction, -alt.rms) > (res.inlier_fraction,
+                                                                    -res.rms):
+                res = alt
+        return res
+
+    def odometry_covariance(self, d: np.ndarray) -> np.ndarray:
+        """Body-frame covariance of an odometry increment ``d`` (x, y, θ)."""
+        s = self.cfg
+        sxy = max(s.odom_trans_noise * np.hypot(d[0], d[1]), s.odom_min_sigma_xy)
+        sth = max(s.odom_rot_noise * abs(d[2]) + 0.02 * np.hypot(d[0], d[1]),
+                  s.odom_min_sigma_theta)
+        return np.diag([sxy**2, sxy**2, sth**2])
+
+    def add_keyframe(self, k: int) -> None:
+        """Insert keyframe ``k`` (already in the store) into the graph: anchored if first,
+        else at the odometry guess with a scan-match factor against the local map (and the
+        odometry factor) or the odometry factor alone; then one iSAM2 update."""
+        g = self.graph
+        kf = self.keyframes[k]
+        if k == 0:
+            g.add_keyframe(0, kf.odom_pose, np.diag([1e-6, 1e-6, 1e-8]))
+            g.update()
+            return
+        prev = self.keyframes[k - 1]
+        d_odo = between(prev.odom_pose, kf.odom_pose)
+        guess = compose(g.pose(k - 1), d_odo)
+        g.add_keyframe(k, guess)
+        odo_cov = self.odometry_covariance(d_odo)
+        res = self._match_keyframe(k, kf, guess)
+        if res is None:
+            g.add_between(k - 1, k, d_odo, odo_cov)
+        elif res.converged and res.inlier_fraction > self.cfg.match_min_inliers:
+            # a degenerate match still fixes the directions it constrains; its
+            # covariance hands the others (along a corridor) to odometry
+            g.add_match(k - 1, k, between(g.pose(k - 1), res.pose), res.covariance)
+            self.counts[Count.DEGENERATE_SCAN_MATCHES if res.degenerate
+                        else Count.SCAN_MATCHES] += 1
+            if self.cfg.odometry_factor_with_match:
+                g.add_between(k - 1, k, d_odo, odo_cov)
+        else:
+            self.counts[Count.FAILED_MATCHES] += 1
+            g.add_between(k - 1, k, d_odo, odo_cov)
+        g.update()
+
+    def _match_keyframe(self, k: int, kf: Keyframe, guess: np.ndarray) -> MatchResult | None:
+        """The keyframe matched against the local map of its predecessors; None (counted)
+        when either has too few points."""
+        with self.timer.stage(Stage.KEYFRAME_MATCHING):
+            local = self.local_map(k - 1)
+            if local is not None and len(kf.points) >= MIN_MATCH_POINTS:
+                return self._match(kf.points, local, guess, self.cfg.icp_max_distance,
+                                   Count.KEYFRAME_SEARCHES)
+        self.counts[Count.TOO_FEW_POINTS] += 1
+        return None

@@ -1,0 +1,124 @@
+"""``SlamSystem``: one call per scan; composes the front end, the pose graph, the loop
+closer and the map updater.
+
+Poses: ``"slam"`` (keyframes optimised in a GTSAM iSAM2 graph of odometry, scan-match and
+loop factors) or ``"given"`` (the log's own poses). Keyframes are stored in the sensor
+frame, so every stored scan can be re-projected at any time with the current pose and
+marginal covariance (``keyframe_poses`` / ``keyframe_covariances``).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..config import RunConfig
+from ..geometry import between, compose, transform_points
+from ..hilbert_map import HilbertMap
+from ..mapping import MapUpdater
+from ..scan import ScanRecord
+from ..telemetry import Stage, StageTimer
+from .frontend import FrontEnd
+from .keyframes import Keyframe
+from .loop_closure import LoopCloser, LoopClosure
+from .pose_graph import PoseGraph
+
+
+@dataclass
+class StepResult:
+    keyframe: int | None  # the keyframe id the scan became, None if it was tracked
+    closures: list[LoopClosure] = field(default_factory=list)
+
+
+class SlamSystem:
+    """The stepper: ``step(record)`` per scan in stamp order, ``finish()`` at the end."""
+
+    def __init__(self, cfg: RunConfig, hmap: HilbertMap, timer: StageTimer | None = None
+                 ) -> None:
+        cfg.validate()
+        self.cfg = cfg
+        self.timer = timer or StageTimer()
+        self.counts: Counter = Counter()
+        self.keyframes: list[Keyframe] = []
+        self.scan_track: list[tuple[float, int, np.ndarray]] = []  # stamp, keyframe, delta
+        self._given: list[np.ndarray] = []
+        slam = cfg.poses == "slam"
+        self.graph = PoseGraph.from_config(cfg.graph) if slam else None
+        self.frontend = FrontEnd(cfg.frontend, cfg.keyframes, self.graph, self.keyframes,
+                                 self.counts, self.timer)
+        self.loop_closer = (LoopCloser(cfg.loop_closure, self.graph, self.keyframes,
+                                       self.counts, self.timer) if slam else None)
+        self.mapper = MapUpdater(hmap, cfg.sampling, cfg.adaptation, cfg.map.seed,
+                                 self.keyframes, self.keyframe_poses,
+                                 self.keyframe_covariances if slam else None, self.counts,
+                                 self.timer)
+
+    @property
+    def hmap(self) -> HilbertMap:
+        return self.mapper.hmap
+
+    @hmap.setter
+    def hmap(self, value: HilbertMap) -> None:
+        self.mapper.hmap = value
+
+    @property
+    def closures(self) -> list[LoopClosure]:
+        return self.loop_closer.closures if self.loop_closer else []
+
+    # ---- poses -----------------------------------------------------------------------
+    def keyframe_poses(self) -> np.ndarray:
+        """Current map-frame poses of all keyframes ``(K, 3)`` (base_link)."""
+        if self.graph is None:
+            return np.asarray(self._given).reshape(-1, 3)
+        return self.graph.poses()
+
+    def keyframe_covariances(self) -> np.ndarray:
+        """Marginal covariances ``(K, 3, 3)``, body frame (zeros with given poses)."""
+        if self.graph is None:
+            return np.zeros((len(self.keyframes), 3, 3))
+        return self.graph.marginals()
+
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every scan's pose: its keyframe's current pose ⊕ the odometry since it."""
+        if not self.scan_track:
+            return np.empty(0), np.empty((0, 3))
+        kp = self.keyframe_poses()
+        t = np.array([s[0] for s in self.scan_track])
+        k = np.array([s[1] for s in self.scan_track])
+        d = np.array([s[2] for s in self.scan_track])
+        return t, compose(kp[k], d)
+
+    # ---- stepping ----------------------------------------------------------------------
+    def step(self, rec: ScanRecord) -> StepResult:
+        """Add one scan (stamp order): tracked against the latest keyframe, or a new
+        keyframe that joins the graph, may close a loop and trains the map."""
+        if not self.frontend.is_keyframe(rec):
+            last = len(self.keyframes) - 1
+            delta = between(self.keyframes[last].odom_pose, rec.odom_pose)
+            if self.graph is not None and self.cfg.frontend.track_scans:
+                delta = self.frontend.track(rec, last, delta)
+            self.scan_track.append((rec.scan.stamp, last, delta))
+            return StepResult(None)
+        k = len(self.keyframes)
+        pts = transform_points(rec.mount, rec.scan.endpoints())
+        kf = Keyframe(rec.scan.stamp, rec.odom_pose.copy(), rec.mount, pts,
+                      self.mapper.samples(rec.scan), rec)
+        self.keyframes.append(kf)
+        self.scan_track.append((rec.scan.stamp, k, np.zeros(3)))
+        closures: list[LoopClosure] = []
+        if self.graph is None:
+            self._given.append(rec.odom_pose.copy())
+        else:
+            with self.timer.stage(Stage.GRAPH):
+                self.frontend.add_keyframe(k)
+                closures = self.loop_closer.search(k)
+        self.mapper.train(k)
+        if closures:
+            self.mapper.on_closure()
+        return StepResult(k, closures)
+
+    def finish(self) -> None:
+        """End of log (see ``MapUpdater.finish``)."""
+        self.mapper.finish(slam=self.graph is not None)

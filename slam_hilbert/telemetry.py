@@ -1,0 +1,90 @@
+"""Stage timing and the names of every stage, counter and skip reason a run reports.
+
+The names are the keys of ``metrics.json`` (``stage_s``, ``slam_counts``, ``skipped``,
+``repaired``), snake_case, defined once here so that components, the pipeline, tests and
+users agree on them.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+
+class Stage:
+    """Disjoint stages of a replay (``metrics.json`` ``stage_s``, seconds)."""
+
+    IO = "io"  # indexing, reading and decoding, outputs
+    ODOMETRY_OFFSET = "odometry_offset_estimate"
+    TRACKING = "tracking"  # scans between keyframes matched to the local map
+    KEYFRAME_MATCHING = "keyframe_matching"
+    LOOP_VERIFICATION = "loop_verification"
+    GRAPH = "graph"  # factor insertion, iSAM2 updates, marginals for the loop gate
+    MAPPING = "mapping"  # online training and the final rebuild
+    ADAPTATION = "adaptation"  # re-presenting moved keyframes after a closure
+
+
+class Count:
+    """Events of the SLAM components (``metrics.json`` ``slam_counts``)."""
+
+    TRACKED_SCANS = "tracked_scans"
+    TRACKING_SEARCHES = "tracking_searches"
+    KEYFRAME_SEARCHES = "keyframe_searches"
+    SCAN_MATCHES = "scan_matches"
+    DEGENERATE_SCAN_MATCHES = "degenerate_scan_matches"
+    FAILED_MATCHES = "failed_matches_odometry_only"
+    TOO_FEW_POINTS = "too_few_points_to_match"
+    LOOP_CANDIDATES = "loop_candidates"
+    CLOSURES_INCONSISTENT = "closures_rejected_inconsistent_with_graph"
+    FAILED_OPTIMISATIONS = "failed_optimisations"
+    ADAPTED_KEYFRAMES = "adapted_keyframes"
+    ADAPTATION_INPUTS_NARROWED = "adaptation_inputs_narrowed_to_max_sigma"
+
+
+class Skip:
+    """Why input messages were skipped (``skipped``) or repaired (``repaired``)."""
+
+    UNDECODABLE_SCAN = "undecodable_scan"
+    UNDECODABLE_ODOMETRY = "undecodable_odometry_or_tf"
+    EMPTY_SCAN = "empty_scan"
+    BAD_ANGLE_INCREMENT = "bad_angle_increment"
+    BEAM_COUNT_MISMATCH = "beam_count_does_not_match_angles"
+    NO_VALID_RANGE = "no_valid_range"
+    OUTSIDE_ODOMETRY = "outside_odometry_time_span"
+    ODOMETRY_GAP = "inside_odometry_gap"
+    OUT_OF_ORDER = "out_of_order_beyond_reorder_window"
+    DUPLICATE_ODOMETRY_STAMPS = "duplicate_odometry_stamps"
+    DUPLICATE_GROUND_TRUTH_STAMPS = "duplicate_ground_truth_stamps"
+    STOPPED_EARLY = "stopped_early"
+    REVERSING_ODOMETRY = "odometry_forward_while_reversing"  # a repair, not a skip
+
+
+class StageTimer:
+    """Accumulates wall time per stage; nested stages are subtracted from the enclosing
+    one, so the totals are disjoint and add up to the time spent inside any stage."""
+
+    def __init__(self) -> None:
+        self.totals: Counter = Counter()
+        self._stack: list[list] = []  # [name, start, time taken by nested stages]
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        frame = [name, time.perf_counter(), 0.0]
+        self._stack.append(frame)
+        try:
+            yield
+        finally:
+            self._stack.pop()
+            elapsed = time.perf_counter() - frame[1]
+            self.totals[name] += elapsed - frame[2]
+            if self._stack:
+                self._stack[-1][2] += elapsed
+
+    def add(self, name: str, seconds: float) -> None:
+        """Charge ``seconds`` measured elsewhere to ``name`` (not nested in anything)."""
+        self.totals[name] += seconds
+
+    def rounded(self, digits: int = 3) -> dict[str, float]:
+        return {k: round(v, digits) for k, v in self.totals.items()}

@@ -1,0 +1,26 @@
+"""Evaluation protocols: held-out beams never reach training."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from slam_hilbert import LaserScan
+
+
+def test_removed_beams_split_keeps_test_beams_out_of_training_scans():
+    """With beams held out, the training scans a ray-casting baseline sees carry only the
+    kept beams: no test return lies on any of their beams."""
+    from slam_hilbert.evaluation import PosedScan, paper_split
+
+    n = 90
+    scans = [PosedScan(LaserScan(float(i), 2.0 + 0.01 * np.arange(n) + i, -1.0, 2.0 / n,
+                                 0.1, 30.0), np.array([0.0, 0.0, 0.0])) for i in range(3)]
+    split = paper_split(scans, seed=1, removed_beams=0.4)
+    hits = split.test_X[split.test_y == 1]
+    test_ranges = np.round(np.hypot(hits[:, 0], hits[:, 1]), 6)
+    for p in split.train_scans:
+        assert p.beams is not None and len(p.beams) == n - round(0.4 * n)
+        kept = np.round(np.asarray(p.scan.ranges)[p.beams], 6)
+        assert not np.isin(kept, test_ranges).any()
+    # and every removed beam is tested: 40% of 3 x 90 returns
+    assert len(test_ranges) == 3 * round(0.4 * n)

@@ -1,0 +1,87 @@
+"""End-to-end replays: SLAM against the simulator's truth and the public logs' relations."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from worlds import copy_log
+
+from slam_hilbert.config import RunConfig
+from slam_hilbert.evaluation import false_closures
+from slam_hilbert.io import index_log
+from slam_hilbert.metrics import relations_error
+from slam_hilbert.pipeline import run_replay
+from slam_hilbert.sim import SimConfig, simulate
+
+
+def _replay(tmp_path, log, poses="slam", odom_topic=None, name="run"):
+    cfg = RunConfig()
+    cfg.poses = poses
+    cfg.input.odom_topic = odom_topic
+    return run_replay(log, tmp_path / name, cfg)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("world,duration", [("office", 180.0), ("campus", 240.0)])
+def test_slam_on_simulated_worlds_beats_raw_odometry(tmp_path, world, duration):
+    log = tmp_path / "w.mcap"
+    simulate(log, SimConfig(world=world, seed=1, duration=duration))
+    slam = _replay(tmp_path, log, name="slam")
+    raw = _replay(tmp_path, log, poses="given", name="raw")
+    assert slam["ate_rms_m"] <= 0.05
+    assert slam["auc"] >= 0.95
+    assert slam["loop_closures"] >= 2  # at least one per loop driven
+    assert raw["ate_rms_m"] > 3 * slam["ate_rms_m"]
+    assert raw["auc"] < slam["auc"] - 0.05
+
+
+@pytest.mark.slow
+def test_identical_rooms_give_nofalse_closures(tmp_path):
+    for seed in (2, 3):
+        log = tmp_path / f"twins{seed}.mcap"
+        simulate(log, SimConfig(world="twin_rooms", seed=seed, duration=200.0))
+        m = _replay(tmp_path, log, name=f"twins{seed}")
+        assert m["loop_closures"] >= 1
+        assert false_closures(tmp_path / f"twins{seed}", log) == 0
+        assert m["ate_rms_m"] < 0.1
+
+
+def test_truncated_log_and_odometry_gap_still_write_every_output(tmp_path):
+    log = tmp_path / "w.mcap"
+    simulate(log, SimConfig(seed=4, duration=40.0))
+    data = log.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    m = _replay(tmp_path, cut, name="cut")
+    assert m["log_truncated"] and m["scans"] > 50
+    for name in ("map.npz", "trajectory.tum", "keyframes.tum", "map.png", "map.mcap",
+                 "metrics.json", "config.toml"):
+        assert (tmp_path / "cut" / name).exists()
+    # an odometry gap: scans inside it are skipped and counted, the rest mapped
+    idx = index_log(log)
+    gap = tmp_path / "gap.mcap"
+    outside = ~((idx.odom_times > 1010.0) & (idx.odom_times < 1020.0))
+    copy_log(log, gap, idx.odom_times[outside], idx.odom_poses[outside])
+    m = _replay(tmp_path, gap, name="gap")
+    assert m["skipped"]["inside_odometry_gap"] > 50
+    assert json.loads((tmp_path / "gap" / "metrics.json").read_text())["scans"] == m["scans"]
+
+
+@pytest.mark.realdata
+@pytest.mark.slow
+@pytest.mark.parametrize("name,target_m", [("fr079/fr079", 0.06), ("intel/intel", 0.035)])
+def test_raw_public_logs_meet_the_relations_targets(shared_data, tmp_path, name, target_m):
+    """Raw CARMEN log → MCAP → replay with defaults, scored by the published relations
+    (Kümmerle 2009): translational mean within target, rotational mean ≤ 1.5°."""
+    from slam_hilbert.io.carmen import read_relations
+    from slam_hilbert.io.convert import carmen_to_mcap
+    from slam_hilbert.io.tum import read_tum
+
+    log = tmp_path / "log.mcap"
+    carmen_to_mcap(shared_data / f"{name}.clf.bz2", log)
+    m = run_replay(log, tmp_path / "run", RunConfig())
+    times, poses = read_tum(tmp_path / "run" / "trajectory.tum")
+    r = relations_error(times, poses, read_relations(shared_data / f"{name}.relations"))
+    assert r["left_out"] == 0 and m["loop_closures"] > 50
+    assert r["trans_mean_m"] <= target_m and r["rot_mean_deg"] <= 1.5

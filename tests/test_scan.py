@@ -1,0 +1,26 @@
+"""Training samples drawn from laser beams."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from slam_hilbert import LaserScan, SamplingConfig
+from slam_hilbert.scan import sample_beams
+
+
+def test_beam_sampling_density_margin_and_no_returns():
+    n = 2000
+    ranges = np.full(n, 10.0)
+    ranges[::4] = np.nan  # no return
+    scan = LaserScan(0.0, ranges, -np.pi / 2, np.pi / n, 0.1, 30.0)
+    cfg = SamplingConfig(free_per_metre=2.0, hit_margin=0.2, no_return_length=3.0)
+    s = sample_beams(scan, cfg, np.random.default_rng(0))
+    hits = s.labels == 1
+    assert hits.sum() == n - n // 4
+    np.testing.assert_allclose(s.range[hits], 10.0)
+    free_hit_beams = (~hits) & ~np.isnan(ranges[s.beam])
+    assert s.range[free_hit_beams].max() <= 9.8
+    # about 2 per metre over 9.8 m on returns, over 3 m on no-returns
+    expected = 2.0 * (9.8 * (n - n // 4) + 3.0 * (n // 4))
+    assert abs((~hits).sum() - expected) < 0.03 * expected
+    assert s.range[(~hits) & np.isnan(ranges[s.beam])].max() <= 3.0
