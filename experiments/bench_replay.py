@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import resource
 import tempfile
 import time
 from pathlib import Path
@@ -70,8 +71,14 @@ def main() -> None:
         t_convert = time.perf_counter() - t
         out = Path(tmp) / "run"
         adapt: dict = {}
-        m = run_replay(mcap, out, cfg, on_finish=lambda b: adapt.update(
-            adaptation_pass(b)))
+        peak = {}
+
+        def after_replay(system: SlamSystem) -> None:
+            # the process's peak so far: conversion and the replay, before the pass copies
+            peak["rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+            adapt.update(adaptation_pass(system))
+
+        m = run_replay(mcap, out, cfg, on_finish=after_replay)
         wall = m["wall_time_s"]  # the replay alone, outputs included
         times, poses = read_tum(out / "trajectory.tum")
         r = relations_error(times, poses, read_relations(rel))
@@ -80,7 +87,8 @@ def main() -> None:
           f"{m['loop_closures']} loop closures; conversion {t_convert:.1f} s")
     print(f"odometry time offset {m['odom_time_offset_s']:+.3f} s "
           f"({args.odom_time_offset}); odometry repairs {m['repaired'] or 'none'}")
-    print(f"replay {wall:.1f} s for a {duration:.0f} s recording: {duration / wall:.1f}x real time")
+    print(f"replay {wall:.1f} s for a {duration:.0f} s recording: {duration / wall:.1f}x real time"
+          f"; peak RSS {peak['rss_mib']:.0f} MiB (conversion included)")
     for stage, sec in sorted(m["stage_s"].items(), key=lambda kv: -kv[1]):
         print(f"  {stage:<22s} {sec:7.1f} s")
     print(f"relations ({r['count']}): {r['trans_mean_m']:.4f} ± {r['trans_std_m']:.4f} m, "
@@ -93,7 +101,8 @@ def main() -> None:
               else f"_offset{float(args.odom_time_offset):+.2f}")
     save_result(f"bench_replay_{args.log}{suffix}",
                 {"odom_time_offset": args.odom_time_offset, "wall_s": wall,
-                 "recording_s": duration, "metrics": m, "relations": r,
+                 "recording_s": duration, "peak_rss_mib": peak["rss_mib"], "metrics": m,
+                 "relations": r,
                  "adaptation_pass": adapt})
 
 

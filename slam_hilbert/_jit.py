@@ -9,28 +9,68 @@ from __future__ import annotations
 
 import logging
 import os
+import tempfile
 from collections.abc import Callable
+from pathlib import Path
 from typing import TypeVar
 
 F = TypeVar("F", bound=Callable)
 
 log = logging.getLogger(__name__)
 
+def _writable(folder: Path) -> bool:
+    """Whether files can be created in ``folder`` (tried, not inferred from permission
+    bits, which do not tell for root, read-only mounts or ACLs)."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            return True
+    except OSError:
+        return False
+
+
+def choose_cache_dir(package_dir: Path, home: Path | None) -> tuple[bool, str | None]:
+    """Where compiled kernels can be cached: (cache at all, folder to name in
+    ``NUMBA_CACHE_DIR`` or None for numba's own choice). numba caches next to the source
+    (``__pycache__``) or in the user's cache; when neither can be written (a read-only
+    install run by a user without a home) it fails at import, so a temporary folder of
+    this user's is named instead, and without one compiled code is not cached."""
+    if os.environ.get("NUMBA_CACHE_DIR") or _writable(package_dir / "__pycache__"):
+        return True, None
+    candidates = ([home / ".cache" / "slam_hilbert" / "numba"] if home else []) + [
+        Path(tempfile.gettempdir()) / f"slam_hilbert-numba-{os.getuid()}"]
+    for folder in candidates:
+        if _writable(folder):
+            return True, str(folder)
+    return False, None
+
+
+def _home() -> Path | None:
+    try:
+        return Path.home()
+    except (RuntimeError, KeyError):
+        return None
+
+
 try:  # pragma: no cover - depends on the environment
     if os.environ.get("SLAM_HILBERT_NO_NUMBA"):
         raise ImportError("disabled by SLAM_HILBERT_NO_NUMBA")
+    CACHE, _cache_dir = choose_cache_dir(Path(__file__).resolve().parent, _home())
+    if _cache_dir:
+        os.environ["NUMBA_CACHE_DIR"] = _cache_dir
     import numba as _numba
 
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover
     _numba = None
     HAVE_NUMBA = False
+    CACHE = False
 
 
 def jit(func: F) -> F:
     """Compile ``func`` in nopython mode when numba is available; keep ``.py_func`` always."""
     if HAVE_NUMBA:
-        compiled = _numba.njit(cache=True, nogil=True)(func)
+        compiled = _numba.njit(cache=CACHE, nogil=True)(func)
         return compiled  # numba dispatchers expose the original as .py_func
     func.py_func = func  # type: ignore[attr-defined]
     return func

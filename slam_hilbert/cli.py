@@ -73,11 +73,17 @@ def _replay(log_path: Path, args: argparse.Namespace) -> int:
         cfg.input.odom_topic = args.odom_topic
     update, bar = _progress("replay")
     try:
-        metrics = run_replay(log_path, args.out, cfg, update)
+        metrics = run_replay(log_path, args.out, cfg, update, overwrite=args.overwrite)
     finally:
         if bar is not None:
             bar.close()
     print(summary(metrics, args.out))
+    if metrics.get("interrupted"):
+        from .pipeline import EXIT_STATUS
+
+        print(f"slam-hilbert: stopped by {metrics['stopped_by']} after {metrics['scans']} "
+              f"scans; partial outputs in {args.out}/", file=sys.stderr)
+        return EXIT_STATUS[metrics["stopped_by"]]
     return 0
 
 
@@ -109,6 +115,9 @@ def cmd_convert(args: argparse.Namespace) -> int:
     check_output_file(args.out)
     info = carmen_to_mcap(args.log, args.out, args.pose_source)
     print(f"wrote {args.out}: {info['scans']} scans, odometry from {info['odometry']}")
+    if info["skipped_lines"]:
+        listed = ", ".join(f"{n} {kind}" for kind, n in sorted(info["skipped_lines"].items()))
+        print(f"lines of other message types skipped: {listed}")
     return 0
 
 
@@ -148,9 +157,12 @@ def build_parser() -> argparse.ArgumentParser:
                         help="log progress details; full tracebacks on errors")
     sub = parser.add_subparsers(dest="cmd", required=True)
 
+    overwrite = {"action": "store_true",
+                 "help": "write into a non-empty folder that is not a previous run"}
     p = sub.add_parser("demo", help="replay the bundled demo log end to end")
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--config", default=None)
+    p.add_argument("--overwrite", **overwrite)
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("simulate", help="write a simulated MCAP log")
@@ -174,6 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="slam (default) or the log's own poses")
     p.add_argument("--scan-topic", default=None)
     p.add_argument("--odom-topic", default=None)
+    p.add_argument("--overwrite", **overwrite)
     p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("evaluate", help="relations metric of a run's trajectory")

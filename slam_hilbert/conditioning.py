@@ -1,7 +1,10 @@
 """Input conditioning: what is done to a log's odometry before scans are placed on it.
 
-Two defects of real logs, both reported in ``metrics.json``:
+Defects of real logs, each reported in ``metrics.json`` (``skipped`` / ``repaired``):
 
+* odometry messages with NaN or inf values (dropped when the log is indexed);
+* odometry that implies an impossible motion, a single wild message or a reset of the
+  driver's origin (``reject_implausible_steps``);
 * odometry that integrates |v| while the robot reverses (``resign_reversing``, applied
   when the log is indexed; ``repaired`` counts the steps);
 * a clock offset between laser and odometry (``resolve_odom_time_offset``: the configured
@@ -17,7 +20,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .config import InputConfig
-from .geometry import wrap_angle
+from .geometry import between, compose, inverse, wrap_angle
 
 if TYPE_CHECKING:
     from .io.mcap_index import LogIndex
@@ -71,7 +74,8 @@ def resolve_odom_time_offset(log_path: str | Path, idx: LogIndex, cfg: InputConf
     if not isinstance(value, str):
         return float(value)
     records = read_log(log_path, reorder_window=cfg.reorder_window,
-                       max_odom_gap=cfg.max_odom_gap, index=idx)
+                       max_odom_gap=cfg.max_odom_gap, index=idx, max_range=cfg.max_range,
+                       max_beams=cfg.max_beams)
     est = estimate_odom_time_offset(records, idx.odom_times, idx.odom_poses)
     if not est.reliable:
         log.info("odometry time offset: no clear estimate from %d scan pairs; using 0 s",
@@ -80,3 +84,109 @@ def resolve_odom_time_offset(log_path: str | Path, idx: LogIndex, cfg: InputConf
     log.info("odometry time offset: %+.3f s (from %d scan pairs in turns)", est.offset,
              est.pairs)
     return est.offset
+
+
+def _plausible(a: np.ndarray, b: np.ndarray, dt: float, max_speed: float,
+               max_turn_rate: float, min_dt: float) -> bool:
+    d = between(a, b)
+    dt = max(dt, min_dt)
+    return bool(np.hypot(d[0], d[1]) <= max_speed * dt and abs(d[2]) <= max_turn_rate * dt)
+
+
+def reject_implausible_steps(times: np.ndarray, poses: np.ndarray, max_speed: float = 10.0,
+                             max_turn_rate: float = 10.0, min_dt: float = 0.1
+                             ) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """Odometry messages that imply an impossible motion (faster than ``max_speed`` m/s or
+    ``max_turn_rate`` rad/s since the last accepted message, time steps counted as at
+    least ``min_dt`` s, since real logs bunch messages within milliseconds with
+    centimetres of jitter) are dropped. When the track itself jumps and carries on from the
+    new place (a driver reset), the jump is bridged instead: the rest of the track is
+    moved back onto the last accepted pose (no motion over the jump; scan matching
+    supplies the actual one).
+
+    Returns the indices of the kept messages, their poses, the number of messages
+    dropped and of jumps bridged. A track without implausible steps is returned unchanged
+    (bit for bit).
+    """
+    d = between(poses[:-1], poses[1:])
+    dt = np.maximum(np.diff(times), min_dt)
+    bad = (np.hypot(d[:, 0], d[:, 1]) > max_speed * dt) | (np.abs(d[:, 2]) > max_turn_rate * dt)
+    if not bad.any():
+        return np.arange(len(times)), poses, 0, 0
+    args = (max_speed, max_turn_rate, min_dt)
+    keep = [0]
+    segments: list[tuple[int, np.ndarray]] = []  # (first index, correction) per bridged jump
+    corrected_last = poses[0]  # the last accepted pose after corrections
+    correction = np.zeros(3)
+    dropped = 0
+    for i in range(1, len(times)):
+        a = keep[-1]
+        if _plausible(poses[a], poses[i], times[i] - times[a], *args):
+            keep.append(i)
+        elif (i + 1 < len(times)
+              and _plausible(poses[i], poses[i + 1], times[i + 1] - times[i], *args)
+              and not _plausible(poses[a], poses[i + 1], times[i + 1] - times[a], *args)):
+            correction = compose(corrected_last, inverse(poses[i]))
+            segments.append((i, correction))
+            keep.append(i)
+        else:
+            dropped += 1
+            continue
+        corrected_last = compose(correction, poses[i])
+    keep_idx = np.asarray(keep)
+    out = poses[keep_idx].copy()
+    for start, corr in segments:
+        tail = keep_idx >= start
+        out[tail] = compose(corr, poses[keep_idx[tail]])
+    return keep_idx, out, dropped, len(segments)
+
+
+def condition_odometry(track: np.ndarray, stats, path: Path, repair_reversing: bool = True,
+                       max_speed: float = 10.0, max_turn_rate: float = 10.0
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """An odometry track ready for interpolation from raw message rows ``(N, 5)`` (t, x,
+    y, θ, forward velocity): non-finite rows dropped, sorted by stamp (repeated stamps
+    dropped), implausible messages dropped or jumps bridged, reversing steps re-signed;
+    each counted in ``stats`` (``ReadStats``). Returns stamps ``(M,)`` and poses ``(M, 3)``."""
+    from .errors import TopicError
+    from .telemetry import Skip
+
+    finite = np.isfinite(track[:, :4]).all(axis=1)
+    if not finite.all():
+        stats.skipped[Skip.NONFINITE_ODOMETRY] += int((~finite).sum())
+        log.warning("%s: %d odometry messages with NaN or inf values skipped", path,
+                    int((~finite).sum()))
+        track = track[finite]
+    if len(track) == 0:
+        raise TopicError(f"{path}: no usable odometry message (all {int((~finite).sum())} "
+                         "have NaN or inf values)")
+    times, columns = sorted_track(track, stats, Skip.DUPLICATE_ODOMETRY_STAMPS)
+    poses = columns[:, :3]
+    speed = np.nan_to_num(columns[:, 3])
+    keep, poses, dropped, bridged = reject_implausible_steps(times, poses, max_speed,
+                                                             max_turn_rate)
+    if dropped or bridged:
+        times, speed = times[keep], speed[keep]
+        stats.skipped[Skip.IMPLAUSIBLE_ODOMETRY] += dropped
+        stats.repaired[Skip.ODOMETRY_JUMPS_BRIDGED] += bridged
+        log.warning("%s: odometry faster than %g m/s or %g rad/s: %d messages dropped, "
+                    "%d jumps bridged", path, max_speed, max_turn_rate, dropped, bridged)
+    if repair_reversing:
+        poses, n = resign_reversing(poses, speed)
+        if n:
+            stats.repaired[Skip.REVERSING_ODOMETRY] += n
+            log.warning("%s: %d odometry steps advance while the velocity is negative "
+                        "(a driver integrating |v|); re-signed them", path, n)
+    return times, poses
+
+
+def sorted_track(track: np.ndarray, stats, reason: str) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of ``track`` (stamp first) sorted by stamp; repeated stamps dropped and counted
+    under ``reason``. Returns (stamps, the other columns)."""
+    order = np.argsort(track[:, 0], kind="stable")
+    track = track[order]
+    keep = np.ones(len(track), bool)
+    keep[1:] = np.diff(track[:, 0]) > 0
+    if (~keep).any():
+        stats.skipped[reason] += int((~keep).sum())
+    return track[keep, 0], track[keep, 1:]

@@ -75,6 +75,10 @@ class InputConfig:
     max_odom_gap: float = _f(5.0, _positive, "s: scans inside a longer odometry gap skipped")
     odom_time_offset: float | str = _f("auto", _offset, "s added to scan stamps, or auto")
     odom_repair_reversing: bool = _f(True, doc="re-sign forward steps with negative speed")
+    max_odom_speed: float = _f(10.0, _positive, "m/s: faster odometry steps are bridged")
+    max_odom_turn_rate: float = _f(10.0, _positive, "rad/s: ... and so are faster turns")
+    max_range: float = _f(100.0, _positive, "m: farther returns are no-returns")
+    max_beams: int = _f(20000, _at_least(1), "scans with more beams are skipped")
 
 
 @dataclass

@@ -413,7 +413,9 @@ class HilbertMap(ParamsMixin):
             "extra": extra or {},
         }
         arrays["meta"] = np.array(json.dumps(meta))
-        with open(path, "wb") as fh:
+        from .io.files import atomic_open
+
+        with atomic_open(path, "wb") as fh:
             np.savez_compressed(fh, **arrays)
 
 

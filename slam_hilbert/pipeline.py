@@ -8,7 +8,10 @@ when the log turns out damaged part-way.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+import signal
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -16,11 +19,13 @@ import numpy as np
 
 from .conditioning import resolve_odom_time_offset
 from .config import RunConfig, to_toml
-from .errors import SlamHilbertError
+from .errors import InputError, SlamHilbertError
 from .evaluation import ate_rms, world_auc
+from .io.files import write_text_atomic
 from .io.mcap_index import LogIndex, index_log, read_world
 from .io.mcap_reader import read_log
 from .io.mcap_records import ReadStats
+from .io.run_folder import prepare_run_folder, write_manifest
 from .io.run_outputs import write_json, write_map_files, write_trajectories
 from .mapping import make_map
 from .sim import World
@@ -31,23 +36,35 @@ log = logging.getLogger(__name__)
 
 Progress = Callable[[int, int], None]
 
+STOP_SIGNALS = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}
+EXIT_STATUS = {"SIGINT": 130, "SIGTERM": 143}  # 128 + signal number, as shells report
+
+
+class ReplayFailed(SlamHilbertError):
+    """An unexpected error inside the replay; the partial outputs were written first."""
+
 
 class ReplayPipeline:
     """One replay of ``log_path`` into ``out_dir`` with ``cfg``.
 
     ``progress(i, n)`` is called after each scan; after ``run()`` the ``system`` (poses,
     keyframes, map) and ``metrics`` stay available for benchmarks and experiments.
+    SIGINT / SIGTERM (when run in the main thread) stop the replay at the next scan
+    boundary; what was computed is written and ``metrics["interrupted"]`` is set.
     """
 
-    STAGES = ("write_config", "index_log", "estimate_odometry_offset", "replay_scans",
+    STAGES = ("prepare_outputs", "index_log", "estimate_odometry_offset", "replay_scans",
               "write_outputs", "write_metrics")
 
     def __init__(self, log_path: str | Path, out_dir: str | Path, cfg: RunConfig,
-                 progress: Progress | None = None) -> None:
+                 progress: Progress | None = None, overwrite: bool = False) -> None:
         self.log_path = Path(log_path)
         self.out = Path(out_dir)
         self.cfg = cfg.validate()
         self.progress = progress
+        self.overwrite = overwrite
+        self.stopped_by: str | None = None  # the signal that stopped the replay
+        self.failure: BaseException | None = None
         self.timer = StageTimer()
         self.stats = ReadStats()
         self.index: LogIndex | None = None
@@ -56,25 +73,60 @@ class ReplayPipeline:
         self.metrics: dict[str, Any] = {}
 
     def run(self) -> dict[str, Any]:
-        """Every stage in order; returns the metrics written to ``metrics.json``."""
-        with self.timer.stage(Stage.IO):  # what no inner stage claims: reading, writing
-            self.write_config()
-            self.index_log()
-            self.estimate_odometry_offset()
-            self.replay_scans()
-            self.write_outputs()
-        self.write_metrics()
+        """Every stage in order; returns the metrics written to ``metrics.json``. Raises
+        ``ReplayFailed`` (or the input error) after writing the partial outputs when the
+        replay could not finish."""
+        with self._stop_on_signals():
+            with self.timer.stage(Stage.IO):  # what no inner stage claims: reading, writing
+                self.prepare_outputs()
+                self.index_log()
+                self.estimate_odometry_offset()
+                self.replay_scans()
+                self.write_outputs()
+            self.write_metrics()
+        if isinstance(self.failure, SlamHilbertError):
+            raise self.failure
+        if self.failure is not None:
+            raise ReplayFailed(f"replay failed after {self.stats.scans} scans "
+                               f"({type(self.failure).__name__}: {self.failure}); what was "
+                               f"computed is in {self.out}") from self.failure
         return self.metrics
 
+    @contextmanager
+    def _stop_on_signals(self) -> Iterator[None]:
+        """First SIGINT / SIGTERM: finish the current scan, then stop and write; a second
+        one acts as usual (abort). Only the main thread can take signals."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+
+        def stop(signum, _frame) -> None:
+            self.stopped_by = STOP_SIGNALS[signum]
+            log.warning("%s: stopping after the current scan and writing what was computed "
+                        "(again to abort)", self.stopped_by)
+            for sig, old in previous.items():
+                signal.signal(sig, old)
+
+        previous = {sig: signal.signal(sig, stop) for sig in STOP_SIGNALS}
+        try:
+            yield
+        finally:
+            for sig, old in previous.items():
+                signal.signal(sig, old)
+
     # ---- stages --------------------------------------------------------------------------
-    def write_config(self) -> None:
-        self.out.mkdir(parents=True, exist_ok=True)
-        (self.out / "config.toml").write_text(to_toml(self.cfg.to_dict()))
+    def prepare_outputs(self) -> None:
+        """The run folder (see ``io.run_folder``) and the configuration used."""
+        prepare_run_folder(self.out, self.overwrite)
+        write_manifest(self.out, "running")
+        write_text_atomic(self.out / "config.toml", to_toml(self.cfg.to_dict()))
 
     def index_log(self) -> None:
         inp = self.cfg.input
         self.index = index_log(self.log_path, inp.scan_topic, inp.odom_topic, self.stats,
-                               repair_reversing=inp.odom_repair_reversing)
+                               repair_reversing=inp.odom_repair_reversing,
+                               max_odom_speed=inp.max_odom_speed,
+                               max_odom_turn_rate=inp.max_odom_turn_rate)
         self.system = SlamSystem(self.cfg, make_map(self.cfg), self.timer)
 
     def estimate_odometry_offset(self) -> None:
@@ -82,21 +134,43 @@ class ReplayPipeline:
             self.offset = resolve_odom_time_offset(self.log_path, self.index, self.cfg.input)
 
     def replay_scans(self) -> None:
-        """Step the system through the log, then finish it (final map); a damaged log
-        stops the loop early and what was computed is kept."""
+        """Step the system through the log, then finish it (final map). A log damaged
+        part-way stops the loop early (counted); a stop signal ends it at a scan boundary
+        (no final rebuild); any other error is kept in ``failure`` for after the partial
+        outputs are written."""
         inp = self.cfg.input
         records = read_log(self.log_path, reorder_window=inp.reorder_window,
                            max_odom_gap=inp.max_odom_gap, stats=self.stats,
-                           index=self.index, odom_time_offset=self.offset)
+                           index=self.index, odom_time_offset=self.offset,
+                           max_range=inp.max_range, max_beams=inp.max_beams)
         try:
             for i, rec in enumerate(records):
                 self.system.step(rec)
                 if self.progress:
                     self.progress(i + 1, self.stats.scans)
-            self.system.finish()
+                if self.stopped_by:
+                    break
+            if not self.stopped_by:
+                self._check_usable_scans()
+                self.system.finish()
         except SlamHilbertError as exc:
-            log.error("replay stopped early: %s; writing what was computed", exc)
+            if isinstance(exc, InputError) and self.stats.scans <= 1:
+                self.failure = exc
+            else:
+                log.error("replay stopped early: %s; writing what was computed", exc)
+                self.stats.skipped[Skip.STOPPED_EARLY] += 1
+        except Exception as exc:  # unexpected: keep it for after the outputs are written
+            self.failure = exc
             self.stats.skipped[Skip.STOPPED_EARLY] += 1
+
+    def _check_usable_scans(self) -> None:
+        st = self.stats
+        counts = ", ".join(f"{n} {why}" for why, n in sorted(st.skipped.items())) or "none"
+        if st.scans == 0:
+            raise InputError(f"{self.log_path}: no usable scan (skipped: {counts})")
+        if st.scans == 1 and st.skipped.get(Skip.DUPLICATE_SCAN):
+            raise InputError(f"{self.log_path}: all {1 + st.skipped[Skip.DUPLICATE_SCAN]} "
+                             f"scans share one stamp (skipped: {counts})")
 
     def write_outputs(self) -> None:
         system, cfg = self.system, self.cfg
@@ -114,11 +188,20 @@ class ReplayPipeline:
         self.metrics["odom_time_offset_s"] = self.offset
 
     def write_metrics(self) -> None:
-        """``metrics.json`` with the stage times (disjoint; their sum is the wall time)."""
+        """``metrics.json`` with the stage times (disjoint; their sum is the wall time),
+        and the manifest with the run's status."""
         self.metrics["stage_s"] = self.timer.rounded()
         self.metrics["map_train_s"] = round(self.timer.totals[Stage.MAPPING], 3)
         self.metrics["wall_time_s"] = round(sum(self.timer.totals.values()), 3)
+        status = "complete"
+        if self.stopped_by:
+            self.metrics.update(interrupted=True, stopped_by=self.stopped_by)
+            status = "interrupted"
+        if self.failure is not None:
+            self.metrics["error"] = f"{type(self.failure).__name__}: {self.failure}"
+            status = "failed"
         write_json(self.out / "metrics.json", self.metrics)
+        write_manifest(self.out, status)
 
     # ---- metrics -------------------------------------------------------------------------
     def _metrics(self) -> dict[str, Any]:
@@ -149,11 +232,12 @@ class ReplayPipeline:
 
 def run_replay(log_path: str | Path, out_dir: str | Path, cfg: RunConfig,
                progress: Progress | None = None,
-               on_finish: Callable[[SlamSystem], None] | None = None) -> dict[str, Any]:
+               on_finish: Callable[[SlamSystem], None] | None = None,
+               overwrite: bool = False) -> dict[str, Any]:
     """Map a whole log and write map.npz, trajectory.tum, keyframes.tum, map.png,
-    map.mcap, metrics.json and config.toml into ``out_dir``; returns the metrics.
-    ``on_finish`` gets the SLAM system once the outputs are written."""
-    pipeline = ReplayPipeline(log_path, out_dir, cfg, progress)
+    map.mcap, metrics.json, config.toml and manifest.json into ``out_dir``; returns the
+    metrics. ``on_finish`` gets the SLAM system once the outputs are written."""
+    pipeline = ReplayPipeline(log_path, out_dir, cfg, progress, overwrite)
     metrics = pipeline.run()
     if on_finish:
         on_finish(pipeline.system)

@@ -25,16 +25,38 @@ class Raster:
         return (x0, x0 + w * self.resolution, y0, y0 + h * self.resolution)
 
 
-def rasterize(occupancy, bounds: tuple[float, float, float, float], resolution: float,
-              max_cells: int = 25_000_000) -> Raster:
-    """Evaluate ``occupancy(points)`` at cell centres over ``bounds`` (xmin, xmax, ymin, ymax)."""
-    if resolution <= 0:
-        raise InputError("resolution must be > 0")
+MAX_IMAGE_SIDE = 16384  # pixels: PNGs are drawn one map cell per pixel
+
+
+def raster_shape(bounds: tuple[float, float, float, float], resolution: float
+                 ) -> tuple[int, int]:
+    """(rows, cols) of a raster over ``bounds`` (xmin, xmax, ymin, ymax) at ``resolution``."""
+    if not resolution > 0:
+        raise InputError(f"resolution must be > 0 (metres per cell), not {resolution}")
     xmin, xmax, ymin, ymax = bounds
     nx = max(1, int(np.ceil((xmax - xmin) / resolution)))
     ny = max(1, int(np.ceil((ymax - ymin) / resolution)))
+    return ny, nx
+
+
+def check_image_size(bounds: tuple[float, float, float, float], resolution: float) -> None:
+    """Refuse, before any work, a picture wider or taller than ``MAX_IMAGE_SIDE`` pixels."""
+    ny, nx = raster_shape(bounds, resolution)
+    if max(nx, ny) > MAX_IMAGE_SIDE:
+        w, h = bounds[1] - bounds[0], bounds[3] - bounds[2]
+        finest = max(w, h) / MAX_IMAGE_SIDE
+        raise InputError(f"a {w:.0f} m x {h:.0f} m map at {resolution} m per pixel is "
+                         f"{nx} x {ny} pixels (at most {MAX_IMAGE_SIDE}); use a resolution "
+                         f"of at least {finest:.3g} m")
+
+
+def rasterize(occupancy, bounds: tuple[float, float, float, float], resolution: float,
+              max_cells: int = 25_000_000) -> Raster:
+    """Evaluate ``occupancy(points)`` at cell centres over ``bounds`` (xmin, xmax, ymin, ymax)."""
+    ny, nx = raster_shape(bounds, resolution)
     if nx * ny > max_cells:
         raise InputError(f"{nx} x {ny} cells is too many; use a coarser resolution")
+    xmin, _, ymin, _ = bounds
     xs = xmin + (np.arange(nx) + 0.5) * resolution
     prob = np.empty((ny, nx))
     for j in range(ny):  # row by row keeps memory flat for any size
@@ -43,36 +65,58 @@ def rasterize(occupancy, bounds: tuple[float, float, float, float], resolution: 
     return Raster(prob, np.array([xmin, ymin]), resolution)
 
 
+# margins around the map in pixels: left (axis labels), right (colour bar), bottom, top
+_MARGINS = (75, 115, 55, 40)
+_DPI = 100
+
+
 def save_png(raster: Raster, path: str | Path, title: str = "",
              trajectory: np.ndarray | None = None) -> None:
-    """A PNG of the occupancy probability with a colour bar and axes in metres."""
+    """A picture of the occupancy probability, one raster cell per pixel (so the render
+    resolution is the pixel size), with a colour bar and axes in metres. The format
+    follows the file's suffix (PNG for ``.png``); written atomically."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from .io.files import atomic_open
+
     h, w = raster.prob.shape
-    aspect = h / max(w, 1)
-    fig, ax = plt.subplots(figsize=(8, max(3.0, min(12.0, 8 * aspect)) + 0.5))
-    im = ax.imshow(raster.prob, origin="lower", extent=raster.extent, cmap="RdBu_r",
-                   vmin=0, vmax=1, interpolation="nearest")
-    if trajectory is not None and len(trajectory):
-        ax.plot(trajectory[:, 0], trajectory[:, 1], "-", color="gold", lw=0.8, label="trajectory")
-        ax.legend(loc="upper right", fontsize=8)
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_aspect("equal")
-    if title:
-        ax.set_title(title)
-    fig.colorbar(im, ax=ax, label="p(occupied)", shrink=0.8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    if max(h, w) > MAX_IMAGE_SIDE:
+        raise InputError(f"{w} x {h} pixels is too large (at most {MAX_IMAGE_SIDE})")
+    fmt = Path(path).suffix.lstrip(".").lower()
+    if not fmt:
+        raise InputError(f"{path}: give the picture a suffix (.png)")
+    left, right, bottom, top = _MARGINS
+    W, H = w + left + right, h + bottom + top
+    fig = plt.figure(figsize=(W / _DPI, H / _DPI), dpi=_DPI)
+    try:
+        ax = fig.add_axes((left / W, bottom / H, w / W, h / H))
+        cax = fig.add_axes(((left + w + 15) / W, bottom / H, 15 / W, h / H))
+        im = ax.imshow(raster.prob, origin="lower", extent=raster.extent, cmap="RdBu_r",
+                       vmin=0, vmax=1, interpolation="nearest", aspect="auto")
+        if trajectory is not None and len(trajectory):
+            ax.plot(trajectory[:, 0], trajectory[:, 1], "-", color="gold", lw=0.8,
+                    label="trajectory")
+            ax.set_xlim(raster.extent[:2])
+            ax.set_ylim(raster.extent[2:])
+            ax.legend(loc="upper right", fontsize=8)
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        if title:
+            ax.set_title(title, fontsize=10)
+        fig.colorbar(im, cax=cax, label="p(occupied)")
+        with atomic_open(path, "wb") as fh:
+            fig.savefig(fh, dpi=_DPI, format=fmt)
+    finally:
+        plt.close(fig)
 
 
 def render_map_file(map_path: str | Path, out: str | Path, resolution: float) -> Raster:
     """Render a saved map (``map.npz``) over its stored bounds (or, for maps saved without
-    them, the extent of its nonzero sparse features) into a PNG at ``resolution`` m."""
+    them, the extent of its nonzero sparse features) into a picture at ``resolution`` m
+    per pixel."""
     from .errors import SlamHilbertError
     from .hilbert_map import load_map
 
@@ -84,6 +128,8 @@ def render_map_file(map_path: str | Path, out: str | Path, resolution: float) ->
         if pos is None or not len(pos):
             raise SlamHilbertError(f"{map_path}: cannot infer the map's extent")
         b = (pos[:, 0].min(), pos[:, 0].max(), pos[:, 1].min(), pos[:, 1].max())
-    raster = rasterize(hmap.occupancy, tuple(b), resolution)
+    b = tuple(float(v) for v in b)
+    check_image_size(b, resolution)
+    raster = rasterize(hmap.occupancy, b, resolution)
     save_png(raster, out, f"Hilbert map at {resolution} m")
     return raster

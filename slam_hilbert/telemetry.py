@@ -57,6 +57,11 @@ class Skip:
     OUT_OF_ORDER = "out_of_order_beyond_reorder_window"
     DUPLICATE_ODOMETRY_STAMPS = "duplicate_odometry_stamps"
     DUPLICATE_GROUND_TRUTH_STAMPS = "duplicate_ground_truth_stamps"
+    DUPLICATE_SCAN = "duplicate_scan_stamp"
+    TOO_MANY_BEAMS = "too_many_beams"
+    NONFINITE_ODOMETRY = "nonfinite_odometry"
+    IMPLAUSIBLE_ODOMETRY = "implausible_odometry_messages"
+    ODOMETRY_JUMPS_BRIDGED = "odometry_jumps_bridged"  # a repair
     STOPPED_EARLY = "stopped_early"
     REVERSING_ODOMETRY = "odometry_forward_while_reversing"  # a repair, not a skip
 

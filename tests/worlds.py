@@ -13,9 +13,11 @@ def disc_world(n: int, seed: int, radius: float = 2.0):
     return X, y
 
 
-def copy_log(src, dst, odom_times: np.ndarray, odom_poses: np.ndarray) -> None:
-    """Copy a (simulated) log with its odometry replaced by the given track; mounting,
-    world, ground truth and scans unchanged."""
+def copy_log(src, dst, odom_times: np.ndarray | None = None,
+             odom_poses: np.ndarray | None = None, edit_scan=None) -> None:
+    """Copy a (simulated) log with its odometry replaced by the given track (default: the
+    same); mounting, world and ground truth unchanged; ``edit_scan(scan)`` may return the
+    scan to write instead (``LaserScan``), or None to drop it."""
     from slam_hilbert.io import (
         GROUND_TRUTH_TOPIC,
         WORLD_ATTACHMENT,
@@ -25,6 +27,8 @@ def copy_log(src, dst, odom_times: np.ndarray, odom_poses: np.ndarray) -> None:
     )
 
     idx = index_log(src)
+    if odom_times is None:
+        odom_times, odom_poses = idx.odom_times, idx.odom_poses
     with LogWriter(dst) as w:
         w.write_mount(idx.odom_times[0], idx.mount)
         if WORLD_ATTACHMENT in idx.attachments:
@@ -34,7 +38,9 @@ def copy_log(src, dst, odom_times: np.ndarray, odom_poses: np.ndarray) -> None:
         for t, p in zip(odom_times, odom_poses, strict=True):
             w.write_odometry(t, p)
         for rec in read_log(src, index=idx):
-            s = rec.scan
+            s = edit_scan(rec.scan) if edit_scan else rec.scan
+            if s is None:
+                continue
             w.write_scan(s.stamp, s.ranges, s.angle_min, s.angle_increment, s.range_min,
                          s.range_max)
 

@@ -52,12 +52,23 @@ class CarmenLog:
     odom_poses: np.ndarray = field(default_factory=lambda: np.empty((0, 3)))
     odom_velocities: np.ndarray = field(default_factory=lambda: np.empty((0, 2)))  # tv, rv
     params: dict[str, str] = field(default_factory=dict)
+    param_lines: dict[str, int] = field(default_factory=dict)
     skipped: Counter = field(default_factory=Counter)
+
+    def param_float(self, name: str, default: float) -> float:
+        """A numeric PARAM (``default`` when absent); a non-number names its line."""
+        if name not in self.params:
+            return default
+        try:
+            return float(self.params[name])
+        except ValueError:
+            raise LogFormatError(f"{self.path}:{self.param_lines[name]}: PARAM {name} = "
+                                 f"{self.params[name]!r} is not a number") from None
 
     @property
     def laser_offset(self) -> np.ndarray:
         """base_link → laser mounting pose (x forward offset from the PARAM, if any)."""
-        return np.array([float(self.params.get("robot_frontlaser_offset", 0.0)), 0.0, 0.0])
+        return np.array([self.param_float("robot_frontlaser_offset", 0.0), 0.0, 0.0])
 
     def corrected_poses_differ(self, tol: float = 0.01) -> bool:
         """True if the scans' laser poses are not odometry ⊕ mount (a corrected log)."""
@@ -103,13 +114,15 @@ def read_carmen(path: str | Path, max_range: float | None = None) -> CarmenLog:
                     continue
                 kind = tok[0]
                 if kind == "PARAM":
-                    if len(tok) >= 3:
-                        out.params[tok[1]] = tok[2]
+                    if len(tok) < 3:
+                        raise LogFormatError(f"{path}:{lineno}: PARAM needs a name and a value")
+                    out.params[tok[1]] = tok[2]
+                    out.param_lines[tok[1]] = lineno
                 elif kind == "ODOM":
-                    if len(tok) < 8:
+                    if len(tok) not in (8, 10):
                         raise LogFormatError(
-                            f"{path}:{lineno}: ODOM needs x y theta tv rv accel ipc_timestamp"
-                        )
+                            f"{path}:{lineno}: ODOM needs x y theta tv rv accel ipc_timestamp "
+                            f"[ipc_hostname logger_timestamp], has {len(tok) - 1} fields")
                     v = _floats(tok[1:6] + tok[7:8], path, lineno, "ODOM")
                     odom_p.append((v[0], v[1], v[2]))
                     odom_v.append((v[3], v[4]))
@@ -122,7 +135,8 @@ def read_carmen(path: str | Path, max_range: float | None = None) -> CarmenLog:
         raise LogFormatError(f"{path}: truncated or corrupt compressed file ({exc})") from exc
     mr = max_range
     if mr is None:
-        mr = float(out.params.get("robot_front_laser_max", DEFAULT_MAX_RANGE))
+        mr = out.param_float("robot_front_laser_max", DEFAULT_MAX_RANGE)
+    out.param_float("robot_frontlaser_offset", 0.0)  # a malformed mounting fails here
     for lineno, tok, kind in pending:
         out.scans.append(_parse_laser(tok, kind, path, lineno, mr))
     out.odom_times = np.asarray(odom_t, dtype=np.float64)
@@ -140,9 +154,11 @@ def _parse_laser(tok: list[str], kind: str, path: str, lineno: int, max_range: f
         n = int(tok[1])
     except (IndexError, ValueError) as exc:
         raise LogFormatError(f"{path}:{lineno}: {kind} needs a beam count") from exc
-    if n < 0 or len(tok) < 2 + n + 7:
+    # count, n ranges, laser and robot poses, ipc_timestamp [, ipc_hostname, logger stamp]
+    if n < 0 or len(tok) - 2 - n not in (7, 9):
         raise LogFormatError(
-            f"{path}:{lineno}: {kind} with {n} beams needs {2 + n + 7} fields, has {len(tok)}"
+            f"{path}:{lineno}: {kind} declares {n} beams, so the line needs {2 + n + 9} "
+            f"fields ({2 + n + 7} without host and logger stamp), but has {len(tok)}"
         )
     v = _floats(tok[2 : 2 + n + 7], path, lineno, kind)
     ranges = np.asarray(v[:n], dtype=np.float64)
@@ -193,6 +209,8 @@ def read_relations(path: str | Path) -> np.ndarray:
                         f"{path}:{lineno}: relation needs t1 t2 x y z roll pitch yaw"
                     )
                 v = _floats(tok[:8], str(path), lineno, "relation")
+                if not np.isfinite(v).all():
+                    raise LogFormatError(f"{path}:{lineno}: relation has a NaN or inf value")
                 rows.append((v[0], v[1], v[2], v[3], v[7]))
     except (EOFError, OSError, UnicodeDecodeError) as exc:
         raise LogFormatError(f"{path}: unreadable relations file ({exc})") from exc

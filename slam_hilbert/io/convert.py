@@ -18,14 +18,16 @@ RANGE_MIN = 0.01  # CARMEN has no minimum range; zero readings are not returns
 
 
 def carmen_to_mcap(src: str | Path, out: str | Path, pose_source: str = "auto",
-                   scan_period: float = 0.1) -> dict:
+                   scan_period: float = 1.0) -> dict:
     """Convert a CARMEN log. ``pose_source``: ``scan`` (the raw odometry pose each laser
     message carries, taken at the laser's own time), ``odom`` (the separate ODOM track,
     interpolated at the scan stamps), ``laser`` (the laser messages' own, possibly
     corrected, poses minus the mounting) or ``auto`` (``laser`` for a corrected log, whose
     laser poses differ from odometry, else ``odom``; on Intel the interpolated ODOM track
     maps far better than the per-scan poses). Logs without usable stamps (all
-    zero) get evenly spaced ones, ``scan_period`` apart."""
+    zero) get evenly spaced ones, ``scan_period`` apart (1 s: such logs are usually
+    subsampled by distance, ~1 m per scan for Freiburg campus, and a walking pace keeps
+    the odometry plausible for the input conditioning)."""
     lg = read_carmen(src)
     if not lg.scans:
         raise InputError(f"{src}: no laser messages (FLASER / RLASER / ROBOTLASER1)")

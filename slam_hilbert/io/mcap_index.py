@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 from mcap.reader import make_reader
 
-from ..conditioning import resign_reversing
+from ..conditioning import condition_odometry, sorted_track
 from ..errors import LogFormatError, TopicError
 from ..telemetry import Skip
 from .mcap_records import ReadStats, iter_messages, iter_records, list_channels
@@ -61,12 +61,15 @@ class LogIndex:
 
 def index_log(path: str | Path, scan_topic: str | None = None,
               odom_topic: str | None = None, stats: ReadStats | None = None,
-              repair_reversing: bool = True) -> LogIndex:
+              repair_reversing: bool = True, max_odom_speed: float = 10.0,
+              max_odom_turn_rate: float = 10.0) -> LogIndex:
     """First pass: choose topics and load the (small) odometry, TF and ground-truth tracks.
 
-    With ``repair_reversing``, odometry steps that move forward while the message reports
-    a negative forward velocity are re-signed (``odometry.resign_reversing``), counted in
-    ``stats.repaired``."""
+    The odometry is conditioned (``conditioning.condition_odometry``: non-finite and
+    implausible messages, and with ``repair_reversing`` steps that move forward while the
+    message reports a negative forward velocity), each repair and skip counted in
+    ``stats``. A ``/tf_static`` channel none of whose messages can be read is an error:
+    the laser mounting would silently be lost."""
     path = Path(path)
     stats = stats if stats is not None else ReadStats()
     channels = list_channels(path)
@@ -81,6 +84,7 @@ def index_log(path: str | Path, scan_topic: str | None = None,
     odom, gt, tf = [], [], []
     mount = np.zeros(3)
     laser_frame = "laser"
+    static_seen, static_read = 0, 0
     wanted = {t for t in (odom_t, GROUND_TRUTH_TOPIC, "/tf_static") if t}
     if odom_t is None:
         wanted.add("/tf")
@@ -93,7 +97,10 @@ def index_log(path: str | Path, scan_topic: str | None = None,
                 if topic == GROUND_TRUTH_TOPIC:
                     gt.append((t, *pose))
             elif topic == "/tf_static":
-                for _t, parent, child, pose in decode_tf(data, f"{path} {topic}"):
+                static_seen += 1
+                transforms = decode_tf(data, f"{path} {topic}")
+                static_read += 1
+                for _t, parent, child, pose in transforms:
                     if parent == "base_link":
                         mount, laser_frame = pose, child
             elif topic == "/tf":
@@ -103,20 +110,18 @@ def index_log(path: str | Path, scan_topic: str | None = None,
         except LogFormatError as exc:
             stats.skipped[Skip.UNDECODABLE_ODOMETRY] += 1
             log.debug("%s", exc)
+    if "/tf_static" in channels and static_read == 0:
+        raise LogFormatError(f"{path}: /tf_static has {static_seen} messages and none can be "
+                             "read, so the laser mounting is unknown")
     attachments = _attachments(path)
     track = np.asarray(odom if odom_t else tf, dtype=np.float64).reshape(-1, 5)
     if len(track) == 0:
         raise TopicError(f"{path}: no odometry messages on {odom_t or '/tf odom→base_link'}")
-    times, columns = _sorted_track(track, stats, Skip.DUPLICATE_ODOMETRY_STAMPS)
-    poses = columns[:, :3]
-    if repair_reversing:
-        poses, n = resign_reversing(poses, columns[:, 3])
-        if n:
-            stats.repaired[Skip.REVERSING_ODOMETRY] += n
-            log.warning("%s: %d odometry steps advance while the velocity is negative "
-                        "(a driver integrating |v|); re-signed them", path, n)
+    times, poses = condition_odometry(track, stats, path, repair_reversing, max_odom_speed,
+                                      max_odom_turn_rate)
     gtrack = np.asarray(gt, dtype=np.float64).reshape(-1, 4)
-    gtimes, gposes = _sorted_track(gtrack, stats, Skip.DUPLICATE_GROUND_TRUTH_STAMPS)
+    gtrack = gtrack[np.isfinite(gtrack).all(axis=1)]
+    gtimes, gposes = sorted_track(gtrack, stats, Skip.DUPLICATE_GROUND_TRUTH_STAMPS)
     return LogIndex(path, scan_t, odom_t or "/tf", times, poses, np.asarray(mount, float),
                     laser_frame, gtimes, gposes, attachments)
 
@@ -132,17 +137,6 @@ def _attachments(path: Path) -> dict[str, bytes]:
             if type(rec).__name__ == "Attachment":
                 out[rec.name] = bytes(rec.data)
         return out
-
-
-def _sorted_track(track: np.ndarray, stats: ReadStats, reason: str):
-    """Rows of ``track`` (stamp first) sorted by stamp; repeated stamps dropped, counted."""
-    order = np.argsort(track[:, 0], kind="stable")
-    track = track[order]
-    keep = np.ones(len(track), bool)
-    keep[1:] = np.diff(track[:, 0]) > 0
-    if (~keep).any():
-        stats.skipped[reason] += int((~keep).sum())
-    return track[keep, 0], track[keep, 1:]
 
 
 def read_world(index: LogIndex) -> dict | None:

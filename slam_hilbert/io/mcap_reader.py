@@ -25,31 +25,42 @@ from .ros2_msgs import decode_laser_scan
 def read_log(path: str | Path, scan_topic: str | None = None, odom_topic: str | None = None,
              reorder_window: int = 256, max_odom_gap: float = 5.0,
              stats: ReadStats | None = None, index: LogIndex | None = None,
-             odom_time_offset: float = 0.0) -> Iterator[ScanRecord]:
+             odom_time_offset: float = 0.0, max_range: float = 100.0,
+             max_beams: int = 20000) -> Iterator[ScanRecord]:
     """Stream the scans of an MCAP log in stamp order with their odometry poses.
 
     Odometry is interpolated at scan stamp + ``odom_time_offset`` seconds (for logs whose
     odometry and laser clocks disagree; ``slam.odom_lag`` estimates it from the scans).
 
     Scans outside the odometry track, inside an odometry gap longer than ``max_odom_gap``
-    seconds, older than the reorder window allows, or malformed are skipped and counted
-    in ``stats.skipped``.
+    seconds, older than the reorder window allows, repeating an earlier scan's stamp,
+    with more than ``max_beams`` beams, or malformed are skipped and counted in
+    ``stats.skipped``. Returns beyond ``max_range`` m (or the scan's own range_max) are
+    no-returns, which bounds the free space any beam can add to the map.
     """
     path = Path(path)
     stats = stats if stats is not None else ReadStats()
     idx = index or index_log(path, scan_topic, odom_topic, stats)
     heap: list[tuple[float, int, object]] = []
     last = -np.inf
+    last_used = np.nan
     counter = 0
 
     def emit(msg) -> Iterator[ScanRecord]:
-        nonlocal last
+        nonlocal last, last_used
         if msg.stamp < last:
             stats.skipped[Skip.OUT_OF_ORDER] += 1
             return
         last = msg.stamp
-        rec = _to_record(msg, idx, stats, max_odom_gap, odom_time_offset)
+        if msg.stamp == last_used:
+            stats.skipped[Skip.DUPLICATE_SCAN] += 1
+            return
+        if len(msg.ranges) > max_beams:
+            stats.skipped[Skip.TOO_MANY_BEAMS] += 1
+            return
+        rec = _to_record(msg, idx, stats, max_odom_gap, odom_time_offset, max_range)
         if rec is not None:
+            last_used = msg.stamp
             stats.scans += 1
             yield rec
 
@@ -68,7 +79,7 @@ def read_log(path: str | Path, scan_topic: str | None = None, odom_topic: str | 
 
 
 def _to_record(msg, idx: LogIndex, stats: ReadStats, max_gap: float,
-               offset: float = 0.0) -> ScanRecord | None:
+               offset: float = 0.0, max_range: float = 100.0) -> ScanRecord | None:
     n = len(msg.ranges)
     if n == 0:
         stats.skipped[Skip.EMPTY_SCAN] += 1
@@ -82,8 +93,9 @@ def _to_record(msg, idx: LogIndex, stats: ReadStats, max_gap: float,
         stats.skipped[Skip.BEAM_COUNT_MISMATCH] += 1
         return None
     ranges = msg.ranges.astype(np.float64)
+    range_max = float(np.fmin(msg.range_max, max_range))  # a NaN range_max: the cap
     with np.errstate(invalid="ignore"):
-        if not (np.isfinite(ranges) & (ranges >= msg.range_min) & (ranges <= msg.range_max)).any():
+        if not (np.isfinite(ranges) & (ranges >= msg.range_min) & (ranges <= range_max)).any():
             stats.skipped[Skip.NO_VALID_RANGE] += 1
             return None
     t = msg.stamp + offset
@@ -97,5 +109,5 @@ def _to_record(msg, idx: LogIndex, stats: ReadStats, max_gap: float,
         return None
     pose = interpolate_poses(np.array([t]), ot, idx.odom_poses)[0]
     scan = LaserScan(msg.stamp, ranges, float(msg.angle_min), float(msg.angle_increment),
-                     float(msg.range_min), float(msg.range_max), msg.frame_id)
+                     float(msg.range_min), range_max, msg.frame_id)
     return ScanRecord(scan, pose, idx.mount)

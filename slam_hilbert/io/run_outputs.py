@@ -11,8 +11,9 @@ import numpy as np
 
 from ..geometry import compose, transform_points
 from ..hilbert_map import HilbertMap
-from ..render import rasterize, save_png
+from ..render import check_image_size, rasterize, save_png
 from ..scan import ScanRecord
+from .files import write_text_atomic
 from .foxglove import FoxgloveWriter
 from .tum import write_tum
 
@@ -47,6 +48,7 @@ def write_map_files(out: Path, hmap: HilbertMap, config: dict[str, Any], title: 
     pixel with the trajectory, and ``map.mcap`` for Foxglove (grid, keyframe poses, the
     keyframes' scans placed by transforms)."""
     bounds = map_bounds(key_poses, keyscans)
+    check_image_size(bounds, resolution)
     hmap.save(out / "map.npz", extra={"config": config, "bounds": bounds})
     raster = rasterize(hmap.occupancy, bounds, resolution)
     save_png(raster, out / "map.png", title, poses)
@@ -64,7 +66,7 @@ def write_map_files(out: Path, hmap: HilbertMap, config: dict[str, Any], title: 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:
     """JSON with non-finite numbers written as null (so the file stays valid JSON)."""
-    path.write_text(json.dumps(_finite(data), indent=2))
+    write_text_atomic(path, json.dumps(_finite(data), indent=2))
 
 
 def _finite(v: Any) -> Any:

@@ -8,12 +8,13 @@ import numpy as np
 
 from ..errors import LogFormatError
 from ..geometry import quaternion_to_yaw, yaw_to_quaternion
+from .files import atomic_open
 
 
 def write_tum(path: str | Path, times: np.ndarray, poses: np.ndarray) -> None:
     """Write stamps (s) and poses ``(N, 3)``; stamps with 6 decimals (microseconds)."""
     q = yaw_to_quaternion(poses[:, 2])
-    with open(path, "w") as fh:
+    with atomic_open(path, "w") as fh:
         for t, p, qq in zip(times, poses, q, strict=True):
             fh.write(f"{t:.6f} {p[0]:.6f} {p[1]:.6f} 0.000000 "
                      f"{qq[0]:.9f} {qq[1]:.9f} {qq[2]:.9f} {qq[3]:.9f}\n")

@@ -106,18 +106,26 @@ class SlamSystem:
         kf = Keyframe(rec.scan.stamp, rec.odom_pose.copy(), rec.mount, pts,
                       self.mapper.samples(rec.scan), rec)
         self.keyframes.append(kf)
-        self.scan_track.append((rec.scan.stamp, k, np.zeros(3)))
         closures: list[LoopClosure] = []
         if self.graph is None:
             self._given.append(rec.odom_pose.copy())
         else:
-            with self.timer.stage(Stage.GRAPH):
-                self.frontend.add_keyframe(k)
-                closures = self.loop_closer.search(k)
+            try:
+                with self.timer.stage(Stage.GRAPH):
+                    self.frontend.add_keyframe(k)
+            except BaseException:  # not in the graph: not a keyframe (state stays whole)
+                self.keyframes.pop()
+                raise
+            closures = self._search_loops(k)
+        self.scan_track.append((rec.scan.stamp, k, np.zeros(3)))
         self.mapper.train(k)
         if closures:
             self.mapper.on_closure()
         return StepResult(k, closures)
+
+    def _search_loops(self, k: int) -> list[LoopClosure]:
+        with self.timer.stage(Stage.GRAPH):
+            return self.loop_closer.search(k)
 
     def finish(self) -> None:
         """End of log (see ``MapUpdater.finish``)."""

@@ -1,0 +1,324 @@
+"""Damaged and unusual input, interrupted runs, output folders: a clear error or a counted
+skip, never a traceback, never silently wrong output, never lost results."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from worlds import copy_log, write_small_log
+
+from slam_hilbert import load_map
+from slam_hilbert.cli import main
+from slam_hilbert.config import RunConfig
+from slam_hilbert.demo import demo_log
+from slam_hilbert.errors import LogFormatError
+from slam_hilbert.io import ReadStats, index_log, read_log
+from slam_hilbert.io.carmen import read_carmen
+from slam_hilbert.pipeline import ReplayFailed, run_replay
+from slam_hilbert.sim import SimConfig, simulate
+from slam_hilbert.slam.system import SlamSystem
+
+
+@pytest.fixture(scope="module")
+def small_log(tmp_path_factory) -> Path:
+    """40 s of the simulated office (400 scans, one loop started)."""
+    path = tmp_path_factory.mktemp("logs") / "small.mcap"
+    simulate(path, SimConfig(seed=4, duration=40.0))
+    return path
+
+
+def _error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("slam-hilbert: error:") and err.count("\n") == 0, err
+    return err
+
+
+# ---- interrupted and failing runs ----------------------------------------------------
+@pytest.mark.slow
+@pytest.mark.parametrize(("sig", "status"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_stopped_replay_writes_what_it_computed(tmp_path, sig, status):
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "slam_hilbert", "demo", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(4.0)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == status, err
+    assert "Traceback" not in err
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["interrupted"] is True and 0 < m["scans"] < 1800
+    lines = (out / "trajectory.tum").read_text().splitlines()
+    assert len(lines) == m["scans"]
+    hmap = load_map(out / "map.npz")
+    assert hmap.is_fitted and (out / "map.png").exists() and (out / "map.mcap").exists()
+    assert json.loads((out / "manifest.json").read_text())["status"] == "interrupted"
+
+
+def test_an_unexpected_error_keeps_the_partial_outputs(tmp_path, small_log, monkeypatch,
+                                                       capsys):
+    real_step = SlamSystem.step
+
+    def failing_step(self, rec):
+        if len(self.scan_track) == 150:
+            raise RuntimeError("injected fault")
+        return real_step(self, rec)
+
+    monkeypatch.setattr(SlamSystem, "step", failing_step)
+    with pytest.raises(ReplayFailed, match=r"after 151 scans.*injected fault"):
+        run_replay(small_log, tmp_path / "lib", RunConfig())
+    assert main(["replay", str(small_log), "--out", str(tmp_path / "cli")]) == 1
+    assert "injected fault" in _error_line(capsys)
+    m = json.loads((tmp_path / "cli" / "metrics.json").read_text())
+    assert "injected fault" in m["error"] and m["skipped"]["stopped_early"] == 1
+    assert len((tmp_path / "cli" / "trajectory.tum").read_text().splitlines()) == 150
+    assert load_map(tmp_path / "cli" / "map.npz").is_fitted
+
+
+# ---- odometry --------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def demo_odometry():
+    idx = index_log(demo_log())
+    return idx.odom_times, idx.odom_poses
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("defect", ["nan", "jump_1km", "reset_1km"])
+def test_odometry_defects_are_counted_and_do_not_hurt_the_map(tmp_path, demo_odometry,
+                                                              defect):
+    times, poses = demo_odometry[0], demo_odometry[1].copy()
+    i = len(times) // 2
+    if defect == "nan":
+        poses[i] = np.nan
+    elif defect == "jump_1km":
+        poses[i, 0] += 1000.0
+    else:  # the driver's origin moves by 1 km and the track carries on from there
+        poses[i:, 0] += 1000.0
+    log = tmp_path / "defect.mcap"
+    copy_log(demo_log(), log, times, poses)
+    m = run_replay(log, tmp_path / "run", RunConfig())
+    assert m["ate_rms_m"] <= 0.05 and m["auc"] >= 0.99
+    counted = {"nan": ("skipped", "nonfinite_odometry"),
+               "jump_1km": ("skipped", "implausible_odometry_messages"),
+               "reset_1km": ("repaired", "odometry_jumps_bridged")}[defect]
+    assert m[counted[0]][counted[1]] == 1
+
+
+def test_odometry_with_no_finite_message_is_one_line(tmp_path, small_log, capsys):
+    idx = index_log(small_log)
+    log = tmp_path / "nan.mcap"
+    copy_log(small_log, log, idx.odom_times, np.full_like(idx.odom_poses, np.nan))
+    assert main(["replay", str(log), "--out", str(tmp_path / "o")]) == 1
+    assert "no usable odometry" in _error_line(capsys)
+
+
+# ---- scans -----------------------------------------------------------------------------
+@pytest.mark.parametrize("damage", ["all_nan", "range_max_below_min", "zero_increment",
+                                    "all_one_stamp"])
+def test_a_log_without_usable_scans_exits_1_with_the_counts(tmp_path, small_log, capsys,
+                                                            damage):
+    def edit(s):
+        if damage == "all_nan":
+            return dataclasses.replace(s, ranges=np.full_like(s.ranges, np.nan))
+        if damage == "range_max_below_min":
+            return dataclasses.replace(s, range_min=5.0, range_max=1.0)
+        if damage == "zero_increment":
+            return dataclasses.replace(s, angle_increment=0.0)
+        return dataclasses.replace(s, stamp=1005.0)
+
+    log = tmp_path / "bad.mcap"
+    copy_log(small_log, log, edit_scan=edit)
+    assert main(["replay", str(log), "--out", str(tmp_path / "o")]) == 1
+    err = _error_line(capsys)
+    reason = {"all_nan": "no_valid_range", "range_max_below_min": "no_valid_range",
+              "zero_increment": "bad_angle_increment",
+              "all_one_stamp": "duplicate_scan_stamp"}[damage]
+    assert reason in err and "ground-truth" not in err
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert m["skipped"][reason] >= 399
+
+
+def test_duplicated_scans_are_dropped_and_counted(tmp_path):
+    p = tmp_path / "dup.mcap"
+    write_small_log(p, [1.0, 2.0, 2.0, 2.0, 3.0])
+    st = ReadStats()
+    assert [r.scan.stamp for r in read_log(p, stats=st)] == [1.0, 2.0, 3.0]
+    assert st.skipped["duplicate_scan_stamp"] == 2
+
+
+def test_an_unreadable_laser_mounting_is_an_error(tmp_path):
+    p = tmp_path / "mount.mcap"
+    write_small_log(p, [1.0], extra=lambda w: w._add("/tf_static", "tf2_msgs/msg/TFMessage",
+                                                     0.5, b"\x00\x01\x00\x00\x07"))
+    # the good mount message is readable: fine; a channel with only garbage is not
+    q = tmp_path / "garbage_mount.mcap"
+    from slam_hilbert.io import LogWriter
+
+    with LogWriter(q) as w:
+        for t in np.arange(0.0, 5.0, 0.05):
+            w.write_odometry(t, np.array([t, 0.0, 0.0]))
+        w.write_scan(1.0, np.ones(10), -0.5, 0.1, 0.1, 10.0)
+        w._add("/tf_static", "tf2_msgs/msg/TFMessage", 0.0, b"\x00\x01\x00\x00\x07")
+    assert index_log(p).mount[0] == pytest.approx(0.2)
+    with pytest.raises(LogFormatError, match=r"tf_static.*mounting"):
+        index_log(q)
+
+
+def test_far_returns_and_huge_scans_stay_bounded(tmp_path, small_log):
+    """A 1e6 m (or 1e8 m) return with range_max = inf would add free space along its whole
+    beam; returns beyond [input] max_range are no-returns instead. Scans with more beams
+    than [input] max_beams are refused and counted."""
+    def edit(s):
+        r = s.ranges.copy()
+        r[5] = 1e6 if s.stamp < 1020 else 1e8
+        big = np.ones(1_000_000) if abs(s.stamp - 1010.0) < 1e-6 else None
+        return dataclasses.replace(s, ranges=big if big is not None else r,
+                                   range_max=np.inf)
+
+    log = tmp_path / "far.mcap"
+    copy_log(small_log, log, edit_scan=edit)
+    t = time.perf_counter()
+    m = run_replay(log, tmp_path / "run", RunConfig())
+    took = time.perf_counter() - t
+    assert m["skipped"]["too_many_beams"] == 1 and m["scans"] == 399
+    assert m["samples"] < 400 * 180 * 20  # ≤ ~15 m of free space per beam at 1/m
+    assert took < 60 and m["auc"] >= 0.99
+
+
+# ---- output files and folders ----------------------------------------------------------
+def test_out_onto_a_foreign_folder_is_refused_unless_overwrite(tmp_path, small_log, capsys):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("keep me")
+    assert main(["replay", str(small_log), "--out", str(out)]) == 1
+    assert "--overwrite" in _error_line(capsys) and not (out / "map.npz").exists()
+    assert main(["replay", str(small_log), "--out", str(out), "--overwrite"]) == 0
+    assert (out / "notes.txt").read_text() == "keep me" and (out / "map.npz").exists()
+
+
+def test_a_rerun_leaves_no_stale_file_of_the_previous_run(tmp_path, small_log, capsys):
+    out = tmp_path / "run"
+    assert main(["replay", str(small_log), "--out", str(out)]) == 0
+    assert (out / "map.npz").exists()
+    broken = tmp_path / "broken.mcap"
+    copy_log(small_log, broken,
+             edit_scan=lambda s: dataclasses.replace(s, ranges=np.full_like(s.ranges, np.nan)))
+    assert main(["replay", str(broken), "--out", str(out)]) == 1
+    capsys.readouterr()
+    names = {p.name for p in out.iterdir()}
+    assert "map.npz" not in names and "trajectory.tum" not in names
+    assert json.loads((out / "metrics.json").read_text())["scans"] == 0
+    assert not [n for n in names if n.endswith(".tmp")]
+
+
+def test_a_failed_convert_keeps_the_good_file(tmp_path, capsys):
+    good = tmp_path / "good.clf"
+    rows = ["PARAM robot_front_laser_max 80.0 1.0 host 1.0"]
+    for k in range(20):
+        t = 1.0 + 0.1 * k
+        rows.append(f"ODOM {0.01 * k} 0 0 0.1 0 0 {t} host {t}")
+        rows.append("FLASER 4 1.0 1.1 1.2 1.3 " + f"{0.01 * k} 0 0 {0.01 * k} 0 0 {t} host {t}")
+    good.write_text("\n".join(rows) + "\n")
+    out = tmp_path / "log.mcap"
+    assert main(["convert", str(good), "--out", str(out)]) == 0
+    before = out.read_bytes()
+    bad = tmp_path / "bad.clf"
+    bad.write_text("\n".join([*rows[:5], "FLASER 4 1.0 1.1 1.2 nope 0 0 0 0 0 0 2.0 h 2.0"]))
+    assert main(["convert", str(bad), "--out", str(out)]) == 1
+    assert "bad.clf:6" in _error_line(capsys)
+    assert out.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.clf", "good.clf", "log.mcap"]
+
+
+def test_evaluate_never_writes_nan(tmp_path, small_log, capsys):
+    from slam_hilbert.io.run_outputs import write_json
+
+    out = tmp_path / "run"
+    run_replay(small_log, out, RunConfig())
+    before = (out / "metrics.json").read_text()
+    rel = tmp_path / "nan.relations"
+    rel.write_text("1001.0 1002.0 0.5 0 0 0 0 0\n1003.0 1004.0 nan 0 0 0 0 0\n")
+    assert main(["evaluate", str(out), "--relations", str(rel)]) == 1
+    assert "nan.relations:2" in _error_line(capsys)
+    assert (out / "metrics.json").read_text() == before
+    write_json(tmp_path / "m.json", {"a": float("nan"), "b": [1.0, float("inf")]})
+    text = (tmp_path / "m.json").read_text()
+    assert json.loads(text) == {"a": None, "b": [1.0, None]} and "NaN" not in text
+
+
+def test_render_resolution_is_the_pixel_size(tmp_path, small_log, capsys):
+    from PIL import Image
+
+    out = tmp_path / "run"
+    run_replay(small_log, out, RunConfig())
+    sizes = {}
+    for res in (0.05, 0.1):
+        png = tmp_path / f"r{res}.png"
+        assert main(["render", str(out / "map.npz"), "--out", str(png),
+                     "--resolution", str(res)]) == 0
+        sizes[res] = Image.open(png).size
+    b = load_map(out / "map.npz").map_metadata_["bounds"]
+    map_px = round((b[1] - b[0]) / 0.05)
+    assert sizes[0.05][0] - sizes[0.1][0] == pytest.approx(map_px / 2, abs=2)
+    capsys.readouterr()
+    assert main(["render", str(out / "map.npz"), "--out", str(tmp_path / "noext")]) == 1
+    assert "suffix" in _error_line(capsys)
+
+
+# ---- CARMEN ----------------------------------------------------------------------------
+def _flaser(n_declared: int, n_values: int, t: float = 1.0) -> str:
+    ranges = " ".join("2.0" for _ in range(n_values))
+    return f"FLASER {n_declared} {ranges} 0 0 0 0 0 0 {t} host {t}"
+
+
+@pytest.mark.parametrize(("declared", "values"), [(179, 180), (170, 180), (181, 180)])
+def test_carmen_beam_counts_must_match_the_line(tmp_path, declared, values):
+    p = tmp_path / "c.log"
+    p.write_text(_flaser(180, 180) + "\n" + _flaser(declared, values, 2.0) + "\n")
+    with pytest.raises(LogFormatError, match=rf"c\.log:2: FLASER declares {declared} beams"):
+        read_carmen(p)
+
+
+def test_carmen_params_and_unknown_lines(tmp_path, capsys):
+    p = tmp_path / "c.log"
+    p.write_text("PARAM robot_front_laser_max far 1 host 1\n" + _flaser(180, 180) + "\n")
+    with pytest.raises(LogFormatError, match=r"c\.log:1: PARAM robot_front_laser_max"):
+        read_carmen(p)
+    q = tmp_path / "d.log"
+    q.write_text("NEFF 1 2 3\nSYNC 1\nNEFF 4\n" + "\n".join(
+        f"ODOM 0 0 0 0 0 0 {t} host {t}\n" + _flaser(180, 180, t) for t in (1.0, 2.0)))
+    assert dict(read_carmen(q).skipped) == {"NEFF": 2, "SYNC": 1}
+    assert main(["convert", str(q), "--out", str(tmp_path / "d.mcap")]) == 0
+    assert "2 NEFF, 1 SYNC" in capsys.readouterr().out
+
+
+# ---- installs without a writable package folder ------------------------------------------
+@pytest.mark.skipif(shutil.which("unshare") is None, reason="needs unshare(1)")
+def test_commands_run_from_a_read_only_install(tmp_path):
+    """Neither the package folder nor $HOME writable (a read-only install, a container
+    user): compiled kernels are cached elsewhere or not at all; commands still run."""
+    import slam_hilbert
+
+    ro = tmp_path / "ro"
+    shutil.copytree(Path(slam_hilbert.__file__).parent, ro / "slam_hilbert",
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    script = (f"mount --bind {ro} {ro} && mount -o remount,ro,bind {ro} && "
+              f"{sys.executable} -m slam_hilbert simulate --out {tmp_path}/s.mcap "
+              "--duration 5")
+    env = {**os.environ, "HOME": str(ro), "PYTHONPATH": str(ro), "TMPDIR": str(ro)}
+    env.pop("NUMBA_CACHE_DIR", None)
+    r = subprocess.run(["unshare", "-m", "--propagation", "private", "sh", "-c", script],
+                       env=env, capture_output=True, text=True, cwd=tmp_path)
+    if "mount" in r.stderr and r.returncode != 0 and "slam" not in r.stderr:
+        pytest.skip(f"cannot make a read-only mount here: {r.stderr.strip()}")
+    assert r.returncode == 0, r.stderr
+    assert "Traceback" not in r.stderr and (tmp_path / "s.mcap").stat().st_size > 0
