@@ -126,6 +126,10 @@ def reject_implausible_steps(times: np.ndarray, poses: np.ndarray, max_speed: fl
         elif (i + 1 < len(times)
               and _plausible(poses[i], poses[i + 1], times[i + 1] - times[i], *args)
               and not _plausible(poses[a], poses[i + 1], times[i + 1] - times[a], *args)):
+            if len(keep) == 1:  # the track starts with a lone wild message: drop it
+                keep, dropped = [i], dropped + 1
+                corrected_last = poses[i]
+                continue
             correction = compose(corrected_last, inverse(poses[i]))
             segments.append((i, correction))
             keep.append(i)

@@ -182,9 +182,12 @@ class ReplayPipeline:
                            np.array([kf.stamp for kf in system.keyframes]), key_poses)
         if system.hmap.is_fitted:
             self.metrics.update(self._truth_metrics(times, poses, keyscans))
-            write_map_files(self.out, system.hmap, cfg.to_dict(),
-                            f"Hilbert map ({cfg.features.kind}, poses: {cfg.poses})",
-                            cfg.output.render_resolution, times, poses, key_poses, keyscans)
+            no_picture = write_map_files(
+                self.out, system.hmap, cfg.to_dict(),
+                f"Hilbert map ({cfg.features.kind}, poses: {cfg.poses})",
+                cfg.output.render_resolution, times, poses, key_poses, keyscans)
+            if no_picture:
+                self.metrics["map_picture_skipped"] = no_picture
         self.metrics["odom_time_offset_s"] = self.offset
 
     def write_metrics(self) -> None:
@@ -223,7 +226,12 @@ class ReplayPipeline:
         world_json = read_world(idx)
         if world_json is None or not len(idx.ground_truth_times):
             return {}
-        world = World.from_json(world_json)
+        try:
+            world = World.from_json(world_json)
+        except (KeyError, TypeError, ValueError) as exc:
+            log.warning("%s: the world attachment is malformed (%s); no ground-truth scores",
+                        self.log_path, exc)
+            return {}
         return {"auc": world_auc(self.system.hmap.occupancy, world, keyscans,
                                  idx.ground_truth_times, idx.ground_truth_poses),
                 "ate_rms_m": ate_rms(times, poses, idx.ground_truth_times,

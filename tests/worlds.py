@@ -14,10 +14,11 @@ def disc_world(n: int, seed: int, radius: float = 2.0):
 
 
 def copy_log(src, dst, odom_times: np.ndarray | None = None,
-             odom_poses: np.ndarray | None = None, edit_scan=None) -> None:
+             odom_poses: np.ndarray | None = None, edit_scan=None, **writer) -> None:
     """Copy a (simulated) log with its odometry replaced by the given track (default: the
     same); mounting, world and ground truth unchanged; ``edit_scan(scan)`` may return the
-    scan to write instead (``LaserScan``), or None to drop it."""
+    scan to write instead (``LaserScan``), or None to drop it; ``writer`` goes to
+    ``LogWriter`` (e.g. ``compress=False``)."""
     from slam_hilbert.io import (
         GROUND_TRUTH_TOPIC,
         WORLD_ATTACHMENT,
@@ -29,7 +30,7 @@ def copy_log(src, dst, odom_times: np.ndarray | None = None,
     idx = index_log(src)
     if odom_times is None:
         odom_times, odom_poses = idx.odom_times, idx.odom_poses
-    with LogWriter(dst) as w:
+    with LogWriter(dst, **writer) as w:
         w.write_mount(idx.odom_times[0], idx.mount)
         if WORLD_ATTACHMENT in idx.attachments:
             w.write_attachment(WORLD_ATTACHMENT, idx.attachments[WORLD_ATTACHMENT])

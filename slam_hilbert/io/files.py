@@ -70,13 +70,15 @@ class McapFile:
     """An MCAP file being written (zstd chunks) under a temporary name: ``close()``
     renames it into place; leaving the ``with`` block on an error discards it."""
 
-    def __init__(self, path: str | Path, profile: str, chunk_size: int) -> None:
+    def __init__(self, path: str | Path, profile: str, chunk_size: int,
+                 compress: bool = True) -> None:
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
         self._tmp = temporary_name(self.path)
         self._fh = open(self._tmp, "wb")
-        self._w = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w = Writer(self._fh, chunk_size=chunk_size,
+                         compression=CompressionType.ZSTD if compress else CompressionType.NONE)
         self._w.start(profile=profile, library="slam_hilbert")
 
     def close(self) -> None:

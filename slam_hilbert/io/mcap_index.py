@@ -21,6 +21,7 @@ log = logging.getLogger(__name__)
 
 GROUND_TRUTH_TOPIC = "/ground_truth"
 WORLD_ATTACHMENT = "world.json"
+MAX_MOUNT_OFFSET = 100.0  # m between base_link and the laser: beyond it the mount is garbage
 
 
 def pick_topic(channels: dict[str, str], schema: str, preferred: str, override: str | None,
@@ -73,6 +74,8 @@ def index_log(path: str | Path, scan_topic: str | None = None,
     path = Path(path)
     stats = stats if stats is not None else ReadStats()
     channels = list_channels(path)
+    if LASER_SCAN not in channels.values():  # a damaged summary: ask the records too
+        channels = {**channels, **list_channels(path, use_summary=False)}
     scan_t = pick_topic(channels, LASER_SCAN, "/scan", scan_topic, path)
     if scan_t is None:
         raise TopicError(f"{path}: no {LASER_SCAN} channel; topics: {_listing(channels)}")
@@ -113,6 +116,10 @@ def index_log(path: str | Path, scan_topic: str | None = None,
     if "/tf_static" in channels and static_read == 0:
         raise LogFormatError(f"{path}: /tf_static has {static_seen} messages and none can be "
                              "read, so the laser mounting is unknown")
+    mount = np.asarray(mount, float)
+    if not (np.isfinite(mount).all() and np.hypot(mount[0], mount[1]) <= MAX_MOUNT_OFFSET):
+        raise LogFormatError(f"{path}: /tf_static puts the laser at {mount[:2]} m from "
+                             f"base_link (at most {MAX_MOUNT_OFFSET:g} m is plausible)")
     attachments = _attachments(path)
     track = np.asarray(odom if odom_t else tf, dtype=np.float64).reshape(-1, 5)
     if len(track) == 0:
@@ -140,6 +147,15 @@ def _attachments(path: Path) -> dict[str, bytes]:
 
 
 def read_world(index: LogIndex) -> dict | None:
-    """The simulator's world description, if the log carries one."""
+    """The simulator's world description, if the log carries a readable one (a damaged
+    attachment is reported and treated as absent)."""
     data = index.attachments.get(WORLD_ATTACHMENT)
-    return None if data is None else json.loads(data.decode())
+    if data is None:
+        return None
+    try:
+        world = json.loads(data.decode())
+    except (UnicodeDecodeError, ValueError) as exc:
+        log.warning("%s: the %s attachment is unreadable (%s); no ground-truth scores",
+                    index.path, WORLD_ATTACHMENT, exc)
+        return None
+    return world if isinstance(world, dict) else None

@@ -92,7 +92,8 @@ def _to_record(msg, idx: LogIndex, stats: ReadStats, max_gap: float,
     if abs(expected_max - msg.angle_max) > abs(msg.angle_increment) * 0.5 + 1e-5:
         stats.skipped[Skip.BEAM_COUNT_MISMATCH] += 1
         return None
-    ranges = msg.ranges.astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        ranges = msg.ranges.astype(np.float64)
     range_max = float(np.fmin(msg.range_max, max_range))  # a NaN range_max: the cap
     with np.errstate(invalid="ignore"):
         if not (np.isfinite(ranges) & (ranges >= msg.range_min) & (ranges <= range_max)).any():

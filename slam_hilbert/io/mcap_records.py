@@ -91,12 +91,15 @@ def iter_messages(path: Path, topics: set[str], stats: ReadStats,
                 yield topic, rec.data
 
 
-def list_channels(path: str | Path) -> dict[str, str]:
-    """Topic → schema name for every channel in the file."""
+def list_channels(path: str | Path, use_summary: bool = True) -> dict[str, str]:
+    """Topic → schema name for every channel in the file, from the summary section when
+    it is readable (and ``use_summary``), else from the channel records themselves."""
     path = Path(path)
     if read_magic(path, 8) != b"\x89MCAP0\r\n":
         raise LogFormatError(f"{path}: not an MCAP file (bad magic)")
     try:
+        if not use_summary:
+            raise LookupError
         with open(path, "rb") as fh:
             summary = make_reader(fh).get_summary()
         if summary is not None and summary.channels:

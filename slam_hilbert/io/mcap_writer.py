@@ -22,9 +22,10 @@ from .ros2_msgs import (
 class LogWriter(McapFile):
     """Writes an MCAP log in the input layout; use as a context manager."""
 
-    def __init__(self, path: str | Path, chunk_size: int = 1 << 18) -> None:
+    def __init__(self, path: str | Path, chunk_size: int = 1 << 18, compress: bool = True
+                 ) -> None:
         # 256 KiB chunks: a log cut short loses at most one chunk of messages
-        super().__init__(path, "ros2", chunk_size)
+        super().__init__(path, "ros2", chunk_size, compress)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._seq: Counter = Counter()

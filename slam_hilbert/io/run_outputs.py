@@ -4,11 +4,13 @@ Foxglove MCAP, metrics and configuration."""
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ..errors import InputError
 from ..geometry import compose, transform_points
 from ..hilbert_map import HilbertMap
 from ..render import check_image_size, rasterize, save_png
@@ -16,6 +18,8 @@ from ..scan import ScanRecord
 from .files import write_text_atomic
 from .foxglove import FoxgloveWriter
 from .tum import write_tum
+
+log = logging.getLogger(__name__)
 
 
 def write_trajectories(out: Path, times: np.ndarray, poses: np.ndarray,
@@ -43,18 +47,25 @@ def map_bounds(poses: np.ndarray, keyscans: list[ScanRecord], margin: float = 1.
 
 def write_map_files(out: Path, hmap: HilbertMap, config: dict[str, Any], title: str,
                     resolution: float, times: np.ndarray, poses: np.ndarray,
-                    key_poses: np.ndarray, keyscans: list[ScanRecord]) -> None:
+                    key_poses: np.ndarray, keyscans: list[ScanRecord]) -> str | None:
     """``map.npz`` (with the config and the bounds), ``map.png`` at ``resolution`` m per
     pixel with the trajectory, and ``map.mcap`` for Foxglove (grid, keyframe poses, the
-    keyframes' scans placed by transforms)."""
+    keyframes' scans placed by transforms). A map too large to draw at ``resolution``
+    keeps its map file and gets no picture or grid: the reason is returned."""
     bounds = map_bounds(key_poses, keyscans)
-    check_image_size(bounds, resolution)
     hmap.save(out / "map.npz", extra={"config": config, "bounds": bounds})
-    raster = rasterize(hmap.occupancy, bounds, resolution)
-    save_png(raster, out / "map.png", title, poses)
+    try:
+        check_image_size(bounds, resolution)
+    except InputError as exc:
+        log.warning("no map.png or Foxglove grid: %s", exc)
+        raster, skipped = None, str(exc)
+    else:
+        raster, skipped = rasterize(hmap.occupancy, bounds, resolution), None
+        save_png(raster, out / "map.png", title, poses)
     with FoxgloveWriter(out / "map.mcap") as fw:
         t_end = float(times[-1]) if len(times) else 0.0
-        fw.grid(t_end, raster)
+        if raster is not None:
+            fw.grid(t_end, raster)
         fw.poses(t_end, key_poses)
         for rec, kp in zip(keyscans, key_poses, strict=True):
             t = rec.scan.stamp
@@ -62,6 +73,7 @@ def write_map_files(out: Path, hmap: HilbertMap, config: dict[str, Any], title: 
             fw.transform(t, "map", "base_link", kp)
             fw.transform(t, "base_link", frame, rec.mount)
             fw.scan(t, rec.scan.ranges, rec.scan.angle_min, rec.scan.angle_increment, frame)
+    return skipped
 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:

@@ -60,7 +60,7 @@ def test_skips_are_counted_by_reason(tmp_path):
 def test_mismatched_angle_count_is_skipped(tmp_path):
     from slam_hilbert.io import ros2_msgs
 
-    data = bytearray(encode_laser_scan(1.0, "l", -0.5, 0.1, 0.1, 10.0, np.ones(10)))
+    data = bytearray(encode_laser_scan(2.0, "l", -0.5, 0.1, 0.1, 10.0, np.ones(10)))
     # angle_max sits after the header (stamp 8 bytes + string 4 + 2 bytes, aligned)
     off = 4 + 8 + 4 + 2 + 2 + 4
     data[off : off + 4] = np.float32(3.0).tobytes()

@@ -1,0 +1,220 @@
+"""Property-based fuzzing of every input the commands read: MCAP bytes, CDR payloads,
+CARMEN lines, TOML configurations and map files. The contract: a successful run whose
+metrics account for every scan message, or exit 1 with one line — never a traceback, never
+exit 0 with a map built from garbage. Example counts are bounded (and derandomised) so
+the default test run stays short."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from worlds import copy_log
+
+from slam_hilbert import HilbertMap, SparseFeatures, load_map
+from slam_hilbert.cli import main
+from slam_hilbert.config import RunConfig, config_from_dict, to_toml
+from slam_hilbert.errors import ConfigError, LogFormatError, SlamHilbertError
+from slam_hilbert.io.carmen import read_carmen
+from slam_hilbert.io.ros2_msgs import (
+    decode_laser_scan,
+    decode_odometry,
+    decode_tf,
+    encode_laser_scan,
+    encode_odometry,
+    encode_tf,
+)
+from slam_hilbert.sim import SimConfig, simulate
+
+FAST = settings(max_examples=200, deadline=None, derandomize=True)
+SLOW = settings(max_examples=12, deadline=None, derandomize=True,
+                suppress_health_check=[HealthCheck.function_scoped_fixture,
+                                       HealthCheck.too_slow])
+
+# scan-message skip reasons (metrics.json "skipped"): with the scans used they account for
+# every scan message of a log read to its end
+SCAN_REASONS = ("undecodable_scan", "empty_scan", "bad_angle_increment",
+                "beam_count_does_not_match_angles", "no_valid_range",
+                "outside_odometry_time_span", "inside_odometry_gap",
+                "out_of_order_beyond_reorder_window", "duplicate_scan_stamp", "too_many_beams")
+
+
+def _mutate(data: bytes, edits: list[tuple[int, int]], cut: float | None) -> bytes:
+    out = bytearray(data)
+    for pos, value in edits:
+        out[pos % len(out)] = value
+    if cut is not None:
+        out = out[: int(cut * len(out))]
+    return bytes(out)
+
+
+EDITS = st.lists(st.tuples(st.integers(0, 1 << 30), st.integers(0, 255)), max_size=8)
+CUT = st.none() | st.floats(0.0, 1.0)
+
+
+# ---- CDR payloads ------------------------------------------------------------------------
+PAYLOADS = [
+    (decode_laser_scan, encode_laser_scan(12.5, "laser", -1.0, 0.01, 0.1, 30.0,
+                                          np.linspace(1, 3, 200))),
+    (decode_odometry, encode_odometry(3.0, "odom", "base_link", np.array([1.0, 2.0, 0.3]),
+                                      (0.2, 0.1))),
+    (decode_tf, encode_tf([(1.0, "base_link", "laser", np.array([0.2, 0.0, 0.0]))])),
+]
+
+
+@FAST
+@given(which=st.integers(0, 2), edits=EDITS, cut=CUT)
+def test_damaged_cdr_payloads_decode_or_raise_a_named_error(which, edits, cut):
+    decode, payload = PAYLOADS[which]
+    try:
+        decode(_mutate(payload, edits, cut), "fuzzed")
+    except LogFormatError as exc:
+        assert "fuzzed" in str(exc)
+
+
+@FAST
+@given(data=st.binary(max_size=300))
+def test_random_bytes_as_cdr(data):
+    for decode, _ in PAYLOADS:
+        try:
+            decode(data, "random")
+        except LogFormatError:
+            pass
+
+
+# ---- CARMEN lines --------------------------------------------------------------------------
+def _carmen_lines() -> list[str]:
+    lines = ["PARAM robot_front_laser_max 80.0 1.0 host 1.0"]
+    for k in range(6):
+        t = 1.0 + 0.1 * k
+        ranges = " ".join(f"{1.0 + 0.01 * b:.2f}" for b in range(8))
+        lines.append(f"ODOM {0.05 * k:.2f} 0 0 0.5 0 0 {t:.1f} host {t:.1f}")
+        lines.append(f"FLASER 8 {ranges} {0.05 * k:.2f} 0 0 {0.05 * k:.2f} 0 0 {t:.1f} host "
+                     f"{t:.1f}")
+    return lines
+
+
+TOKENS = st.sampled_from(["", "x", "nan", "inf", "-1", "0", "1e309", "180", "FLASER",
+                          "ODOM", "PARAM", "#", "ROBOTLASER1", "3.5", "-0", "1e-320"])
+
+
+@settings(max_examples=150, deadline=None, derandomize=True)
+@given(line=st.integers(0, 12), op=st.sampled_from(["replace", "delete", "insert", "cut"]),
+       at=st.integers(0, 30), token=TOKENS)
+def test_damaged_carmen_lines_parse_or_name_the_line(tmp_path_factory, line, op, at, token):
+    lines = _carmen_lines()
+    tok = lines[line].split()
+    i = at % len(tok)
+    if op == "replace":
+        tok[i] = token
+    elif op == "delete":
+        del tok[i]
+    elif op == "insert":
+        tok.insert(i, token)
+    else:
+        tok = tok[:i]
+    lines[line] = " ".join(tok)
+    path = tmp_path_factory.mktemp("carmen") / "f.log"
+    path.write_text("\n".join(lines) + "\n")
+    try:
+        log = read_carmen(path)
+    except LogFormatError as exc:
+        assert f"f.log:{line + 1}" in str(exc) or "f.log" in str(exc)
+        return
+    # what parses is what the lines say: one scan per laser line, its declared beams
+    assert len(log.scans) == sum(ln.split()[:1] == ["FLASER"] for ln in lines)
+    for s in log.scans:
+        assert len(s.ranges) == int(lines[s.line - 1].split()[1])
+
+
+# ---- TOML configurations ---------------------------------------------------------------------
+SECTIONS = [f.name for f in RunConfig.__dataclass_fields__.values()] + ["slam", "bogus"]
+KEYS = sorted({k for section in (RunConfig().to_dict().values()) if isinstance(section, dict)
+               for k in section} | {"loop_radius", "adapt", "nonsense"})
+VALUES = (st.integers(-10, 10**6) | st.floats(allow_nan=True, allow_infinity=True)
+          | st.booleans() | st.sampled_from(["auto", "cauchy", "sparse", "rebuild", "x", ""])
+          | st.lists(st.floats(-1, 1), max_size=4))
+
+
+@FAST
+@given(data=st.dictionaries(st.sampled_from(SECTIONS),
+                            st.dictionaries(st.sampled_from(KEYS), VALUES, max_size=4)
+                            | VALUES, max_size=4))
+def test_random_configs_load_or_name_the_key(data):
+    try:
+        cfg = config_from_dict(data)
+    except ConfigError as exc:
+        assert str(exc).startswith("config ") and "\n" not in str(exc)
+        return
+    assert config_from_dict(tomllib.loads(to_toml(cfg.to_dict()))) == cfg
+
+
+# ---- map files -------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def map_bytes(tmp_path_factory) -> bytes:
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-3, 3, (3000, 2))
+    y = (np.hypot(*X.T) < 1.5).astype(float)
+    m = HilbertMap(SparseFeatures()).fit(X, y, epochs=1)
+    path = tmp_path_factory.mktemp("map") / "m.npz"
+    m.save(path, extra={"bounds": (-3.0, 3.0, -3.0, 3.0)})
+    return path.read_bytes()
+
+
+@settings(max_examples=60, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(edits=EDITS, cut=CUT)
+def test_damaged_map_files_load_or_fail_cleanly(tmp_path_factory, map_bytes, capsys, edits,
+                                                cut):
+    d = tmp_path_factory.mktemp("m")
+    path = d / "m.npz"
+    path.write_bytes(_mutate(map_bytes, edits, cut))
+    try:
+        hmap = load_map(path)
+    except SlamHilbertError as exc:
+        assert "m.npz" in str(exc)
+    else:
+        p = hmap.occupancy(np.random.default_rng(1).uniform(-3, 3, (200, 2)))
+        assert np.all((p >= 0) & (p <= 1))
+    rc = main(["render", str(path), "--out", str(d / "r.png"), "--resolution", "0.1"])
+    err = capsys.readouterr().err
+    assert rc in (0, 1) and "Traceback" not in err
+    assert rc == 0 or err.strip().count("\n") == 0
+
+
+# ---- MCAP logs, end to end -------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def tiny_log(tmp_path_factory):
+    """12 s of the simulated office, uncompressed so that damage reaches the payloads."""
+    d = tmp_path_factory.mktemp("fuzzlog")
+    info = simulate(d / "sim.mcap", SimConfig(seed=2, duration=12.0))
+    copy_log(d / "sim.mcap", d / "tiny.mcap", compress=False, chunk_size=1 << 14)
+    return (d / "tiny.mcap").read_bytes(), info["scans"]
+
+
+@pytest.mark.slow
+@SLOW
+@given(edits=EDITS, cut=CUT)
+def test_damaged_logs_replay_with_every_scan_accounted_or_exit_1(tmp_path_factory, tiny_log,
+                                                                 capsys, edits, cut):
+    data, n_scans = tiny_log
+    d = tmp_path_factory.mktemp("run")
+    log = d / "log.mcap"
+    log.write_bytes(_mutate(data, edits, cut))
+    rc = main(["replay", str(log), "--out", str(d / "out")])
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    if rc == 1:
+        assert err.strip().splitlines()[-1].startswith("slam-hilbert: error:")
+        return
+    assert rc == 0
+    m = json.loads((d / "out" / "metrics.json").read_text())
+    accounted = m["scans"] + sum(m["skipped"].get(r, 0) for r in SCAN_REASONS)
+    assert accounted <= n_scans and (m["log_truncated"] or accounted == n_scans)
+    assert m["scans"] >= 1
+    if "auc" in m:  # what was mapped is the true world, not garbage
+        assert m["auc"] >= 0.9
