@@ -69,10 +69,14 @@ def _one_line_error(capsys, argv, *expected) -> None:
 def test_bad_paths_are_one_line_errors(tmp_path, capsys):
     _one_line_error(capsys, ["evaluate", str(tmp_path / "missing"), "--relations", "x"],
                     "missing", "no such run folder")
+    from worlds import disc_world
+
+    from slam_hilbert import HilbertMap
+
     truncated = tmp_path / "cut.npz"
     out = tmp_path / "d"
-    assert main(["demo", "--out", str(out)]) == 0
-    capsys.readouterr()
+    out.mkdir()
+    HilbertMap().fit(*disc_world(2000, 0), epochs=1).save(out / "map.npz")
     truncated.write_bytes((out / "map.npz").read_bytes()[:5000])
     _one_line_error(capsys, ["render", str(truncated), "--out", str(tmp_path / "r.png")],
                     "cut.npz")

@@ -13,8 +13,10 @@ from mcap.reader import make_reader
 
 def test_foxglove_map_mcap_validates(tmp_path):
     from slam_hilbert.cli import main
+    from slam_hilbert.sim import SimConfig, simulate
 
-    assert main(["demo", "--out", str(tmp_path / "d")]) == 0
+    simulate(tmp_path / "s.mcap", SimConfig(seed=4, duration=30.0))
+    assert main(["replay", str(tmp_path / "s.mcap"), "--out", str(tmp_path / "d")]) == 0
     schema_file = Path(__file__).parent.parent / "data" / "foxglove_schemas.json"
     schemas = json.loads(schema_file.read_text())
     seen = set()
