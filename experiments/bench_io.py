@@ -1,10 +1,11 @@
-"""I/O benchmark: reading + decoding scans from MCAP, and memory against log length.
+"""I/O benchmark: reading + decoding scans from MCAP and ROS bags, memory against length.
 
     python experiments/bench_io.py
 
 Prints scans/s for 180-beam scans (the Intel log converted to MCAP when the public data
-is present, else a simulated log) and the peak traced memory of streaming simulated logs
-of increasing length (flat = streaming works).
+is present, else a simulated log) from MCAP, a ROS 1 bag and a ROS 2 sqlite3 bag of the
+same messages, and the peak traced memory of streaming simulated logs of increasing
+length (flat = streaming works).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from common import save_result
 
 from slam_hilbert.evaluation import data_root
 from slam_hilbert.io import ReadStats, index_log, read_log
+from slam_hilbert.io.bags import mcap_to_bag
 from slam_hilbert.io.convert import carmen_to_mcap
 from slam_hilbert.sim import SimConfig, simulate
 
@@ -30,8 +32,13 @@ def throughput(path: Path) -> dict:
     t = time.perf_counter()
     n = sum(1 for _ in read_log(path, stats=stats, index=idx))
     t_scans = time.perf_counter() - t
-    return {"log": path.name, "scans": n, "index_s": t_index, "scan_stream_s": t_scans,
-            "scans_per_s": n / t_scans, "scans_per_s_with_index": n / (t_scans + t_index)}
+    return {"log": path.name, "format": _format(path), "scans": n, "index_s": t_index,
+            "scan_stream_s": t_scans, "scans_per_s": n / t_scans,
+            "scans_per_s_with_index": n / (t_scans + t_index)}
+
+
+def _format(path: Path) -> str:
+    return "ros1 bag" if path.suffix == ".bag" else "ros2 bag" if path.is_dir() else "mcap"
 
 
 def peak_memory(path: Path) -> float:
@@ -53,12 +60,20 @@ def main() -> None:
             t = time.perf_counter()
             carmen_to_mcap(intel, tmp / "intel.mcap")
             print(f"convert intel.clf.bz2 -> MCAP: {time.perf_counter() - t:.2f} s (target < 30)")
-            rows.append(throughput(tmp / "intel.mcap"))
-        simulate(tmp / "sim.mcap", SimConfig(duration=300.0))
-        rows.append(throughput(tmp / "sim.mcap"))
+            source = tmp / "intel.mcap"
+        else:
+            source = tmp / "sim.mcap"
+            simulate(source, SimConfig(duration=300.0))
+        rows.append(throughput(source))
+        for fmt, name in (("ros1", "log.bag"), ("ros2", "log_db3")):
+            mcap_to_bag(source, tmp / name, fmt)
+            rows.append(throughput(tmp / name))
+        if intel.exists():
+            simulate(tmp / "sim.mcap", SimConfig(duration=300.0))
+            rows.append(throughput(tmp / "sim.mcap"))
         for r in rows:
-            print(f"{r['log']}: {r['scans']} scans, {r['scans_per_s']:,.0f} scans/s streamed "
-                  f"(target >= 20,000), {r['scans_per_s_with_index']:,.0f} scans/s including "
+            print(f"{r['log']} ({r['format']}): {r['scans']} scans, {r['scans_per_s']:,.0f} "
+                  f"scans/s streamed, {r['scans_per_s_with_index']:,.0f} scans/s including "
                   f"the odometry index pass")
         mem = []
         for minutes in (5, 20, 60):

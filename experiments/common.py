@@ -8,6 +8,7 @@ import platform
 import subprocess
 import sys
 import time
+from concurrent.futures import Executor
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -122,20 +123,33 @@ def table(rows: list[dict], cols: list[str]) -> str:
 
 
 def add_pool_args(ap) -> None:
-    """``--workers`` and ``--quick``, shared by every experiment."""
+    """``--workers``, ``--scheduler`` and ``--quick``, shared by every experiment."""
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                     help="processes for independent configurations (1: run in this process)")
+    ap.add_argument("--scheduler", default=None,
+                    help="run the configurations on the Dask cluster at this address")
     ap.add_argument("--quick", action="store_true", help="a small, fast version (for CI)")
 
 
-def run_pool(fn, jobs: list[tuple], workers: int) -> list:
-    """``[fn(*job) for job in jobs]``, over a process pool when ``workers`` > 1; results in
-    job order. ``fn`` must be a module-level function."""
-    if workers <= 1 or len(jobs) <= 1:
-        return [fn(*job) for job in jobs]
+def executor(workers: int, scheduler: str | None = None) -> Executor:
+    """A ``concurrent.futures.Executor``: a Dask cluster's when ``scheduler`` is given, else
+    a local process pool of ``workers``."""
+    if scheduler:
+        from distributed import Client
+
+        return Client(scheduler).get_executor()
     from concurrent.futures import ProcessPoolExecutor
 
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
+    return ProcessPoolExecutor(max_workers=workers)
+
+
+def run_pool(fn, jobs: list[tuple], workers: int, scheduler: str | None = None) -> list:
+    """``[fn(*job) for job in jobs]``, over a process pool when ``workers`` > 1 (or a Dask
+    cluster with ``scheduler``); results in job order. ``fn`` must be a module-level
+    function."""
+    if not scheduler and (workers <= 1 or len(jobs) <= 1):
+        return [fn(*job) for job in jobs]
+    with executor(min(workers, len(jobs)), scheduler) as pool:
         futures = [pool.submit(fn, *job) for job in jobs]
         return [f.result() for f in futures]
 

@@ -75,7 +75,7 @@ def main() -> None:
     if not jobs:
         print("scikit-learn not installed (pip install -e '.[gpom]'): GPOM skipped")
     jobs += [(m, 0, args.seed, args.quick) for m in ("sparse", "fourier", "nystroem", "grid")]
-    rows = run_pool(job, jobs, args.workers)
+    rows = run_pool(job, jobs, args.workers, args.scheduler)
     print(f"{rows[0]['train_samples']} training samples, {rows[0]['test_points']} test points")
     print(table(rows, ["method", "auc", "fit_s", "query_s", "paper_auc", "paper_s"]))
     paths = result_paths("gpom_synthetic", args.quick)

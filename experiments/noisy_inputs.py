@@ -87,7 +87,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     parts = run_pool(job, [(g, args.sigma, args.seed, args.quick) for g in args.gammas],
-                     args.workers)
+                     args.workers, args.scheduler)
     rows = [r for part in parts for r in part]
     print(f"{rows[0]['train_samples']} training samples, {rows[0]['test_points']} test points")
     print(table(rows, ["gamma", "map", "auc", "of_noise_free", "feature_s"]))

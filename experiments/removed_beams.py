@@ -124,7 +124,7 @@ def main() -> None:
     jobs = [(lv, m, args.seed, args.quick, lv == 0.0 and m in FEATURES)
             for lv in levels for m in methods]
     t = time.perf_counter()
-    rows = run_pool(job, jobs, args.workers)
+    rows = run_pool(job, jobs, args.workers, args.scheduler)
     wall = time.perf_counter() - t
     shots = {r["method"]: (r.pop("snapshots"), r.pop("bounds")) for r in rows
              if "snapshots" in r}

@@ -79,7 +79,7 @@ def main() -> None:
     jobs += [(kind, w, "width", args.quick, args.seed)
              for kind, (_, widths, _) in WIDTHS.items() for w in widths]
     t = time.perf_counter()
-    rows = [r for part in run_pool(job, jobs, args.workers) for r in part]
+    rows = [r for part in run_pool(job, jobs, args.workers, args.scheduler) for r in part]
     wall = time.perf_counter() - t
     rows.sort(key=lambda r: (r["features"], r["param"], r["value"]))
     print(table(rows, ["features", "param", "value", "auc", "nonzero_weights", "sgd_s"]))

@@ -87,7 +87,7 @@ def main() -> None:
     args = ap.parse_args()
     n = min(args.samples, 8000) if args.quick else args.samples
     results = run_pool(job, [(k, n, args.seed, args.quick) for k in ("nystroem", "sparse")],
-                       args.workers)
+                       args.workers, args.scheduler)
     rows = [{"features": r["kind"], "mode": mode, "final objective": r[mode]["objective"][-1],
              "sgd_s": r[mode]["sgd_s"], "paper_s": r[mode]["paper_s"], "auc": r[mode]["auc"],
              "feature_s": r["feature_s"]}

@@ -43,7 +43,7 @@ def main() -> None:
     args = ap.parse_args()
     seeds, duration = (range(2), 120.0) if args.quick else (range(args.seeds), 200.0)
     jobs = [(w, s, duration) for w in ("distinct_rooms", "twin_rooms") for s in seeds]
-    rows = run_pool(job, jobs, args.workers)
+    rows = run_pool(job, jobs, args.workers, args.scheduler)
     print(table(rows, ["world", "seed", "ate_rms_m", "loop_closures", "false_closures"]))
     ate = {w: np.array([r["ate_rms_m"] for r in rows if r["world"] == w])
            for w in ("distinct_rooms", "twin_rooms")}

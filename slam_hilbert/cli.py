@@ -1,4 +1,4 @@
-"""``slam-hilbert`` command line: demo, simulate, convert, replay, evaluate, render.
+"""``slam-hilbert`` command line: demo, simulate, convert, replay, batch, evaluate, render.
 
 One small function per sub-command; the work is done by library functions. Errors of the
 project (bad file, topic, config) and of the operating system are caught in ``main`` and
@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -20,44 +19,43 @@ from .errors import SlamHilbertError
 log = logging.getLogger("slam_hilbert.cli")
 
 
-def _progress(desc: str) -> tuple[Callable[[int, int], None], Any]:
-    """A progress callback: tqdm when installed and on a terminal, else sparse lines."""
+def _progress(desc: str, unit: str = "scan", total: int | None = None
+              ) -> tuple[Callable[[int, int], None], Any]:
+    """A progress callback: a tqdm bar on a terminal, silent otherwise (CI, pipes)."""
     try:
         from tqdm import tqdm
-
-        bar = tqdm(desc=desc, unit="scan", disable=not sys.stderr.isatty())
     except ImportError:  # pragma: no cover
-        bar = None
-    state = {"last": time.monotonic()}
+        return (lambda i, n: None), None
+    bar = tqdm(desc=desc, unit=unit, total=total, disable=not sys.stderr.isatty())
 
     def update(i: int, _n: int) -> None:
-        if bar is not None and not bar.disable:
+        if not bar.disable:
             bar.update(1)
-        elif time.monotonic() - state["last"] > 5.0:
-            print(f"{desc}: {i} scans", file=sys.stderr)
-            state["last"] = time.monotonic()
 
     return update, bar
 
 
 def summary(metrics: dict, out: str | Path) -> str:
-    """The lines printed after a replay."""
-    auc = metrics.get("auc")
-    lines = [
-        f"scans {metrics['scans']}, keyframes {metrics['keyframes']}, "
-        f"loop closures {metrics['loop_closures']}, poses {metrics['poses']}",
-        f"AUC vs true world {auc:.4f}, trajectory error {metrics['ate_rms_m']:.4f} m RMS"
-        if auc is not None else "AUC / trajectory error: the log has no ground-truth world",
-        f"wall time {metrics['wall_time_s']:.2f} s (map training {metrics['map_train_s']:.2f} s)",
-    ]
+    """The aligned table printed after a replay."""
+    rows = [("scans", metrics["scans"]), ("keyframes", metrics["keyframes"]),
+            ("loop closures", metrics["loop_closures"]), ("poses", metrics["poses"])]
+    if metrics.get("auc") is not None:
+        rows += [("AUC", f"{metrics['auc']:.4f} against the true world"),
+                 ("trajectory error", f"{metrics['ate_rms_m']:.4f} m RMS")]
+    else:
+        rows.append(("AUC / trajectory error", "no ground-truth world in the log"))
+    rows.append(("wall time", f"{metrics['wall_time_s']:.2f} s (map training "
+                              f"{metrics['map_train_s']:.2f} s)"))
     if metrics.get("odom_time_offset_s"):
-        lines.append(f"odometry looked up {metrics['odom_time_offset_s']:+.3f} s from the "
-                     "scan stamps ([input] odom_time_offset)")
+        rows.append(("odometry offset", f"{metrics['odom_time_offset_s']:+.3f} s from the "
+                                        "scan stamps ([input] odom_time_offset)"))
     for what in ("skipped", "repaired"):
         if metrics.get(what):
-            lines.append(f"{what}: {metrics[what]}")
-    lines.append(f"outputs in {out}/")
-    return "\n".join(lines)
+            rows.append((what, ", ".join(f"{n} {why}" for why, n in
+                                         sorted(metrics[what].items()))))
+    rows.append(("outputs", f"{out}/"))
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
 
 
 def _replay(log_path: Path, args: argparse.Namespace) -> int:
@@ -109,16 +107,46 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_convert(args: argparse.Namespace) -> int:
+    from .io.bags import bag_to_mcap, is_bag
     from .io.convert import carmen_to_mcap
     from .io.files import check_output_file
 
     check_output_file(args.out)
+    if is_bag(args.log):
+        update, bar = _progress("convert", unit="message")
+        try:
+            info = bag_to_mcap(args.log, args.out, lambda n: update(n, 0))
+        finally:
+            if bar is not None:
+                bar.close()
+        listed = ", ".join(f"{n} on {t}" for t, n in sorted(info["messages"].items()))
+        print(f"wrote {args.out}: {info['scans']} scans ({listed})")
+        return 0
     info = carmen_to_mcap(args.log, args.out, args.pose_source)
     print(f"wrote {args.out}: {info['scans']} scans, odometry from {info['odometry']}")
     if info["skipped_lines"]:
         listed = ", ".join(f"{n} {kind}" for kind, n in sorted(info["skipped_lines"].items()))
         print(f"lines of other message types skipped: {listed}")
     return 0
+
+
+def cmd_batch(args: argparse.Namespace) -> int:
+    from .batch import markdown_table, run_batch
+    from .config import load_config
+
+    cfg = load_config(args.config)
+    update, bar = _progress("batch", unit="log", total=len(args.logs))
+    try:
+        rows = run_batch(args.logs, args.out, cfg, args.scheduler, args.workers,
+                         args.overwrite, lambda row: update(1, len(args.logs)))
+    finally:
+        if bar is not None:
+            bar.close()
+    print(markdown_table(rows, ("log", "status", "scans", "loop_closures", "relations_m",
+                                "ate_rms_m", "wall_time_s", "reason")))
+    failed = sum(r["status"] != "ok" for r in rows)
+    print(f"{len(rows) - failed} of {len(rows)} logs replayed; summary in {args.out}/summary.md")
+    return 1 if failed else 0
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -172,7 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive_float, default=180.0)
     p.set_defaults(func=cmd_simulate)
 
-    p = sub.add_parser("convert", help="convert a CARMEN log to MCAP")
+    p = sub.add_parser("convert", help="convert a CARMEN log or a ROS bag to MCAP")
     p.add_argument("log")
     p.add_argument("--out", required=True)
     p.add_argument("--pose-source", choices=["auto", "scan", "odom", "laser"], default="auto")
@@ -188,6 +216,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--odom-topic", default=None)
     p.add_argument("--overwrite", **overwrite)
     p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("batch", help="replay many logs as jobs on Dask distributed; exit 1 "
+                                     "if any log failed")
+    p.add_argument("logs", nargs="+")
+    p.add_argument("--out", required=True)
+    p.add_argument("--config", default=None)
+    p.add_argument("--scheduler", default=None,
+                   help="address of a running Dask scheduler (default: a local cluster)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes of the local cluster (default: all cores)")
+    p.add_argument("--overwrite", **overwrite)
+    p.set_defaults(func=cmd_batch)
 
     p = sub.add_parser("evaluate", help="relations metric of a run's trajectory")
     p.add_argument("dir")

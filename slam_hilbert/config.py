@@ -323,7 +323,7 @@ def _apply(obj: Any, values: dict[str, Any], where: str) -> None:
             continue
         ftype = str(fields[key].type)
         if ftype.startswith("tuple"):
-            if not isinstance(val, list) or len(val) != len(cur):
+            if not isinstance(val, (list, tuple)) or len(val) != len(cur):
                 raise ConfigError(f"config {name} = {val!r}: expected a list of {len(cur)} "
                                   "numbers")
             val = tuple(val)

@@ -79,8 +79,12 @@ class ReplayPipeline:
         with self._stop_on_signals():
             with self.timer.stage(Stage.IO):  # what no inner stage claims: reading, writing
                 self.prepare_outputs()
-                self.index_log()
-                self.estimate_odometry_offset()
+                try:
+                    self.index_log()
+                    self.estimate_odometry_offset()
+                except BaseException as exc:  # nothing was replayed: say so in the folder
+                    write_manifest(self.out, "failed", {"error": " ".join(str(exc).split())})
+                    raise
                 self.replay_scans()
                 self.write_outputs()
             self.write_metrics()

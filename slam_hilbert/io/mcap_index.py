@@ -14,6 +14,7 @@ from mcap.reader import make_reader
 from ..conditioning import condition_odometry, sorted_track
 from ..errors import LogFormatError, TopicError
 from ..telemetry import Skip
+from .bags import is_bag
 from .mcap_records import ReadStats, iter_messages, iter_records, list_channels
 from .ros2_msgs import LASER_SCAN, ODOMETRY, decode_odometry, decode_tf
 
@@ -134,7 +135,10 @@ def index_log(path: str | Path, scan_topic: str | None = None,
 
 
 def _attachments(path: Path) -> dict[str, bytes]:
-    """Attachments by name (the simulator stores its world here); empty if unreadable."""
+    """Attachments by name (the simulator stores its world here); empty if unreadable
+    (and for ROS bags, which have none)."""
+    if is_bag(path):
+        return {}
     try:
         with open(path, "rb") as fh:
             return {a.name: bytes(a.data) for a in make_reader(fh).iter_attachments()}

@@ -1,4 +1,5 @@
-"""MCAP files record by record: streaming that survives damage, channel listing, read stats.
+"""Log files message by message: streaming that survives damage, channel listing, read
+stats. MCAP is read here record by record; ROS bags go through ``io.bags``.
 
 A file cut short or damaged is read up to the damage (``ReadStats.truncated``); every
 message a reader skips is counted by reason in ``ReadStats.skipped``
@@ -18,6 +19,7 @@ from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
 
 from ..errors import LogFormatError
+from .bags import bag_channels, is_bag, iter_bag_messages
 from .files import read_magic
 
 log = logging.getLogger(__name__)
@@ -60,14 +62,18 @@ def iter_records(path: Path, stats: ReadStats | None) -> Iterator:
                 raise LogFormatError(f"{path}: not a readable MCAP file ({exc})") from exc
 
 
-def iter_messages(path: Path, topics: set[str], stats: ReadStats,
-              use_index: bool = False) -> Iterator[tuple[str, bytes]]:
-    """(topic, payload) of the messages on ``topics``, in file order.
+def iter_messages(path: Path, topics: set[str], stats: ReadStats | None,
+                  use_index: bool = False, with_time: bool = False) -> Iterator[tuple]:
+    """(topic, payload[, log time s]) of the messages on ``topics``, in file order; ROS
+    bags (``io.bags``) give the same stream.
 
     Streams record by record (memory flat in log length) up to any damage; with
     ``use_index`` an intact file's index is used instead, decompressing only the chunks
     needed but holding the index (which grows with the log) in memory.
     """
+    if is_bag(path):
+        yield from iter_bag_messages(path, topics, stats, with_time)
+        return
     try:
         if not use_index:
             raise LookupError
@@ -77,7 +83,8 @@ def iter_messages(path: Path, topics: set[str], stats: ReadStats,
             if summary is not None and summary.chunk_indexes:
                 for _schema, channel, message in reader.iter_messages(
                         topics=sorted(topics), log_time_order=False):
-                    yield channel.topic, message.data
+                    yield ((channel.topic, message.data, message.log_time * 1e-9)
+                           if with_time else (channel.topic, message.data))
                 return
     except Exception:  # streaming asked for, or a damaged index: stream below
         log.debug("%s: no usable index, streaming records", path)
@@ -88,13 +95,15 @@ def iter_messages(path: Path, topics: set[str], stats: ReadStats,
         elif isinstance(rec, Message):
             topic = ch_topic.get(rec.channel_id)
             if topic in topics:
-                yield topic, rec.data
+                yield (topic, rec.data, rec.log_time * 1e-9) if with_time else (topic, rec.data)
 
 
 def list_channels(path: str | Path, use_summary: bool = True) -> dict[str, str]:
     """Topic → schema name for every channel in the file, from the summary section when
     it is readable (and ``use_summary``), else from the channel records themselves."""
     path = Path(path)
+    if is_bag(path):
+        return bag_channels(path)
     if read_magic(path, 8) != b"\x89MCAP0\r\n":
         raise LogFormatError(f"{path}: not an MCAP file (bad magic)")
     try:

@@ -46,6 +46,10 @@ class LogWriter(McapFile):
         self._w.add_message(ch, log_time=t, data=data, publish_time=t, sequence=self._seq[topic])
         self._seq[topic] += 1
 
+    def write_raw(self, topic: str, datatype: str, stamp: float, data: bytes) -> None:
+        """A message already in CDR (``datatype`` one of ``ros2_msgs.MSGDEFS``)."""
+        self._add(topic, datatype, stamp, data)
+
     def write_scan(self, stamp: float, ranges: np.ndarray, angle_min: float,
                    angle_increment: float, range_min: float, range_max: float,
                    frame_id: str = "laser", topic: str = "/scan") -> None:

@@ -161,12 +161,16 @@ class ScanMsg:
 
 def encode_laser_scan(stamp: float, frame_id: str, angle_min: float, angle_increment: float,
                       range_min: float, range_max: float, ranges: np.ndarray,
-                      intensities: np.ndarray | None = None, scan_time: float = 0.0) -> bytes:
+                      intensities: np.ndarray | None = None, scan_time: float = 0.0,
+                      angle_max: float | None = None, time_increment: float = 0.0) -> bytes:
+    """A LaserScan; ``angle_max`` defaults to the last beam's angle."""
     w = _Writer()
     w.header(stamp, frame_id)
     n = len(ranges)
-    angle_max = angle_min + angle_increment * max(n - 1, 0)
-    w.pack("7f", angle_min, angle_max, angle_increment, 0.0, scan_time, range_min, range_max)
+    if angle_max is None:
+        angle_max = angle_min + angle_increment * max(n - 1, 0)
+    w.pack("7f", angle_min, angle_max, angle_increment, time_increment, scan_time, range_min,
+           range_max)
     r = np.asarray(ranges, dtype="<f4")
     w.pack("I", n)
     w.buf += r.tobytes()

@@ -59,8 +59,8 @@ def prepare_run_folder(out: str | Path, overwrite: bool = False) -> Path:
 
 def write_manifest(out: Path, status: str, extra: dict[str, Any] | None = None) -> None:
     """Record the run's files and its status (running, complete, interrupted, failed)."""
-    files = [f for f in RUN_FILES if (out / f).exists()] if status != "running" else list(
-        RUN_FILES)
+    files = list(RUN_FILES) if status == "running" else [f for f in RUN_FILES
+                                                          if (out / f).exists()]
     write_text_atomic(out / MANIFEST, json.dumps(
         {"written_by": "slam_hilbert", "status": status, "files": files, **(extra or {})},
         indent=2))

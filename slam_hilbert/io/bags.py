@@ -1,0 +1,219 @@
+"""ROS 1 bags and ROS 2 bag folders (sqlite3 ``.db3`` or MCAP storage), read and written
+through the ``rosbags`` library (pure Python, the ``bags`` extra).
+
+A bag is a message source like an MCAP file: ``bag_channels`` lists topic → message type
+and ``iter_bag_messages`` yields (topic, payload) with the payload in the project's ROS 2
+CDR layout, so indexing, conditioning and replay are the same for every format. ROS 2
+payloads are CDR already and pass through untouched; ROS 1 messages (definitions from the
+bag itself) are decoded by rosbags and re-encoded field by field.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import InputError, LogFormatError
+from .ros2_msgs import (
+    LASER_SCAN,
+    ODOMETRY,
+    TF_MESSAGE,
+    encode_laser_scan,
+    encode_odometry,
+    encode_tf,
+)
+
+log = logging.getLogger(__name__)
+
+ROS1_MAGIC = b"#ROSBAG V2.0"
+SUPPORTED = (LASER_SCAN, ODOMETRY, TF_MESSAGE)
+
+
+def is_bag(path: str | Path) -> bool:
+    """A ROS 2 bag folder (``metadata.yaml`` inside) or a ROS 1 ``.bag`` file."""
+    p = Path(path)
+    if p.is_dir():
+        return (p / "metadata.yaml").is_file()
+    if p.suffix == ".bag":
+        return True
+    try:
+        with open(p, "rb") as fh:
+            return fh.read(len(ROS1_MAGIC)) == ROS1_MAGIC
+    except OSError:
+        return False
+
+
+def _rosbags():
+    try:
+        from rosbags.highlevel import AnyReader
+        from rosbags.typesys import Stores, get_typestore
+    except ImportError:
+        raise InputError("reading ROS bags needs the rosbags library: "
+                         "pip install 'slam_hilbert[bags]'") from None
+    return AnyReader, get_typestore(Stores.ROS2_HUMBLE)
+
+
+class _Bag:
+    """An open bag; errors of rosbags (many types) become one ``LogFormatError``."""
+
+    def __init__(self, path: str | Path) -> None:
+        AnyReader, typestore = _rosbags()
+        self.path = Path(path)
+        try:
+            self.reader = AnyReader([self.path], default_typestore=typestore)
+            self.reader.open()
+        except Exception as exc:  # AnyReaderError, ReaderError1/2, sqlite, yaml, …
+            raise LogFormatError(f"{self.path}: not a readable ROS bag ({exc})") from exc
+        self.ros2 = bool(self.reader.is2)
+
+    def __enter__(self) -> _Bag:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.reader.close()
+
+
+def bag_channels(path: str | Path) -> dict[str, str]:
+    """Topic → message type (``sensor_msgs/msg/LaserScan`` style) of every connection."""
+    with _Bag(path) as bag:
+        return {c.topic: c.msgtype for c in bag.reader.connections}
+
+
+def iter_bag_messages(path: str | Path, topics: set[str], stats: Any | None = None,
+                      with_time: bool = False) -> Iterator[tuple]:
+    """(topic, CDR payload[, log time s]) of the messages on ``topics`` in file order; a
+    bag damaged part-way ends the stream (``stats.truncated``, with a warning)."""
+    with _Bag(path) as bag:
+        conns = [c for c in bag.reader.connections if c.topic in topics
+                 and c.msgtype in SUPPORTED]
+        try:
+            for conn, t_ns, raw in bag.reader.messages(connections=conns):
+                data = bytes(raw) if bag.ros2 else _ros1_to_cdr(bag, conn.msgtype, raw)
+                yield (conn.topic, data, t_ns * 1e-9) if with_time else (conn.topic, data)
+        except LogFormatError:
+            raise
+        except Exception as exc:  # a truncated or corrupt bag surfaces as many types
+            if stats is None:
+                raise LogFormatError(f"{path}: damaged ROS bag ({exc})") from exc
+            if not stats.truncated:
+                log.warning("%s: stopped reading at damage in the bag (%s)", path, exc)
+            stats.truncated = True
+
+
+def _stamp(header) -> float:
+    return header.stamp.sec + header.stamp.nanosec * 1e-9
+
+
+def _yaw(q) -> float:
+    return float(np.arctan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z)))
+
+
+def _ros1_to_cdr(bag: _Bag, msgtype: str, raw: bytes) -> bytes:
+    """A ROS 1 message re-encoded in the project's CDR layout (the fields it reads)."""
+    try:
+        m = bag.reader.deserialize(raw, msgtype)
+    except Exception:  # undecodable: an empty payload, counted by the decoder downstream
+        return b""
+    if msgtype == LASER_SCAN:
+        return encode_laser_scan(_stamp(m.header), m.header.frame_id, m.angle_min,
+                                 m.angle_increment, m.range_min, m.range_max, m.ranges,
+                                 m.intensities, m.scan_time, angle_max=m.angle_max,
+                                 time_increment=m.time_increment)
+    if msgtype == ODOMETRY:
+        p = m.pose.pose
+        return encode_odometry(_stamp(m.header), m.header.frame_id, m.child_frame_id,
+                               np.array([p.position.x, p.position.y, _yaw(p.orientation)]),
+                               (m.twist.twist.linear.x, m.twist.twist.angular.z))
+    return encode_tf([(_stamp(t.header), t.header.frame_id, t.child_frame_id,
+                       np.array([t.transform.translation.x, t.transform.translation.y,
+                                 _yaw(t.transform.rotation)])) for t in m.transforms])
+
+
+def bag_to_mcap(src: str | Path, out: str | Path, progress=None) -> dict:
+    """Copy a bag's scans, odometry (``nav_msgs/Odometry``, ``/ground_truth`` too) and TF
+    into an MCAP log in the project's input layout; ``progress(n)`` after each message."""
+    from .mcap_writer import LogWriter
+
+    channels = {t: m for t, m in bag_channels(src).items() if m in SUPPORTED}
+    if LASER_SCAN not in channels.values():
+        raise InputError(f"{src}: no {LASER_SCAN} topic; topics: "
+                         + (", ".join(f"{t} [{m}]" for t, m in sorted(bag_channels(src).items()))
+                            or "(none)"))
+    counts: dict[str, int] = {}
+    with LogWriter(out) as w:
+        for topic, data, t in iter_bag_messages(src, set(channels), None, with_time=True):
+            w.write_raw(topic, channels[topic], t, data)
+            counts[topic] = counts.get(topic, 0) + 1
+            if progress:
+                progress(1)
+    return {"messages": counts, "scans": sum(n for t, n in counts.items()
+                                             if channels[t] == LASER_SCAN)}
+
+
+# ---- writing (tests, benchmarks, and users who need a bag) --------------------------------
+def mcap_to_bag(src: str | Path, dst: str | Path, fmt: str = "ros2",
+                rename: dict[str, str] | None = None, drop: tuple[str, ...] = ()) -> int:
+    """Write the scans, odometry and TF of an MCAP log in the input layout as a ROS 1 bag
+    (``fmt="ros1"``, ``dst`` a ``.bag`` file) or a ROS 2 bag folder (``"ros2"``: sqlite3,
+    ``"ros2-mcap"``: MCAP storage); topics in ``rename`` are written under their new
+    name, those in ``drop`` left out. Returns the number of messages written."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from .mcap_index import GROUND_TRUTH_TOPIC
+    from .mcap_records import iter_messages, list_channels
+
+    channels = {t: s for t, s in list_channels(src).items() if s in SUPPORTED}
+    topics = set(channels) - {GROUND_TRUTH_TOPIC} - set(drop)
+    rename = rename or {}
+    if fmt == "ros1":
+        from rosbags.rosbag1 import Writer
+
+        typestore = get_typestore(Stores.ROS1_NOETIC)
+        if TF_MESSAGE not in typestore.types:  # not in rosbags' noetic store
+            from rosbags.typesys import get_types_from_msg
+
+            typestore.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms",
+                                                  TF_MESSAGE))
+        writer = Writer(dst)
+    elif fmt in ("ros2", "ros2-mcap"):
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        typestore = get_typestore(Stores.ROS2_HUMBLE)
+        writer = Writer(dst, version=8, storage_plugin=StoragePlugin.MCAP
+                        if fmt == "ros2-mcap" else StoragePlugin.SQLITE3)
+    else:
+        raise InputError(f"bag format must be ros1, ros2 or ros2-mcap, not {fmt!r}")
+    ros2 = get_typestore(Stores.ROS2_HUMBLE)
+    n = 0
+    with writer:
+        conns = {t: writer.add_connection(rename.get(t, t), channels[t], typestore=typestore)
+                 for t in sorted(topics)}
+        for topic, data, t in iter_messages(src, topics, None, with_time=True):
+            if fmt != "ros1":
+                writer.write(conns[topic], round(t * 1e9), data)
+            else:
+                msg = _to_ros1(ros2.deserialize_cdr(data, channels[topic]), typestore)
+                writer.write(conns[topic], round(t * 1e9),
+                             typestore.serialize_ros1(msg, channels[topic]))
+            n += 1
+    return n
+
+
+def _to_ros1(obj: Any, ros1) -> Any:
+    """A ROS 2 message object as the ROS 1 type of the same name (headers gain ``seq``)."""
+    if isinstance(obj, np.ndarray) or not hasattr(obj, "__msgtype__"):
+        if isinstance(obj, list):
+            return [_to_ros1(v, ros1) for v in obj]
+        return obj
+    cls = ros1.types[obj.__msgtype__]
+    fields = {}
+    for name in cls.__dataclass_fields__:
+        if name == "seq" and obj.__msgtype__ == "std_msgs/msg/Header":
+            fields[name] = 0
+        else:
+            fields[name] = _to_ros1(getattr(obj, name), ros1)
+    return cls(**fields)
