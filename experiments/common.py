@@ -147,11 +147,23 @@ def run_pool(fn, jobs: list[tuple], workers: int, scheduler: str | None = None) 
     """``[fn(*job) for job in jobs]``, over a process pool when ``workers`` > 1 (or a Dask
     cluster with ``scheduler``); results in job order. ``fn`` must be a module-level
     function."""
-    if not scheduler and (workers <= 1 or len(jobs) <= 1):
-        return [fn(*job) for job in jobs]
-    with executor(min(workers, len(jobs)), scheduler) as pool:
-        futures = [pool.submit(fn, *job) for job in jobs]
-        return [f.result() for f in futures]
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(jobs), unit="job", disable=not sys.stderr.isatty())
+    try:
+        if not scheduler and (workers <= 1 or len(jobs) <= 1):
+            out = []
+            for job in jobs:
+                out.append(fn(*job))
+                bar.update(1)
+            return out
+        with executor(min(workers, len(jobs)), scheduler) as pool:
+            futures = [pool.submit(fn, *job) for job in jobs]
+            for f in futures:
+                f.add_done_callback(lambda _f: bar.update(1))
+            return [f.result() for f in futures]
+    finally:
+        bar.close()
 
 
 class GaussianProcessMap:

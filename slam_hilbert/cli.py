@@ -180,7 +180,9 @@ def _positive_float(text: str) -> float:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="slam-hilbert", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="slam-hilbert", description="SLAM-integrated Hilbert maps: continuous occupancy "
+        "maps learned online on a GTSAM pose graph, from MCAP, ROS bag and CARMEN logs.")
     parser.add_argument("-v", "--verbose", action="store_true",
                         help="log progress details; full tracebacks on errors")
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -206,7 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pose-source", choices=["auto", "scan", "odom", "laser"], default="auto")
     p.set_defaults(func=cmd_convert)
 
-    p = sub.add_parser("replay", help="map an MCAP log")
+    p = sub.add_parser("replay", help="SLAM and mapping of a log (MCAP, ROS 1 bag, ROS 2 bag)")
     p.add_argument("log")
     p.add_argument("--out", required=True)
     p.add_argument("--config", default=None)

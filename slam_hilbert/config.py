@@ -104,6 +104,7 @@ class MapConfig:
     fit_intercept: bool = False
     t0: float | None = _f(None, _positive, "learning-rate offset; unset = calibrated")
     calibration_samples: int = _f(2000, _at_least(1))
+    query_batch: int = _f(65536, _at_least(1), "query points per feature batch")
     seed: int = _f(0, _non_negative, "seeds the map, the features and the sampling")
 
 

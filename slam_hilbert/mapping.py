@@ -27,7 +27,8 @@ def make_map(cfg: RunConfig) -> HilbertMap:
     return HilbertMap(features, alpha=m.alpha, l1_ratio=m.l1_ratio, schedule=m.schedule,
                       average=m.average, average_start=m.average_start,
                       fit_intercept=m.fit_intercept, t0=m.t0,
-                      calibration_samples=m.calibration_samples, random_state=m.seed)
+                      calibration_samples=m.calibration_samples, random_state=m.seed,
+                      query_batch=m.query_batch)
 
 
 def cap_spread(covs: np.ndarray, max_sigma: float) -> tuple[np.ndarray, int]:

@@ -70,13 +70,21 @@ def test_every_map_parameter_reaches_the_estimator(tmp_path):
     path = tmp_path / "m.toml"
     path.write_text("[map]\nalpha = 0.002\nl1_ratio = 0.3\nschedule = \"global\"\n"
                     "average = false\naverage_start = 5.0\nfit_intercept = true\nt0 = 400.0\n"
-                    "calibration_samples = 100\nseed = 7\n"
+                    "calibration_samples = 100\nquery_batch = 512\nseed = 7\n"
                     "[features]\nradius = 0.4\nspacing_ratio = 0.25\n")
     hmap = make_map(load_config(path))
     assert (hmap.alpha, hmap.l1_ratio, hmap.schedule, hmap.average) == (0.002, 0.3,
                                                                         "global", False)
     assert (hmap.average_start, hmap.fit_intercept, hmap.t0) == (5.0, True, 400.0)
-    assert (hmap.calibration_samples, hmap.random_state) == (100, 7)
+    assert (hmap.calibration_samples, hmap.random_state, hmap.query_batch) == (100, 7, 512)
+    # and nothing the estimator takes is missing from [map] (features and seed aside)
+    from dataclasses import fields
+
+    from slam_hilbert import HilbertMap
+    from slam_hilbert.config import MapConfig
+
+    settable = {f.name for f in fields(MapConfig)} | {"features", "random_state"}
+    assert set(HilbertMap().get_params(deep=False)) <= settable
     assert hmap.features.radius == 0.4 and hmap.features.spacing == pytest.approx(0.1)
 
 
