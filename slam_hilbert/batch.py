@@ -26,7 +26,7 @@ def replay_job(log_path: str, out_dir: str, cfg: dict[str, Any], overwrite: bool
     """One log's replay on a worker: its summary row, ``status`` ok or failed (with the
     one-line reason); relations are scored when ``<log>.relations`` lies beside it."""
     from .evaluation import evaluate_run
-    from .pipeline import run_replay
+    from .pipeline import ReplayInterrupted, run_replay
 
     row: dict[str, Any] = {"log": log_path}
     t = time.perf_counter()
@@ -37,7 +37,9 @@ def replay_job(log_path: str, out_dir: str, cfg: dict[str, Any], overwrite: bool
         relations = Path(log_path).with_suffix(".relations")
         if relations.is_file():
             row["relations_m"] = evaluate_run(out_dir, relations)["trans_mean_m"]
-        row["status"] = "interrupted" if m.get("interrupted") else "ok"
+        row["status"] = "ok"
+    except ReplayInterrupted as exc:
+        row.update(status="interrupted", reason=str(exc), scans=exc.metrics.get("scans"))
     except (SlamHilbertError, OSError) as exc:
         row.update(status="failed", reason=" ".join(str(exc).split()))
     except Exception as exc:  # a bug on one log must not stop the others

@@ -69,19 +69,19 @@ def _replay(log_path: Path, args: argparse.Namespace) -> int:
         cfg.input.scan_topic = args.scan_topic
     if getattr(args, "odom_topic", None):
         cfg.input.odom_topic = args.odom_topic
+    from .pipeline import EXIT_STATUS, ReplayInterrupted
+
     update, bar = _progress("replay")
     try:
         metrics = run_replay(log_path, args.out, cfg, update, overwrite=args.overwrite)
+    except ReplayInterrupted as stop:
+        print(summary(stop.metrics, args.out))
+        print(f"slam-hilbert: {stop}; partial outputs in {args.out}/", file=sys.stderr)
+        return EXIT_STATUS[stop.signal_name]
     finally:
         if bar is not None:
             bar.close()
     print(summary(metrics, args.out))
-    if metrics.get("interrupted"):
-        from .pipeline import EXIT_STATUS
-
-        print(f"slam-hilbert: stopped by {metrics['stopped_by']} after {metrics['scans']} "
-              f"scans; partial outputs in {args.out}/", file=sys.stderr)
-        return EXIT_STATUS[metrics["stopped_by"]]
     return 0
 
 

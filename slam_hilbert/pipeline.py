@@ -44,6 +44,15 @@ class ReplayFailed(SlamHilbertError):
     """An unexpected error inside the replay; the partial outputs were written first."""
 
 
+class ReplayInterrupted(SlamHilbertError):
+    """SIGINT / SIGTERM stopped the replay; ``metrics`` of the partial outputs written."""
+
+    def __init__(self, signal_name: str, metrics: dict[str, Any]) -> None:
+        super().__init__(f"stopped by {signal_name} after {metrics.get('scans', 0)} scans")
+        self.signal_name = signal_name
+        self.metrics = metrics
+
+
 class ReplayPipeline:
     """One replay of ``log_path`` into ``out_dir`` with ``cfg``.
 
@@ -74,8 +83,8 @@ class ReplayPipeline:
 
     def run(self) -> dict[str, Any]:
         """Every stage in order; returns the metrics written to ``metrics.json``. Raises
-        ``ReplayFailed`` (or the input error) after writing the partial outputs when the
-        replay could not finish."""
+        ``ReplayInterrupted`` (stop signal), ``ReplayFailed`` or the input error after
+        writing the partial outputs when the replay could not finish."""
         with self._stop_on_signals():
             with self.timer.stage(Stage.IO):  # what no inner stage claims: reading, writing
                 self.prepare_outputs()
@@ -88,6 +97,8 @@ class ReplayPipeline:
                 self.replay_scans()
                 self.write_outputs()
             self.write_metrics()
+        if self.stopped_by:
+            raise ReplayInterrupted(self.stopped_by, self.metrics)
         if isinstance(self.failure, SlamHilbertError):
             raise self.failure
         if self.failure is not None:

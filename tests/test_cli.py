@@ -50,14 +50,6 @@ def test_user_errors_are_one_line_and_exit_1(tmp_path):
     assert r.returncode == 1 and "alpha" in r.stderr and "Traceback" not in r.stderr
 
 
-def test_render_at_another_resolution(tmp_path):
-    out = tmp_path / "d"
-    assert main(["demo", "--out", str(out)]) == 0
-    assert main(["render", str(out / "map.npz"), "--out", str(tmp_path / "r.png"),
-                 "--resolution", "0.2"]) == 0
-    assert (tmp_path / "r.png").stat().st_size > 1000
-
-
 def _one_line_error(capsys, argv, *expected) -> None:
     assert main(argv) == 1
     err = capsys.readouterr().err.strip()

@@ -5,7 +5,7 @@ A bag is a message source like an MCAP file: ``bag_channels`` lists topic → me
 and ``iter_bag_messages`` yields (topic, payload) with the payload in the project's ROS 2
 CDR layout, so indexing, conditioning and replay are the same for every format. ROS 2
 payloads are CDR already and pass through untouched; ROS 1 messages (definitions from the
-bag itself) are decoded by rosbags and re-encoded field by field.
+bag itself) are decoded by rosbags and serialised as ROS 2 CDR of the same type.
 """
 
 from __future__ import annotations
@@ -18,14 +18,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError, LogFormatError
-from .ros2_msgs import (
-    LASER_SCAN,
-    ODOMETRY,
-    TF_MESSAGE,
-    encode_laser_scan,
-    encode_odometry,
-    encode_tf,
-)
+from .ros2_msgs import LASER_SCAN, ODOMETRY, TF_MESSAGE
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +62,7 @@ class _Bag:
         except Exception as exc:  # AnyReaderError, ReaderError1/2, sqlite, yaml, …
             raise LogFormatError(f"{self.path}: not a readable ROS bag ({exc})") from exc
         self.ros2 = bool(self.reader.is2)
+        self.ros2_store = typestore
 
     def __enter__(self) -> _Bag:
         return self
@@ -104,33 +98,14 @@ def iter_bag_messages(path: str | Path, topics: set[str], stats: Any | None = No
             stats.truncated = True
 
 
-def _stamp(header) -> float:
-    return header.stamp.sec + header.stamp.nanosec * 1e-9
-
-
-def _yaw(q) -> float:
-    return float(np.arctan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z)))
-
-
 def _ros1_to_cdr(bag: _Bag, msgtype: str, raw: bytes) -> bytes:
-    """A ROS 1 message re-encoded in the project's CDR layout (the fields it reads)."""
+    """A ROS 1 message as ROS 2 CDR of the same type, field for field (headers lose
+    ``seq``), so stamps, quaternions and ranges arrive bit for bit."""
     try:
-        m = bag.reader.deserialize(raw, msgtype)
+        msg = bag.reader.deserialize(raw, msgtype)
+        return bytes(bag.ros2_store.serialize_cdr(_convert(msg, bag.ros2_store), msgtype))
     except Exception:  # undecodable: an empty payload, counted by the decoder downstream
         return b""
-    if msgtype == LASER_SCAN:
-        return encode_laser_scan(_stamp(m.header), m.header.frame_id, m.angle_min,
-                                 m.angle_increment, m.range_min, m.range_max, m.ranges,
-                                 m.intensities, m.scan_time, angle_max=m.angle_max,
-                                 time_increment=m.time_increment)
-    if msgtype == ODOMETRY:
-        p = m.pose.pose
-        return encode_odometry(_stamp(m.header), m.header.frame_id, m.child_frame_id,
-                               np.array([p.position.x, p.position.y, _yaw(p.orientation)]),
-                               (m.twist.twist.linear.x, m.twist.twist.angular.z))
-    return encode_tf([(_stamp(t.header), t.header.frame_id, t.child_frame_id,
-                       np.array([t.transform.translation.x, t.transform.translation.y,
-                                 _yaw(t.transform.rotation)])) for t in m.transforms])
 
 
 def bag_to_mcap(src: str | Path, out: str | Path, progress=None) -> dict:
@@ -196,24 +171,20 @@ def mcap_to_bag(src: str | Path, dst: str | Path, fmt: str = "ros2",
             if fmt != "ros1":
                 writer.write(conns[topic], round(t * 1e9), data)
             else:
-                msg = _to_ros1(ros2.deserialize_cdr(data, channels[topic]), typestore)
+                msg = _convert(ros2.deserialize_cdr(data, channels[topic]), typestore)
                 writer.write(conns[topic], round(t * 1e9),
                              typestore.serialize_ros1(msg, channels[topic]))
             n += 1
     return n
 
 
-def _to_ros1(obj: Any, ros1) -> Any:
-    """A ROS 2 message object as the ROS 1 type of the same name (headers gain ``seq``)."""
+def _convert(obj: Any, store) -> Any:
+    """A message object as the type of the same name in ``store`` (ROS 1 ↔ ROS 2): fields
+    copied recursively; a ROS 1 header's ``seq`` is dropped, or set to 0 when needed."""
+    if isinstance(obj, list):
+        return [_convert(v, store) for v in obj]
     if isinstance(obj, np.ndarray) or not hasattr(obj, "__msgtype__"):
-        if isinstance(obj, list):
-            return [_to_ros1(v, ros1) for v in obj]
         return obj
-    cls = ros1.types[obj.__msgtype__]
-    fields = {}
-    for name in cls.__dataclass_fields__:
-        if name == "seq" and obj.__msgtype__ == "std_msgs/msg/Header":
-            fields[name] = 0
-        else:
-            fields[name] = _to_ros1(getattr(obj, name), ros1)
-    return cls(**fields)
+    cls = store.types[obj.__msgtype__]
+    return cls(**{name: _convert(getattr(obj, name), store) if hasattr(obj, name) else 0
+                  for name in cls.__dataclass_fields__})
