@@ -70,6 +70,23 @@ def interpolate_poses(t: np.ndarray, times: np.ndarray, poses: np.ndarray) -> np
     return out
 
 
+def interpolate_pose(t: float, times: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """``interpolate_poses`` at one stamp (same interval rule and arithmetic, bit for bit),
+    without the array overhead: the reader calls it once per scan."""
+    n = len(times)
+    i = int(np.searchsorted(times, t))
+    if i == 0 or n == 1:
+        return poses[0].copy()
+    if i >= n:
+        return poses[-1].copy()
+    t0, t1 = times[i - 1], times[i]
+    u = (t - t0) / (t1 - t0) if t1 > t0 else 0.0
+    p0, p1 = poses[i - 1], poses[i]
+    dth = wrap_angle(p1[2] - p0[2])
+    return np.array([p0[0] + u * (p1[0] - p0[0]), p0[1] + u * (p1[1] - p0[1]),
+                     wrap_angle(p0[2] + u * dth)])
+
+
 def yaw_to_quaternion(yaw: np.ndarray) -> np.ndarray:
     """Yaw-only quaternions ``(N, 4)`` as (qx, qy, qz, qw)."""
     yaw = np.asarray(yaw, dtype=np.float64)

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import LogFormatError
-from ..geometry import interpolate_poses
+from ..geometry import interpolate_pose
 from ..scan import LaserScan, ScanRecord
 from ..telemetry import Skip
 from .mcap_index import LogIndex, index_log
@@ -108,7 +108,7 @@ def _to_record(msg, idx: LogIndex, stats: ReadStats, max_gap: float,
     if 0 < i < len(ot) and ot[i] - ot[i - 1] > max_gap:
         stats.skipped[Skip.ODOMETRY_GAP] += 1
         return None
-    pose = interpolate_poses(np.array([t]), ot, idx.odom_poses)[0]
+    pose = interpolate_pose(t, ot, idx.odom_poses)
     scan = LaserScan(msg.stamp, ranges, float(msg.angle_min), float(msg.angle_increment),
                      float(msg.range_min), range_max, msg.frame_id)
     return ScanRecord(scan, pose, idx.mount)
