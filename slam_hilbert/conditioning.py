@@ -171,8 +171,10 @@ def condition_odometry(track: np.ndarray, stats, path: Path, repair_reversing: b
                                                              max_turn_rate)
     if dropped or bridged:
         times, speed = times[keep], speed[keep]
-        stats.skipped[Skip.IMPLAUSIBLE_ODOMETRY] += dropped
-        stats.repaired[Skip.ODOMETRY_JUMPS_BRIDGED] += bridged
+        if dropped:
+            stats.skipped[Skip.IMPLAUSIBLE_ODOMETRY] += dropped
+        if bridged:
+            stats.repaired[Skip.ODOMETRY_JUMPS_BRIDGED] += bridged
         log.warning("%s: odometry faster than %g m/s or %g rad/s: %d messages dropped, "
                     "%d jumps bridged", path, max_speed, max_turn_rate, dropped, bridged)
     if repair_reversing:
