@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import rankdata
 
 from .errors import InputError
 from .validation import as_labels
@@ -19,6 +18,8 @@ def roc_auc(y_true: np.ndarray, scores: np.ndarray) -> float:
     n_neg = float(len(y) - n_pos)
     if n_pos == 0 or n_neg == 0:
         raise InputError("roc_auc needs both occupied (1) and free (0) samples")
+    from scipy.stats import rankdata  # scipy.stats takes 0.35 s to import
+
     ranks = rankdata(s)
     return float((ranks[y == 1].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
 

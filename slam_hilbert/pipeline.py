@@ -59,11 +59,9 @@ class ReplayPipeline:
     ``progress(i, n)`` is called after each scan; after ``run()`` the ``system`` (poses,
     keyframes, map) and ``metrics`` stay available for benchmarks and experiments.
     SIGINT / SIGTERM (when run in the main thread) stop the replay at the next scan
-    boundary; what was computed is written and ``metrics["interrupted"]`` is set.
+    boundary; what was computed is written (``metrics["interrupted"]``), then
+    ``ReplayInterrupted`` is raised.
     """
-
-    STAGES = ("prepare_outputs", "index_log", "estimate_odometry_offset", "replay_scans",
-              "write_outputs", "write_metrics")
 
     def __init__(self, log_path: str | Path, out_dir: str | Path, cfg: RunConfig,
                  progress: Progress | None = None, overwrite: bool = False) -> None:
