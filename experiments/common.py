@@ -113,13 +113,10 @@ def save_result(name: str, payload: dict) -> Path:
 
 
 def table(rows: list[dict], cols: list[str]) -> str:
-    """A Markdown table of ``rows`` restricted to ``cols``."""
-    def fmt(v):
-        return f"{v:.4g}" if isinstance(v, float) else str(v)
+    """An aligned Markdown table of ``rows`` restricted to ``cols`` (the batch summary's)."""
+    from slam_hilbert.batch import markdown_table
 
-    out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    out += ["| " + " | ".join(fmt(r.get(c, "")) for c in cols) + " |" for r in rows]
-    return "\n".join(out)
+    return markdown_table(rows, cols)
 
 
 def add_pool_args(ap) -> None:

@@ -20,7 +20,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .config import InputConfig
+from .errors import TopicError
 from .geometry import between, compose, inverse, wrap_angle
+from .telemetry import Skip
 
 if TYPE_CHECKING:
     from .io.mcap_index import LogIndex
@@ -152,9 +154,6 @@ def condition_odometry(track: np.ndarray, stats, path: Path, repair_reversing: b
     y, θ, forward velocity): non-finite rows dropped, sorted by stamp (repeated stamps
     dropped), implausible messages dropped or jumps bridged, reversing steps re-signed;
     each counted in ``stats`` (``ReadStats``). Returns stamps ``(M,)`` and poses ``(M, 3)``."""
-    from .errors import TopicError
-    from .telemetry import Skip
-
     finite = np.isfinite(track[:, :4]).all(axis=1)
     if not finite.all():
         stats.skipped[Skip.NONFINITE_ODOMETRY] += int((~finite).sum())

@@ -140,7 +140,6 @@ class ReplayPipeline:
                                repair_reversing=inp.odom_repair_reversing,
                                max_odom_speed=inp.max_odom_speed,
                                max_odom_turn_rate=inp.max_odom_turn_rate)
-        self.system = SlamSystem(self.cfg, make_map(self.cfg), self.timer)
 
     def estimate_odometry_offset(self) -> None:
         with self.timer.stage(Stage.ODOMETRY_OFFSET):
@@ -152,6 +151,7 @@ class ReplayPipeline:
         (no final rebuild); any other error is kept in ``failure`` for after the partial
         outputs are written."""
         inp = self.cfg.input
+        self.system = SlamSystem(self.cfg, make_map(self.cfg), self.timer)
         records = read_log(self.log_path, reorder_window=inp.reorder_window,
                            max_odom_gap=inp.max_odom_gap, stats=self.stats,
                            index=self.index, odom_time_offset=self.offset,
@@ -164,26 +164,26 @@ class ReplayPipeline:
                 if self.stopped_by:
                     break
             if not self.stopped_by:
-                self._check_usable_scans()
-                self.system.finish()
+                self.failure = self._unusable_scans()
+                if self.failure is None:
+                    self.system.finish()
         except SlamHilbertError as exc:
-            if isinstance(exc, InputError) and self.stats.scans <= 1:
-                self.failure = exc
-            else:
-                log.error("replay stopped early: %s; writing what was computed", exc)
-                self.stats.skipped[Skip.STOPPED_EARLY] += 1
+            log.error("replay stopped early: %s; writing what was computed", exc)
+            self.stats.skipped[Skip.STOPPED_EARLY] += 1
         except Exception as exc:  # unexpected: keep it for after the outputs are written
             self.failure = exc
             self.stats.skipped[Skip.STOPPED_EARLY] += 1
 
-    def _check_usable_scans(self) -> None:
+    def _unusable_scans(self) -> InputError | None:
+        """The error for a log that gave no usable scan, or only one stamp; else None."""
         st = self.stats
         counts = ", ".join(f"{n} {why}" for why, n in sorted(st.skipped.items())) or "none"
         if st.scans == 0:
-            raise InputError(f"{self.log_path}: no usable scan (skipped: {counts})")
+            return InputError(f"{self.log_path}: no usable scan (skipped: {counts})")
         if st.scans == 1 and st.skipped.get(Skip.DUPLICATE_SCAN):
-            raise InputError(f"{self.log_path}: all {1 + st.skipped[Skip.DUPLICATE_SCAN]} "
-                             f"scans share one stamp (skipped: {counts})")
+            return InputError(f"{self.log_path}: all {1 + st.skipped[Skip.DUPLICATE_SCAN]} "
+                              f"scans share one stamp (skipped: {counts})")
+        return None
 
     def write_outputs(self) -> None:
         system, cfg = self.system, self.cfg

@@ -157,7 +157,7 @@ def test_duplicated_scans_are_dropped_and_counted(tmp_path):
 
 def test_an_unreadable_laser_mounting_is_an_error(tmp_path):
     p = tmp_path / "mount.mcap"
-    write_small_log(p, [1.0], extra=lambda w: w._add("/tf_static", "tf2_msgs/msg/TFMessage",
+    write_small_log(p, [1.0], extra=lambda w: w.write_raw("/tf_static", "tf2_msgs/msg/TFMessage",
                                                      0.5, b"\x00\x01\x00\x00\x07"))
     # the good mount message is readable: fine; a channel with only garbage is not
     q = tmp_path / "garbage_mount.mcap"
@@ -167,7 +167,7 @@ def test_an_unreadable_laser_mounting_is_an_error(tmp_path):
         for t in np.arange(0.0, 5.0, 0.05):
             w.write_odometry(t, np.array([t, 0.0, 0.0]))
         w.write_scan(1.0, np.ones(10), -0.5, 0.1, 0.1, 10.0)
-        w._add("/tf_static", "tf2_msgs/msg/TFMessage", 0.0, b"\x00\x01\x00\x00\x07")
+        w.write_raw("/tf_static", "tf2_msgs/msg/TFMessage", 0.0, b"\x00\x01\x00\x00\x07")
     assert index_log(p).mount[0] == pytest.approx(0.2)
     with pytest.raises(LogFormatError, match=r"tf_static.*mounting"):
         index_log(q)

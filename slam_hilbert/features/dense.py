@@ -37,6 +37,9 @@ class RBFFeatures(Features):
     def _kernel_scale(self) -> float:
         return float(np.sqrt(2.0 * self.gamma))
 
+    def _base_state(self) -> dict[str, Any]:
+        return {"n_components": self.n_components, "gamma": self.gamma, "dim": self.dim_}
+
 
 class FourierFeatures(RBFFeatures):
     """Random Fourier features φ_j(x) = √(2/m) cos(s_jᵀx + b_j), s ~ N(0, 2γI), b ~ U[−π, π].
@@ -92,14 +95,8 @@ class FourierFeatures(RBFFeatures):
         return -self.scale_ * (sin * w) @ self.frequencies_.T
 
     def state(self) -> dict[str, Any]:
-        return {
-            "n_components": self.n_components,
-            "gamma": self.gamma,
-            "dtype": self.dtype,
-            "dim": self.dim_,
-            "frequencies": self.frequencies_,
-            "phases": self.phases_,
-        }
+        return {**self._base_state(), "dtype": self.dtype, "frequencies": self.frequencies_,
+                "phases": self.phases_}
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> FourierFeatures:
@@ -186,13 +183,7 @@ class NystroemFeatures(RBFFeatures):
         return -2.0 * self.gamma * (ku.sum(1)[:, None] * X - ku @ self.centers_)
 
     def state(self) -> dict[str, Any]:
-        return {
-            "n_components": self.n_components,
-            "gamma": self.gamma,
-            "dim": self.dim_,
-            "centers": self.centers_,
-            "rank_tol": self.rank_tol,
-        }
+        return {**self._base_state(), "centers": self.centers_, "rank_tol": self.rank_tol}
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> NystroemFeatures:

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError, LogFormatError
+from .files import read_magic
 from .ros2_msgs import LASER_SCAN, ODOMETRY, TF_MESSAGE
 
 log = logging.getLogger(__name__)
@@ -34,9 +35,8 @@ def is_bag(path: str | Path) -> bool:
     if p.suffix == ".bag":
         return True
     try:
-        with open(p, "rb") as fh:
-            return fh.read(len(ROS1_MAGIC)) == ROS1_MAGIC
-    except OSError:
+        return read_magic(p, len(ROS1_MAGIC)) == ROS1_MAGIC
+    except LogFormatError:  # unreadable: the MCAP reader names the problem
         return False
 
 
@@ -162,7 +162,7 @@ def mcap_to_bag(src: str | Path, dst: str | Path, fmt: str = "ros2",
                         if fmt == "ros2-mcap" else StoragePlugin.SQLITE3)
     else:
         raise InputError(f"bag format must be ros1, ros2 or ros2-mcap, not {fmt!r}")
-    ros2 = get_typestore(Stores.ROS2_HUMBLE)
+    ros2 = typestore if fmt != "ros1" else get_typestore(Stores.ROS2_HUMBLE)
     n = 0
     with writer:
         conns = {t: writer.add_connection(rename.get(t, t), channels[t], typestore=typestore)

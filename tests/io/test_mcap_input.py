@@ -44,7 +44,7 @@ def test_skips_are_counted_by_reason(tmp_path):
         w.write_scan(5.0, np.full(10, np.nan), -0.5, 0.1, 0.1, 10.0)  # no valid range
         w.write_scan(5.5, np.zeros(0), -0.5, 0.1, 0.1, 10.0)  # zero beams
         w.write_scan(20.0, np.ones(10), -0.5, 0.1, 0.1, 10.0)  # after the odometry ends
-        w._add("/scan", LASER_SCAN, 6.0, encode_laser_scan(6.0, "l", -0.5, 0.1, 0.1, 10.0,
+        w.write_raw("/scan", LASER_SCAN, 6.0, encode_laser_scan(6.0, "l", -0.5, 0.1, 0.1, 10.0,
                                                            np.ones(10))[:-30])  # truncated
 
     write_small_log(p, [1.0, 2.0], extra=bad)
@@ -67,7 +67,7 @@ def test_mismatched_angle_count_is_skipped(tmp_path):
     msg = ros2_msgs.decode_laser_scan(bytes(data))
     assert msg.angle_max == 3.0
     p = tmp_path / "m.mcap"
-    write_small_log(p, [1.0], extra=lambda w: w._add("/scan", LASER_SCAN, 2.0, bytes(data)))
+    write_small_log(p, [1.0], extra=lambda w: w.write_raw("/scan", LASER_SCAN, 2.0, bytes(data)))
     st = ReadStats()
     assert len(list(read_log(p, stats=st))) == 1
     assert st.skipped["beam_count_does_not_match_angles"] == 1
