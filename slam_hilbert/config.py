@@ -106,6 +106,7 @@ class MapConfig:
     calibration_samples: int = _f(2000, _at_least(1))
     query_batch: int = _f(65536, _at_least(1), "query points per feature batch")
     seed: int = _f(0, _non_negative, "seeds the map, the features and the sampling")
+    background: bool = _f(True, doc="train on a second thread while SLAM runs (same map)")
 
 
 @dataclass
@@ -149,6 +150,7 @@ class FrontendConfig:
     search_xy: float = _f(0.2, _non_negative, "m: correlative search before ICP (0 = off)")
     search_theta: float = _f(0.3, _non_negative, "rad")
     track_scans: bool = _f(True, doc="match scans between keyframes too")
+    background: bool = _f(True, doc="match tracked scans on a second thread (same result)")
     good_fit_inliers: float = _f(0.85, _ratio, "ICP fits below this get the search")
     good_fit_rms: float = _f(0.03, _positive, "m: ... or above this")
     match_min_inliers: float = _f(0.5, _ratio, "a converged match on more of the scan is used")

@@ -3,8 +3,10 @@ the final rebuild; plus ``make_map``, the Hilbert map a run configuration descri
 
 from __future__ import annotations
 
-from collections import Counter
+import time
+from collections import Counter, deque
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
 
@@ -47,16 +49,22 @@ def cap_spread(covs: np.ndarray, max_sigma: float) -> tuple[np.ndarray, int]:
 class MapUpdater:
     """Keeps the Hilbert map in step with the keyframes and their current poses.
 
-    ``poses`` and ``covariances`` are callables giving the current keyframe poses ``(K, 3)``
-    and body-frame marginal covariances ``(K, 3, 3)``; the updater remembers the pose each
-    keyframe last trained the map at, so only keyframes that moved are re-presented.
+    ``poses`` gives the current keyframe poses ``(K, 3)``, ``covariances(keys)`` the
+    body-frame marginal covariances ``(len(keys), 3, 3)`` of keyframes ``keys``; the
+    updater remembers the pose each keyframe last trained the map at, so only keyframes
+    that moved are re-presented.
+
+    With ``background``, the SGD work (training, adaptation passes, the rebuild) runs in
+    order on one map thread while the caller goes on with SLAM: inputs are fixed when the
+    work is queued, so the map is the same as without it. ``hmap`` waits for the queue
+    (as does ``sync``); an error on the map thread is raised by the next call.
     """
 
     def __init__(self, hmap: HilbertMap, sampling: SamplesConfig, cfg: AdaptationConfig,
                  seed: int, keyframes: list[Keyframe], poses: Callable[[], np.ndarray],
-                 covariances: Callable[[], np.ndarray] | None, counts: Counter,
-                 timer: StageTimer) -> None:
-        self.hmap = hmap
+                 covariances: Callable[[np.ndarray], np.ndarray] | None, counts: Counter,
+                 timer: StageTimer, background: bool = False) -> None:
+        self._hmap = hmap
         self.cfg = cfg
         self.sampling = SamplingConfig(sampling.free_per_metre, sampling.hit_margin,
                                        sampling.no_return_length)
@@ -67,7 +75,66 @@ class MapUpdater:
         self.counts = counts
         self.timer = timer
         self._trained_at: list[np.ndarray] = []
+        self._fitted = hmap.is_fitted  # samples were given to the map (maybe still queued)
+        self._thread = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="map")
+                        if background else None)
+        self._queued: deque[Future] = deque()
 
+    # ---- the map and its thread ------------------------------------------------------------
+    @property
+    def hmap(self) -> HilbertMap:
+        """The map, once every queued update has run."""
+        self.sync()
+        return self._hmap
+
+    @hmap.setter
+    def hmap(self, value: HilbertMap) -> None:
+        self.sync()
+        self._hmap = value
+        self._fitted = value.is_fitted
+
+    def sync(self) -> None:
+        """Wait for all queued map work (time charged to ``map_wait``), then raise the
+        first error it met, if any."""
+        if not self._queued:
+            return
+        error: BaseException | None = None
+        with self.timer.stage(Stage.MAP_WAIT):
+            while self._queued:
+                exc = self._queued.popleft().exception()
+                error = error or exc
+        if error is not None:
+            raise error
+
+    def close(self) -> None:
+        """Finish the queued work and stop the map thread (the updater stays usable,
+        without it)."""
+        try:
+            self.sync()
+        finally:
+            if self._thread is not None:
+                self._thread.shutdown()
+                self._thread = None
+
+    def _run(self, stage: str, work: Callable[[HilbertMap], None]) -> None:
+        """``work(map)`` timed as ``stage``: queued on the map thread, or run now."""
+        if self._thread is None:
+            with self.timer.stage(stage):
+                work(self._hmap)
+            return
+        while self._queued and self._queued[0].done():
+            self._queued.popleft().result()  # raises the map thread's error here
+
+        def timed(hmap: HilbertMap) -> None:
+            t = time.perf_counter()
+            try:
+                work(hmap)
+            finally:
+                self.timer.add(stage, time.perf_counter() - t)
+
+        self._queued.append(self._thread.submit(timed, self._hmap))
+
+    # ---- updates ---------------------------------------------------------------------------
     def samples(self, scan: LaserScan) -> BeamSamples:
         """Training samples of a new keyframe's scan (laser frame; seeded stream)."""
         return sample_beams(scan, self.sampling, self.rng)
@@ -83,8 +150,9 @@ class MapUpdater:
         self._trained_at.append(pose)
         if not len(kf.samples):
             return
-        with self.timer.stage(Stage.MAPPING):
-            self.hmap.partial_fit(self._world_samples(k, pose), kf.samples.labels)
+        X, y = self._world_samples(k, pose), kf.samples.labels
+        self._fitted = True
+        self._run(Stage.MAPPING, lambda hmap: hmap.partial_fit(X, y))
 
     def on_closure(self) -> None:
         """After a loop closure: adapt with the configured passes (unless ``mode = none``)."""
@@ -97,11 +165,11 @@ class MapUpdater:
         they last trained the map, at their current poses, as Gaussian inputs (pose
         marginal + sensor noise) when ``distribution``, for ``passes`` SGD passes (warm
         start; the touched weights' learning-rate clocks are re-warmed). Returns the number
-        of keyframes re-presented."""
+        of keyframes re-presented (the SGD work may still be queued)."""
         c = self.cfg
         min_shift = c.min_shift if min_shift is None else min_shift
         distribution = c.distribution if distribution is None else distribution
-        if not self.keyframes or not self.hmap.is_fitted:
+        if not self.keyframes or not self._fitted:
             return 0
         with self.timer.stage(Stage.ADAPTATION):
             poses = self.poses()
@@ -113,7 +181,7 @@ class MapUpdater:
             if not moved:
                 return 0
             use_marginals = distribution and self.covariances is not None
-            covs_pose = (self.covariances()[moved] if use_marginals
+            covs_pose = (self.covariances(np.asarray(moved)) if use_marginals
                          else np.zeros((len(moved), 3, 3)))
             X, C, y = [], [], []
             for k, pc in zip(moved, covs_pose, strict=True):
@@ -129,25 +197,37 @@ class MapUpdater:
                 C, narrowed = cap_spread(C, c.max_sigma)
                 if narrowed:
                     self.counts[Count.ADAPTATION_INPUTS_NARROWED] += narrowed
-            phi = self.hmap.featurize(X, C if distribution else None)
-            self.hmap.rewarm(phi, c.rewarm_clock)
-            self.hmap.partial_fit_features(phi, y, np.ones(len(y)), passes=passes)
             self.counts[Count.ADAPTED_KEYFRAMES] += len(moved)
+
+        def present(hmap: HilbertMap) -> None:
+            phi = hmap.featurize(X, C if distribution else None)
+            hmap.rewarm(phi, c.rewarm_clock)
+            hmap.partial_fit_features(phi, y, np.ones(len(y)), passes=passes)
+
+        self._run(Stage.ADAPTATION, present)
         return len(moved)
 
     def finish(self, slam: bool) -> None:
         """End of log: with SLAM and ``final_map = "rebuild"``, retrain the map in one pass
-        over all keyframes at their final poses."""
+        over all keyframes at their final poses; then wait for the map thread."""
         if slam and self.cfg.final_map == "rebuild" and self.keyframes:
             self.rebuild()
+        self.close()
 
     def rebuild(self) -> None:
         """Retrain the map from scratch: one pass over all keyframes at their current poses
         (the baseline that loop-closure adaptation is measured against)."""
-        with self.timer.stage(Stage.MAPPING):
-            self.hmap.reset()
-            poses = self.poses()
-            for k, kf in enumerate(self.keyframes):
-                self._trained_at[k] = poses[k].copy()
-                if len(kf.samples):
-                    self.hmap.partial_fit(self._world_samples(k, poses[k]), kf.samples.labels)
+        poses = self.poses()
+        batches = []
+        for k, kf in enumerate(self.keyframes):
+            self._trained_at[k] = poses[k].copy()
+            if len(kf.samples):
+                batches.append((self._world_samples(k, poses[k]), kf.samples.labels))
+        self._fitted = bool(batches)
+
+        def retrain(hmap: HilbertMap) -> None:
+            hmap.reset()
+            for X, y in batches:
+                hmap.partial_fit(X, y)
+
+        self._run(Stage.MAPPING, retrain)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import signal
 import threading
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -83,6 +84,7 @@ class ReplayPipeline:
         """Every stage in order; returns the metrics written to ``metrics.json``. Raises
         ``ReplayInterrupted`` (stop signal), ``ReplayFailed`` or the input error after
         writing the partial outputs when the replay could not finish."""
+        self._started = time.perf_counter()
         with self._stop_on_signals():
             with self.timer.stage(Stage.IO):  # what no inner stage claims: reading, writing
                 self.prepare_outputs()
@@ -173,6 +175,12 @@ class ReplayPipeline:
         except Exception as exc:  # unexpected: keep it for after the outputs are written
             self.failure = exc
             self.stats.skipped[Skip.STOPPED_EARLY] += 1
+        try:  # the threads' queued work (and their error, when the loop had none)
+            self.system.close()
+        except Exception as exc:
+            if self.failure is None:
+                self.failure = exc
+                self.stats.skipped[Skip.STOPPED_EARLY] += 1
 
     def _unusable_scans(self) -> InputError | None:
         """The error for a log that gave no usable scan, or only one stamp; else None."""
@@ -204,11 +212,13 @@ class ReplayPipeline:
         self.metrics["odom_time_offset_s"] = self.offset
 
     def write_metrics(self) -> None:
-        """``metrics.json`` with the stage times (disjoint; their sum is the wall time),
-        and the manifest with the run's status."""
+        """``metrics.json`` with the stage times (disjoint within a thread; see
+        ``telemetry.MAP_THREAD``) and the wall time, and the manifest with the run's
+        status."""
         self.metrics["stage_s"] = self.timer.rounded()
+        self.metrics["map_thread"] = self.cfg.map.background
         self.metrics["map_train_s"] = round(self.timer.totals[Stage.MAPPING], 3)
-        self.metrics["wall_time_s"] = round(sum(self.timer.totals.values()), 3)
+        self.metrics["wall_time_s"] = round(time.perf_counter() - self._started, 3)
         status = "complete"
         if self.stopped_by:
             self.metrics.update(interrupted=True, stopped_by=self.stopped_by)

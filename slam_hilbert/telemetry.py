@@ -7,6 +7,7 @@ users agree on them.
 
 from __future__ import annotations
 
+import threading
 import time
 from collections import Counter
 from collections.abc import Iterator
@@ -24,6 +25,13 @@ class Stage:
     GRAPH = "graph"  # factor insertion, iSAM2 updates, marginals for the loop gate
     MAPPING = "mapping"  # online training and the final rebuild
     ADAPTATION = "adaptation"  # re-presenting moved keyframes after a closure
+    MAP_WAIT = "map_wait"  # waiting for the map thread (see ``MAP_THREAD``)
+
+
+# With the map trained on its own thread (``[map] background``), these stages run beside
+# the others: they are the map thread's busy time, and ``stage_s`` may add up to more than
+# the wall time.
+MAP_THREAD = (Stage.MAPPING, Stage.ADAPTATION)
 
 
 class Count:
@@ -73,6 +81,7 @@ class StageTimer:
     def __init__(self) -> None:
         self.totals: Counter = Counter()
         self._stack: list[list] = []  # [name, start, time taken by nested stages]
+        self._lock = threading.Lock()
 
     @contextmanager
     def stage(self, name: str) -> Iterator[None]:
@@ -83,13 +92,16 @@ class StageTimer:
         finally:
             self._stack.pop()
             elapsed = time.perf_counter() - frame[1]
-            self.totals[name] += elapsed - frame[2]
+            with self._lock:
+                self.totals[name] += elapsed - frame[2]
             if self._stack:
                 self._stack[-1][2] += elapsed
 
     def add(self, name: str, seconds: float) -> None:
-        """Charge ``seconds`` measured elsewhere to ``name`` (not nested in anything)."""
-        self.totals[name] += seconds
+        """Charge ``seconds`` measured elsewhere (another thread) to ``name``."""
+        with self._lock:
+            self.totals[name] += seconds
 
     def rounded(self, digits: int = 3) -> dict[str, float]:
-        return {k: round(v, digits) for k, v in self.totals.items()}
+        with self._lock:
+            return {k: round(v, digits) for k, v in self.totals.items()}

@@ -4,14 +4,16 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 from worlds import copy_log
 
 from slam_hilbert.config import RunConfig
 from slam_hilbert.evaluation import false_closures
+from slam_hilbert.hilbert_map import HilbertMap
 from slam_hilbert.io import index_log
 from slam_hilbert.metrics import relations_error
-from slam_hilbert.pipeline import run_replay
+from slam_hilbert.pipeline import ReplayFailed, run_replay
 from slam_hilbert.sim import SimConfig, simulate
 
 
@@ -85,3 +87,51 @@ def test_raw_public_logs_meet_the_relations_targets(shared_data, tmp_path, name,
     r = relations_error(times, poses, read_relations(shared_data / f"{name}.relations"))
     assert r["left_out"] == 0 and m["loop_closures"] > 50
     assert r["trans_mean_m"] <= target_m and r["rot_mean_deg"] <= 1.5
+
+
+def test_tracking_and_map_threads_give_the_serial_result(tmp_path):
+    """The second core changes when work runs, not what it computes: trajectory, closures
+    and every map weight equal the serial replay's; the threads' busy time is reported."""
+    log = tmp_path / "w.mcap"
+    simulate(log, SimConfig(seed=5, duration=60.0))
+    runs = {}
+    for background in (False, True):
+        cfg = RunConfig()
+        cfg.map.background = cfg.frontend.background = background
+        runs[background] = run_replay(log, tmp_path / str(background), cfg)
+    serial, threaded = runs[False], runs[True]
+    assert serial["loop_closures"] >= 1 and serial["slam_counts"]["tracked_scans"] > 100
+    assert threaded["slam_counts"] == serial["slam_counts"]
+    assert threaded["closures"] == serial["closures"]
+    for name in ("trajectory.tum", "keyframes.tum"):
+        assert (tmp_path / "True" / name).read_bytes() == (tmp_path / "False" / name).read_bytes()
+    a, b = (np.load(tmp_path / str(bg) / "map.npz") for bg in (False, True))
+    assert all(np.array_equal(a[k], b[k]) for k in a.files if k != "meta")
+    assert threaded["map_thread"] and threaded["stage_s"]["mapping"] > 0
+
+
+def test_an_error_on_the_map_thread_ends_the_replay_with_the_outputs_written(tmp_path,
+                                                                             monkeypatch):
+    """A fault injected into map training (the map thread's work) stops the replay like
+    an error of the main thread: ReplayFailed, partial outputs, the error in metrics."""
+    log = tmp_path / "w.mcap"
+    simulate(log, SimConfig(seed=6, duration=30.0))
+    calls = []
+
+    def failing_partial_fit(self, X, y, *args, **kwargs):
+        calls.append(len(X))
+        if len(calls) == 5:
+            raise FloatingPointError("weights overflowed")
+        return original(self, X, y, *args, **kwargs)
+
+    original = HilbertMap.partial_fit
+    monkeypatch.setattr(HilbertMap, "partial_fit", failing_partial_fit)
+    with pytest.raises(ReplayFailed, match="weights overflowed"):
+        run_replay(log, tmp_path / "run", RunConfig())
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    # raised at the next keyframe after the fifth one's training failed: the replay stops
+    # there, long before the log's end, and what was computed is written
+    assert "FloatingPointError" in metrics["error"] and metrics["keyframes"] >= 5
+    assert metrics["skipped"]["stopped_early"] == 1
+    assert metrics["scans"] < len(index_log(log).ground_truth_times) / 2
+    assert (tmp_path / "run" / "trajectory.tum").exists()

@@ -3,7 +3,9 @@ maps and scan matching, turned into odometry / scan-match factors of the pose gr
 
 from __future__ import annotations
 
+import time
 from collections import Counter
+from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
 
@@ -36,6 +38,8 @@ class FrontEnd:
         self.counts = counts
         self.timer = timer
         self._local: tuple[tuple[int, int], PointMap | None] | None = None
+        self._thread = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="tracking")
+                        if cfg.background else None)
 
     def is_keyframe(self, rec: ScanRecord) -> bool:
         """Whether ``rec`` moved, turned or waited enough since the last keyframe."""
@@ -47,21 +51,47 @@ class FrontEnd:
         return bool(np.hypot(d[0], d[1]) >= kc.distance or abs(d[2]) >= kc.rotation
                     or rec.scan.stamp - last.stamp >= kc.interval)
 
-    def track(self, rec: ScanRecord, k: int, delta: np.ndarray) -> np.ndarray:
+    def track(self, rec: ScanRecord, k: int, delta: np.ndarray) -> np.ndarray | Future:
         """Pose of a scan between keyframes relative to keyframe ``k``: matched against the
         local map (the same ICP + search as keyframes) when the match converges on more
-        than ``match_min_inliers`` of the scan, else the odometry increment ``delta``."""
+        than ``match_min_inliers`` of the scan, else the odometry increment ``delta``.
+
+        With ``background`` the match runs on the tracking thread and a future of the
+        pose is returned (nothing later depends on it but the trajectory); inputs are
+        fixed here, so the result is the same."""
         with self.timer.stage(Stage.TRACKING):
             target = self.local_map(k)
             pts = transform_points(rec.mount, rec.scan.endpoints())
-            if target is not None and len(pts) >= MIN_MATCH_POINTS:
-                kp = self.graph.pose(k)
-                res = self._match(pts, target, compose(kp, delta), TRACKING_MAX_DISTANCE,
-                                  Count.TRACKING_SEARCHES)
-                if res.converged and res.inlier_fraction > self.cfg.match_min_inliers:
-                    delta = between(kp, res.pose)
-                    self.counts[Count.TRACKED_SCANS] += 1
+            if target is None or len(pts) < MIN_MATCH_POINTS:
+                return delta
+            kp = self.graph.pose(k)
+            if self._thread is None:
+                return self._track(pts, target, kp, delta, self.counts)
+        return self._thread.submit(self._timed_track, pts, target, kp, delta)
+
+    def _timed_track(self, pts: np.ndarray, target: PointMap, kp: np.ndarray,
+                     delta: np.ndarray) -> tuple[np.ndarray, Counter]:
+        t = time.perf_counter()
+        counts: Counter = Counter()
+        try:
+            return self._track(pts, target, kp, delta, counts), counts
+        finally:
+            self.timer.add(Stage.TRACKING, time.perf_counter() - t)
+
+    def _track(self, pts: np.ndarray, target: PointMap, kp: np.ndarray, delta: np.ndarray,
+               counts: Counter) -> np.ndarray:
+        res = self._match(pts, target, compose(kp, delta), TRACKING_MAX_DISTANCE,
+                          Count.TRACKING_SEARCHES, counts)
+        if res.converged and res.inlier_fraction > self.cfg.match_min_inliers:
+            counts[Count.TRACKED_SCANS] += 1
+            return between(kp, res.pose)
         return delta
+
+    def close(self) -> None:
+        """Stop the tracking thread (after its queued matches)."""
+        if self._thread is not None:
+            self._thread.shutdown()
+            self._thread = None
 
     def local_map(self, last: int) -> PointMap | None:
         """The returns of keyframes ``last - local_window + 1 … last`` at their current
@@ -79,7 +109,7 @@ class FrontEnd:
                     and res.rms <= self.cfg.good_fit_rms)
 
     def _match(self, points: np.ndarray, target: PointMap, guess: np.ndarray,
-               max_distance: float, counter: str) -> MatchResult:
+               max_distance: float, counter: str, counts: Counter) -> MatchResult:
         """ICP from the odometry guess; when the fit is poor (odometry priors can be
         degrees off in fast turns, or slip), a coarse correlative search then ICP again,
         keeping whichever fit explains more of the scan."""
@@ -89,7 +119,7 @@ class FrontEnd:
             start, _ = correlative_match(points, target.points, guess, s.search_xy,
                                          s.search_theta, coarse=0.05, fine=None)
             alt = icp(points, target, start, max_distance=max_distance)
-            self.counts[counter] += 1
+            counts[counter] += 1
             if alt.converged and (alt.inlier_fraction, -alt.rms) > (res.inlier_fraction,
                                                                     -res.rms):
                 res = alt
@@ -141,6 +171,6 @@ class FrontEnd:
             local = self.local_map(k - 1)
             if local is not None and len(kf.points) >= MIN_MATCH_POINTS:
                 return self._match(kf.points, local, guess, self.cfg.icp_max_distance,
-                                   Count.KEYFRAME_SEARCHES)
+                                   Count.KEYFRAME_SEARCHES, self.counts)
         self.counts[Count.TOO_FEW_POINTS] += 1
         return None

@@ -21,10 +21,6 @@ def _pose(p: np.ndarray) -> gtsam.Pose2:
     return gtsam.Pose2(float(p[0]), float(p[1]), float(p[2]))
 
 
-def _vec(p: gtsam.Pose2) -> np.ndarray:
-    return np.array([p.x(), p.y(), p.theta()])
-
-
 def gaussian(cov: np.ndarray) -> gtsam.noiseModel.Base:
     """A Gaussian noise model from a (symmetrised, regularised) 3x3 covariance."""
     c = 0.5 * (np.asarray(cov, float) + np.asarray(cov, float).T) + 1e-12 * np.eye(3)
@@ -102,8 +98,8 @@ class PoseGraph:
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         est = self.isam.calculateEstimate()
-        n = est.size()
-        self._estimate = np.array([_vec(est.atPose2(k)) for k in range(n)]).reshape(-1, 3)
+        # keys are the keyframe indices 0 … n−1, so key order is keyframe order
+        self._estimate = np.asarray(gtsam.utilities.extractPose2(est)).reshape(-1, 3)
         self._marginals.clear()
         self.revision += 1
 

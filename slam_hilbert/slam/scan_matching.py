@@ -8,13 +8,22 @@ are returned in the body frame of the estimated pose, GTSAM's Pose2 tangent conv
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy.ndimage import distance_transform_edt
 from scipy.spatial import cKDTree
 
-from .._jit import HAVE_NUMBA, jit
+from .._jit import HAVE_NUMBA
 from ..geometry import transform_points
+from .matching_kernels import (
+    cell_index,
+    icp_loop,
+    knn_normals,
+    likelihood_grid,
+    match_covariance,
+    window_scores,
+)
 
 
 @dataclass
@@ -28,36 +37,77 @@ class MatchResult:
     iterations: int
 
 
-class PointMap:
-    """Target points with unit normals (PCA of ``k`` neighbours) and a KD-tree."""
+INDEX_CELL = 0.1  # m: cell of the compiled matcher's neighbour index
 
-    def __init__(self, points: np.ndarray, k: int = 6) -> None:
-        self.points = np.asarray(points, dtype=np.float64)
-        self.tree = cKDTree(self.points)
+
+class PointMap:
+    """Target points with unit normals (PCA of ``k`` neighbours) and a neighbour index.
+
+    ``compiled`` (default: numba is installed) builds a cell index and runs the compiled
+    ICP; otherwise a KD-tree and the NumPy iteration (the reference path) are used. Both
+    give the same normals (up to sign, which ICP does not see) and the same matches.
+    """
+
+    def __init__(self, points: np.ndarray, k: int = 6, compiled: bool | None = None) -> None:
+        self.points = np.ascontiguousarray(points, dtype=np.float64)
+        if not len(self.points):
+            raise ValueError("a point map needs at least one point")
+        self.compiled = HAVE_NUMBA if compiled is None else compiled
         k = min(k, len(self.points))
-        _, nb = self.tree.query(self.points, k=k)
-        nbp = self.points[np.atleast_2d(nb.T).T] if k > 1 else self.points[:, None, :]
-        c = nbp - nbp.mean(axis=1, keepdims=True)
-        cov = np.einsum("nki,nkj->nij", c, c)
-        evals, evecs = np.linalg.eigh(cov)
-        self.normals = evecs[:, :, 0]  # smallest eigenvalue: across the local line
-        self.planarity = evals[:, 0] / np.maximum(evals[:, 1], 1e-12)
+        if self.compiled:
+            order, start, origin, cell, nx, ny = cell_index(self.points, INDEX_CELL)
+            self.sorted_points = self.points[order]
+            self.index = (start, origin, cell, nx, ny)
+            self.sorted_normals = knn_normals(self.sorted_points, start, origin, cell, nx,
+                                              ny, k)
+            self.normals = np.empty_like(self.sorted_normals)
+            self.normals[order] = self.sorted_normals
+        else:
+            _, nb = self.tree.query(self.points, k=k)
+            nbp = self.points[np.atleast_2d(nb.T).T] if k > 1 else self.points[:, None, :]
+            c = nbp - nbp.mean(axis=1, keepdims=True)
+            _, evecs = np.linalg.eigh(np.einsum("nki,nkj->nij", c, c))
+            self.normals = evecs[:, :, 0]  # smallest eigenvalue: across the local line
+
+    @cached_property
+    def tree(self) -> cKDTree:
+        return cKDTree(self.points)
 
 
 def icp(source: np.ndarray, target: PointMap, init: np.ndarray, max_iterations: int = 40,
         max_distance: float = 0.5, min_distance: float = 0.1, tol: float = 1e-4,
         min_points: int = 20, sigma_floor: float = 0.01, weak_sigma: float = 0.5,
-        ) -> MatchResult:
+        compiled: bool | None = None) -> MatchResult:
     """Point-to-line ICP of ``source`` points (source frame) against ``target``.
 
     Correspondences farther than the gate (shrinking from ``max_distance`` to
-    ``min_distance``) are rejected. The covariance is σ²(JᵀJ)⁻¹ with σ² the residual
-    variance (at least ``sigma_floor``²), regularised so that unconstrained directions
-    get a standard deviation of about ``weak_sigma``, rotated into the body frame; a
-    match whose information matrix is ill-conditioned (corridors) is flagged
-    ``degenerate``.
+    ``min_distance``) are rejected, then residuals beyond three robust standard
+    deviations. The covariance is σ²(JᵀJ)⁻¹ with σ² the residual variance (at least
+    ``sigma_floor``²), regularised so that unconstrained directions get a standard
+    deviation of about ``weak_sigma``, rotated into the body frame; a match whose
+    information matrix is ill-conditioned (corridors) is flagged ``degenerate``.
+    ``compiled`` defaults to the target's path.
     """
-    pose = np.array(init, dtype=np.float64)
+    compiled = target.compiled if compiled is None else compiled
+    init = np.array(init, dtype=np.float64)
+    if compiled:
+        start, origin, cell, nx, ny = target.index
+        pose, H, rms, frac, it, converged = icp_loop(
+            np.ascontiguousarray(source, dtype=np.float64), target.sorted_points,
+            target.sorted_normals, start, origin, cell, nx, ny, init, max_iterations,
+            max_distance, min_distance, tol, min_points)
+    else:
+        pose, H, rms, frac, it, converged = _icp_iterations(
+            source, target, init, max_iterations, max_distance, min_distance, tol,
+            min_points)
+    return _match_result(pose, H, float(rms), float(frac), int(it), bool(converged),
+                         sigma_floor, weak_sigma)
+
+
+def _icp_iterations(source: np.ndarray, target: PointMap, pose: np.ndarray,
+                    max_iterations: int, max_distance: float, min_distance: float,
+                    tol: float, min_points: int) -> tuple:
+    """The ICP iterations in NumPy with a KD-tree (the reference for ``icp_loop``)."""
     gate = max_distance
     H = np.eye(3)
     rms, frac, it, converged = np.inf, 0.0, 0, False
@@ -91,34 +141,48 @@ def icp(source: np.ndarray, target: PointMap, init: np.ndarray, max_iterations: 
             break
     else:
         converged = bool(step < 10 * tol)  # settled to within a tenth of a millimetre
+    return pose, H, rms, frac, it, converged
+
+
+def _match_result(pose: np.ndarray, H: np.ndarray, rms: float, frac: float, it: int,
+                  converged: bool, sigma_floor: float, weak_sigma: float) -> MatchResult:
+    """The match with its body-frame covariance and degeneracy flag (see ``icp``)."""
     if not np.isfinite(rms):
         return MatchResult(pose, np.diag([1.0, 1.0, 0.1]), np.inf, 0.0, True, False, it)
-    sigma2 = max(rms**2, sigma_floor**2)
-    evals = np.linalg.eigvalsh(H)
-    degenerate = bool(evals[0] < 1e-3 * evals[-1] or evals[0] < 5.0)
-    # σ²(H + σ²/s²·I)⁻¹: directions the scene does not constrain (along a corridor) get a
-    # variance of about s² = (weak_sigma)², so odometry decides them in the graph
-    cov_world = sigma2 * np.linalg.inv(H + (sigma2 / weak_sigma**2) * np.eye(3))
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    A = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # world increment -> body
-    cov = A @ cov_world @ A.T
+    cov, degenerate = match_covariance(np.ascontiguousarray(H), pose[2], rms, sigma_floor,
+                                       weak_sigma)
+    pose = pose.copy()
     pose[2] = (pose[2] + np.pi) % (2 * np.pi) - np.pi
-    return MatchResult(pose, 0.5 * (cov + cov.T), rms, frac, degenerate, converged, it)
+    return MatchResult(pose, cov, rms, frac, bool(degenerate), converged, it)
 
 
 class LikelihoodGrid:
-    """A smoothed occupancy likelihood of target points for correlative matching."""
+    """A smoothed occupancy likelihood of target points for correlative matching: at each
+    cell exp(−d²/2σ²) with d the distance to the nearest cell holding a target point.
+
+    Compiled, the Gaussian is stamped around the occupied cells out to ``TRUNCATE`` σ
+    (below 1e-6 beyond); the reference path takes the exact distance transform.
+    """
+
+    TRUNCATE = 5.3
 
     def __init__(self, points: np.ndarray, resolution: float, sigma: float,
-                 margin: float) -> None:
+                 margin: float, compiled: bool | None = None) -> None:
         self.res = resolution
         self.origin = points.min(0) - margin
         size = np.ceil((points.max(0) + margin - self.origin) / resolution).astype(int) + 1
-        occ = np.ones(tuple(size), bool)
-        cells = np.floor((points - self.origin) / resolution).astype(int)
-        occ[cells[:, 0], cells[:, 1]] = False
-        dist = distance_transform_edt(occ) * resolution
-        self.grid = np.exp(-0.5 * (dist / sigma) ** 2)
+        cells = np.floor((points - self.origin) / resolution).astype(np.int64)
+        if HAVE_NUMBA if compiled is None else compiled:
+            radius = int(np.ceil(self.TRUNCATE * sigma / resolution))
+            d = np.hypot(*np.meshgrid(np.arange(radius + 1.0), np.arange(radius + 1.0),
+                                      indexing="ij")) * resolution
+            self.grid = likelihood_grid(cells, int(size[0]), int(size[1]), radius,
+                                        np.exp(-0.5 * (d / sigma) ** 2))
+        else:
+            occ = np.ones(tuple(size), bool)
+            occ[cells[:, 0], cells[:, 1]] = False
+            dist = distance_transform_edt(occ) * resolution
+            self.grid = np.exp(-0.5 * (dist / sigma) ** 2)
 
     def score(self, pts: np.ndarray) -> np.ndarray:
         """Mean likelihood of point sets ``(..., N, 2)``; zero outside the grid."""
@@ -127,27 +191,21 @@ class LikelihoodGrid:
         c = np.where(inside[..., None], c, 0)
         return np.where(inside, self.grid[c[..., 0], c[..., 1]], 0.0).mean(-1)
 
-    def score_offsets(self, pts: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-        """Scores of the point set ``pts`` (N, 2) shifted by each of ``offsets`` (T, 2)."""
+    def window_scores(self, pts: np.ndarray, base: np.ndarray, n: int) -> np.ndarray:
+        """Scores ``(R, n·n)`` of point sets ``pts`` (R, N, 2) shifted by ``base`` plus
+        ``(a, b)`` cells, a, b in 0 … n−1 (row a·n + b): one cell steps of the search."""
         if HAVE_NUMBA:
-            return _offset_scores(self.grid, self.origin, self.res, pts, offsets)
-        return self.score(pts[None, :, :] + offsets[:, None, :])
+            return window_scores(self.grid, self.origin, self.res, pts, base, n)
+        steps = base + self.res * np.stack(np.meshgrid(np.arange(n), np.arange(n),
+                                                       indexing="ij"), -1).reshape(-1, 2)
+        return self.score(pts[:, None, :, :] + steps[None, :, None, :])
 
 
-@jit
-def _offset_scores(grid, origin, res, pts, offsets):  # pragma: no cover - compiled
-    nx, ny = grid.shape
-    out = np.zeros(offsets.shape[0])
-    n = pts.shape[0]
-    for t in range(offsets.shape[0]):
-        acc = 0.0
-        for i in range(n):
-            cx = int(np.floor((pts[i, 0] + offsets[t, 0] - origin[0]) / res))
-            cy = int(np.floor((pts[i, 1] + offsets[t, 1] - origin[1]) / res))
-            if 0 <= cx < nx and 0 <= cy < ny:
-                acc += grid[cx, cy]
-        out[t] = acc / n
-    return out
+def _rotated(source: np.ndarray, thetas: np.ndarray) -> np.ndarray:
+    """``source`` (N, 2) rotated by each of ``thetas`` (R,): (R, N, 2)."""
+    c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
+    x, y = source[:, 0], source[:, 1]
+    return np.stack([c * x - s * y, s * x + c * y], axis=-1)
 
 
 def correlative_match(source: np.ndarray, target_points: np.ndarray, center: np.ndarray,
@@ -168,27 +226,22 @@ def correlative_match(source: np.ndarray, target_points: np.ndarray, center: np.
     dth = float(np.clip(coarse / max(radius, 1.0), np.radians(0.5), np.radians(2.0)))
     ths = center[2] + np.arange(-theta_window, theta_window + 1e-12, dth)
     offs = np.arange(-xy_window, xy_window + 1e-12, coarse)
-    T = np.stack(np.meshgrid(offs, offs, indexing="ij"), -1).reshape(-1, 2)
-    cands = []
-    for th in ths:
-        c, s = np.cos(th), np.sin(th)
-        rot = source @ np.array([[c, s], [-s, c]])
-        sc = coarse_grid.score_offsets(rot, center[:2] + T)
-        i = int(np.argmax(sc))
-        cands.append((sc[i], th, T[i]))
+    n = len(offs)
+    scores = coarse_grid.window_scores(_rotated(source, ths), center[:2] + offs[0], n)
+    top = scores.argmax(1)
+    cands = [(scores[r, i], ths[r], offs[[i // n, i % n]]) for r, i in enumerate(top)]
     cands.sort(key=lambda x: -x[0])
     if fine is None:
         sc, th, t = cands[0]
         return np.array([center[0] + t[0], center[1] + t[1], th]), float(sc)
     fine_grid = LikelihoodGrid(target_points, fine, 1.5 * fine, xy_window + 0.5)
+    fo = np.arange(-coarse, coarse + 1e-12, fine)
+    nf = len(fo)
     for _, th0, t0 in cands[:5]:
-        fo = np.arange(-coarse, coarse + 1e-12, fine)
-        Tf = np.stack(np.meshgrid(fo, fo, indexing="ij"), -1).reshape(-1, 2) + t0
-        for th in th0 + np.arange(-dth, dth + 1e-12, dth / 4):
-            c, s = np.cos(th), np.sin(th)
-            rot = source @ np.array([[c, s], [-s, c]])
-            sc = fine_grid.score_offsets(rot, center[:2] + Tf)
-            i = int(np.argmax(sc))
-            if sc[i] > best[1]:
-                best = (np.array([center[0] + Tf[i, 0], center[1] + Tf[i, 1], th]), float(sc[i]))
+        fths = th0 + np.arange(-dth, dth + 1e-12, dth / 4)
+        scores = fine_grid.window_scores(_rotated(source, fths), center[:2] + t0 + fo[0], nf)
+        r, i = np.unravel_index(int(scores.argmax()), scores.shape)
+        if scores[r, i] > best[1]:
+            t = t0 + fo[[i // nf, i % nf]]
+            best = (np.array([center[0] + t[0], center[1] + t[1], fths[r]]), float(scores[r, i]))
     return best

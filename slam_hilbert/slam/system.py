@@ -9,7 +9,8 @@ marginal covariance (``keyframe_poses`` / ``keyframe_covariances``).
 
 from __future__ import annotations
 
-from collections import Counter
+from collections import Counter, deque
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -24,6 +25,8 @@ from .frontend import FrontEnd
 from .keyframes import Keyframe
 from .loop_closure import LoopCloser, LoopClosure
 from .pose_graph import PoseGraph
+
+MAX_QUEUED_TRACKS = 64  # tracked scans waiting for the tracking thread at most
 
 
 @dataclass
@@ -43,6 +46,7 @@ class SlamSystem:
         self.counts: Counter = Counter()
         self.keyframes: list[Keyframe] = []
         self.scan_track: list[tuple[float, int, np.ndarray]] = []  # stamp, keyframe, delta
+        self._tracking: deque[int] = deque()  # scan_track rows whose delta is a future
         self._given: list[np.ndarray] = []
         slam = cfg.poses == "slam"
         self.graph = PoseGraph.from_config(cfg.graph) if slam else None
@@ -53,7 +57,7 @@ class SlamSystem:
         self.mapper = MapUpdater(hmap, cfg.sampling, cfg.adaptation, cfg.map.seed,
                                  self.keyframes, self.keyframe_poses,
                                  self.keyframe_covariances if slam else None, self.counts,
-                                 self.timer)
+                                 self.timer, background=cfg.map.background)
 
     @property
     def hmap(self) -> HilbertMap:
@@ -74,14 +78,17 @@ class SlamSystem:
             return np.asarray(self._given).reshape(-1, 3)
         return self.graph.poses()
 
-    def keyframe_covariances(self) -> np.ndarray:
-        """Marginal covariances ``(K, 3, 3)``, body frame (zeros with given poses)."""
+    def keyframe_covariances(self, keys: np.ndarray | None = None) -> np.ndarray:
+        """Marginal covariances ``(K, 3, 3)`` of keyframes ``keys`` (default all), body
+        frame (zeros with given poses)."""
         if self.graph is None:
-            return np.zeros((len(self.keyframes), 3, 3))
-        return self.graph.marginals()
+            return np.zeros((len(self.keyframes) if keys is None else len(keys), 3, 3))
+        return self.graph.marginals(keys)
 
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
-        """Every scan's pose: its keyframe's current pose ⊕ the odometry since it."""
+        """Every scan's pose: its keyframe's current pose ⊕ the tracked (or odometry)
+        increment since it."""
+        self._collect_tracks(0)
         if not self.scan_track:
             return np.empty(0), np.empty((0, 3))
         kp = self.keyframe_poses()
@@ -99,7 +106,10 @@ class SlamSystem:
             delta = between(self.keyframes[last].odom_pose, rec.odom_pose)
             if self.graph is not None and self.cfg.frontend.track_scans:
                 delta = self.frontend.track(rec, last, delta)
+                if isinstance(delta, Future):
+                    self._tracking.append(len(self.scan_track))
             self.scan_track.append((rec.scan.stamp, last, delta))
+            self._collect_tracks(MAX_QUEUED_TRACKS)
             return StepResult(None)
         k = len(self.keyframes)
         pts = transform_points(rec.mount, rec.scan.endpoints())
@@ -127,6 +137,28 @@ class SlamSystem:
         with self.timer.stage(Stage.GRAPH):
             return self.loop_closer.search(k)
 
+    def _collect_tracks(self, keep: int) -> None:
+        """Store the finished background matches in order, waiting for the oldest while
+        more than ``keep`` are queued (each holds its local map); raises their error."""
+        while self._tracking and (len(self._tracking) > keep
+                                  or self.scan_track[self._tracking[0]][2].done()):
+            row = self._tracking.popleft()
+            stamp, k, future = self.scan_track[row]
+            with self.timer.stage(Stage.TRACKING):
+                delta, counts = future.result()
+            self.counts.update(counts)
+            self.scan_track[row] = (stamp, k, delta)
+
     def finish(self) -> None:
-        """End of log (see ``MapUpdater.finish``)."""
+        """End of log (see ``MapUpdater.finish``); then ``close``."""
         self.mapper.finish(slam=self.graph is not None)
+        self.close()
+
+    def close(self) -> None:
+        """Wait for the tracking and map threads and stop them; raises the first error
+        either met (the system's state stays readable)."""
+        try:
+            self._collect_tracks(0)
+        finally:
+            self.frontend.close()
+            self.mapper.close()

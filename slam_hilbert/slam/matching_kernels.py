@@ -1,0 +1,311 @@
+"""Compiled loops of the 2D scan matcher: a cell index over target points, nearest and
+k-nearest neighbours through it, the whole point-to-line ICP iteration, and the smoothed
+likelihood grid of the correlative search.
+
+Each kernel does in one call what ``scan_matching`` does with NumPy and a KD-tree per
+iteration, with the same rules and the same result up to rounding (tested to 1e-9 against
+that reference path, which is also what runs without numba). Cell indices store the
+points sorted by cell (``order``) with ``start[c] … start[c + 1]`` the rows of cell c,
+cells numbered ``ix * ny + iy`` from ``origin`` at ``cell`` metres.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .._jit import jit
+
+MAX_CELLS = 1 << 18  # cell index size cap: wider extents get coarser cells
+
+
+def cell_index(points: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                         float, int, int]:
+    """Sort ``points`` (N, 2) by cell: returns (order, start, origin, cell, nx, ny).
+
+    The cell grows (never shrinks) until the bounding box needs at most ``MAX_CELLS``
+    cells, so a long-range scan's map stays a few megabytes.
+    """
+    lo = points.min(0)
+    extent = points.max(0) - lo
+    while np.prod(np.floor(extent / cell) + 1) > MAX_CELLS:
+        cell *= 2.0
+    nx, ny = (np.floor(extent / cell).astype(np.int64) + 1).tolist()
+    ij = np.minimum(np.floor((points - lo) / cell).astype(np.int64), [nx - 1, ny - 1])
+    key = ij[:, 0] * ny + ij[:, 1]
+    order = np.argsort(key, kind="stable")
+    start = np.zeros(nx * ny + 1, dtype=np.int64)
+    np.cumsum(np.bincount(key, minlength=nx * ny), out=start[1:])
+    return order, start, lo.astype(np.float64), float(cell), int(nx), int(ny)
+
+
+@jit
+def _nearest(x, y, pts, start, origin, cell, nx, ny, gate2):  # pragma: no cover - compiled
+    """Row of the nearest sorted point to (x, y) closer than sqrt(gate2), or -1.
+
+    Rings of cells around the query's cell are visited outwards and the search stops when
+    the next ring cannot hold anything closer than the best so far (or the gate)."""
+    fx = (x - origin[0]) / cell
+    fy = (y - origin[1]) / cell
+    cx = int(np.floor(fx))
+    cy = int(np.floor(fy))
+    rmax = int(np.ceil(np.sqrt(gate2) / cell)) + 1
+    best, best_d2 = -1, gate2
+    for ring in range(rmax + 1):
+        bound = (ring - 1) * cell
+        if ring > 0 and bound > 0.0 and bound * bound >= best_d2:
+            break
+        for ix in range(max(cx - ring, 0), min(cx + ring, nx - 1) + 1):
+            step = 1 if (ix == cx - ring or ix == cx + ring) else 2 * ring
+            iy = cy - ring
+            while iy <= cy + ring:
+                if 0 <= iy < ny:
+                    c = ix * ny + iy
+                    for row in range(start[c], start[c + 1]):
+                        dx = pts[row, 0] - x
+                        dy = pts[row, 1] - y
+                        d2 = dx * dx + dy * dy
+                        if d2 < best_d2:
+                            best_d2 = d2
+                            best = row
+                iy += step
+    return best
+
+
+@jit
+def knn_normals(pts, start, origin, cell, nx, ny, k):  # pragma: no cover - compiled
+    """Unit normal (eigenvector of the smallest eigenvalue of the scatter of the ``k``
+    nearest sorted points, the point itself included) of every sorted point, (N, 2)."""
+    n = pts.shape[0]
+    normals = np.empty((n, 2))
+    bd = np.empty(k)
+    bi = np.empty(k, dtype=np.int64)
+    for p in range(n):
+        x, y = pts[p, 0], pts[p, 1]
+        for j in range(k):
+            bd[j] = np.inf
+            bi[j] = -1
+        cx = int(np.floor((x - origin[0]) / cell))
+        cy = int(np.floor((y - origin[1]) / cell))
+        rmax = max(nx, ny)
+        for ring in range(rmax + 1):
+            bound = (ring - 1) * cell
+            if ring > 0 and bound > 0.0 and bound * bound >= bd[k - 1]:
+                break
+            for ix in range(max(cx - ring, 0), min(cx + ring, nx - 1) + 1):
+                step = 1 if (ix == cx - ring or ix == cx + ring) else 2 * ring
+                iy = cy - ring
+                while iy <= cy + ring:
+                    if 0 <= iy < ny:
+                        c = ix * ny + iy
+                        for row in range(start[c], start[c + 1]):
+                            dx = pts[row, 0] - x
+                            dy = pts[row, 1] - y
+                            d2 = dx * dx + dy * dy
+                            if d2 < bd[k - 1]:  # insert, keeping bd sorted
+                                j = k - 1
+                                while j > 0 and bd[j - 1] > d2:
+                                    bd[j] = bd[j - 1]
+                                    bi[j] = bi[j - 1]
+                                    j -= 1
+                                bd[j] = d2
+                                bi[j] = row
+                    iy += step
+        mx, my, m = 0.0, 0.0, 0
+        for j in range(k):
+            if bi[j] >= 0:
+                mx += pts[bi[j], 0]
+                my += pts[bi[j], 1]
+                m += 1
+        mx /= m
+        my /= m
+        a, b, c2 = 0.0, 0.0, 0.0
+        for j in range(k):
+            if bi[j] >= 0:
+                dx = pts[bi[j], 0] - mx
+                dy = pts[bi[j], 1] - my
+                a += dx * dx
+                b += dx * dy
+                c2 += dy * dy
+        normals[p, 0], normals[p, 1] = _smallest_eigenvector(a, b, c2)
+    return normals
+
+
+@jit
+def _smallest_eigenvector(a, b, c):  # pragma: no cover - compiled
+    """Unit eigenvector of the smaller eigenvalue of [[a, b], [b, c]]."""
+    if b == 0.0:
+        return (1.0, 0.0) if a <= c else (0.0, 1.0)
+    half = 0.5 * (a - c)
+    lam = 0.5 * (a + c) - np.sqrt(half * half + b * b)
+    ux, uy = b, lam - a  # (H - λI) v = 0 from the first row, or from the second:
+    vx, vy = lam - c, b
+    if ux * ux + uy * uy >= vx * vx + vy * vy:
+        norm = np.sqrt(ux * ux + uy * uy)
+        return ux / norm, uy / norm
+    norm = np.sqrt(vx * vx + vy * vy)
+    return vx / norm, vy / norm
+
+
+@jit
+def _solve3(A, b):  # pragma: no cover - compiled
+    """x with A x = b for a 3×3 system (Gaussian elimination, partial pivoting, as LAPACK's
+    gesv); ok is False for a singular matrix."""
+    M = A.copy()
+    x = b.copy()
+    for col in range(3):
+        piv = col
+        for r in range(col + 1, 3):
+            if abs(M[r, col]) > abs(M[piv, col]):
+                piv = r
+        if M[piv, col] == 0.0:
+            return x, False
+        if piv != col:
+            for cc in range(3):
+                M[col, cc], M[piv, cc] = M[piv, cc], M[col, cc]
+            x[col], x[piv] = x[piv], x[col]
+        for r in range(col + 1, 3):
+            f = M[r, col] / M[col, col]
+            for cc in range(col, 3):
+                M[r, cc] -= f * M[col, cc]
+            x[r] -= f * x[col]
+    for r in range(2, -1, -1):
+        acc = x[r]
+        for cc in range(r + 1, 3):
+            acc -= M[r, cc] * x[cc]
+        x[r] = acc / M[r, r]
+    return x, True
+
+
+@jit
+def icp_loop(source, pts, normals, start, origin, cell, nx, ny, init, max_iterations,
+             max_distance, min_distance, tol, min_points):  # pragma: no cover - compiled
+    """The ICP iterations of ``scan_matching.icp`` on sorted target points: returns
+    (pose, H, rms, inlier fraction, iterations, converged)."""
+    n = source.shape[0]
+    pose = init.copy()
+    gate = max_distance
+    H = np.eye(3)
+    rms, frac, it, converged = np.inf, 0.0, 0, False
+    step = np.inf
+    px = np.empty(n)
+    py = np.empty(n)
+    r = np.empty(n)
+    match = np.empty(n, dtype=np.int64)
+    ran_out = True
+    for it in range(1, max_iterations + 1):  # noqa: B007 - reported below
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        m = 0
+        gate2 = gate * gate
+        for i in range(n):
+            x = pose[0] + c * source[i, 0] - s * source[i, 1]
+            y = pose[1] + s * source[i, 0] + c * source[i, 1]
+            row = _nearest(x, y, pts, start, origin, cell, nx, ny, gate2)
+            if row >= 0:
+                px[m], py[m], match[m] = x, y, row
+                r[m] = (x - pts[row, 0]) * normals[row, 0] + (y - pts[row, 1]) * normals[row, 1]
+                m += 1
+        if m < min_points:
+            ran_out = False
+            break
+        med = np.median(np.abs(r[:m]))
+        limit = max(3.0 * 1.4826 * med, 0.02)
+        Hn = np.zeros((3, 3))
+        g = np.zeros(3)
+        kept, sq = 0, 0.0
+        for i in range(m):
+            if abs(r[i]) > limit:
+                continue
+            nxr, nyr = normals[match[i], 0], normals[match[i], 1]
+            j2 = nyr * (px[i] - pose[0]) - nxr * (py[i] - pose[1])
+            J0, J1 = nxr, nyr
+            Hn[0, 0] += J0 * J0
+            Hn[0, 1] += J0 * J1
+            Hn[0, 2] += J0 * j2
+            Hn[1, 1] += J1 * J1
+            Hn[1, 2] += J1 * j2
+            Hn[2, 2] += j2 * j2
+            g[0] += J0 * r[i]
+            g[1] += J1 * r[i]
+            g[2] += j2 * r[i]
+            sq += r[i] * r[i]
+            kept += 1
+        if kept < min_points:
+            ran_out = False
+            break
+        Hn[1, 0], Hn[2, 0], Hn[2, 1] = Hn[0, 1], Hn[0, 2], Hn[1, 2]
+        H = Hn
+        A = Hn.copy()
+        for d in range(3):
+            A[d, d] += 1e-9
+        delta, ok = _solve3(A, -g)
+        if not ok:
+            ran_out = False
+            break
+        pose = pose + delta
+        rms = np.sqrt(sq / kept)
+        frac = kept / n
+        gate = max(min_distance, 0.7 * gate)
+        step = max(abs(delta[0]), abs(delta[1]), abs(delta[2]))
+        if step < tol and gate <= min_distance:
+            converged = True
+            ran_out = False
+            break
+    if ran_out:
+        converged = step < 10 * tol
+    return pose, H, rms, frac, it, converged
+
+
+@jit
+def match_covariance(H, theta, rms, sigma_floor, weak_sigma):  # pragma: no cover - compiled
+    """Body-frame covariance of an ICP pose at heading ``theta`` from its information
+    ``H`` = JᵀJ and residual ``rms``, and whether the match is degenerate (see ``icp``)."""
+    sigma2 = max(rms * rms, sigma_floor * sigma_floor)
+    evals = np.linalg.eigvalsh(H)
+    degenerate = evals[0] < 1e-3 * evals[-1] or evals[0] < 5.0
+    # σ²(H + σ²/s²·I)⁻¹: directions the scene does not constrain (along a corridor) get a
+    # variance of about s² = (weak_sigma)², so odometry decides them in the graph
+    cov_world = sigma2 * np.linalg.inv(H + (sigma2 / (weak_sigma * weak_sigma)) * np.eye(3))
+    c, s = np.cos(theta), np.sin(theta)
+    A = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # world increment -> body
+    cov = A @ cov_world @ A.T
+    return 0.5 * (cov + cov.T), degenerate
+
+
+@jit
+def likelihood_grid(cells, nx, ny, radius, weights):  # pragma: no cover - compiled
+    """Grid (nx, ny) holding at each cell the largest of ``weights[|di|, |dj|]`` over the
+    occupied ``cells`` (M, 2; repeats allowed) within ``radius`` cells: a Gaussian of the
+    distance to the nearest occupied cell, truncated where it is negligible."""
+    grid = np.zeros((nx, ny))
+    for m in range(cells.shape[0]):
+        ci, cj = cells[m, 0], cells[m, 1]
+        if grid[ci, cj] == weights[0, 0]:
+            continue  # stamped already (only an occupied cell holds the peak weight)
+        for i in range(max(ci - radius, 0), min(ci + radius, nx - 1) + 1):
+            wi = abs(i - ci)
+            for j in range(max(cj - radius, 0), min(cj + radius, ny - 1) + 1):
+                w = weights[wi, abs(j - cj)]
+                if w > grid[i, j]:
+                    grid[i, j] = w
+    return grid
+
+
+@jit
+def window_scores(grid, origin, res, pts, base, n):  # pragma: no cover - compiled
+    """Mean grid value of each point set ``pts[r]`` (R, N, 2) shifted by ``base`` + (a, b)
+    cells for a, b in 0 … n−1: (R, n·n), row a·n + b; cells outside the grid count 0."""
+    nx, ny = grid.shape
+    rsets, npts = pts.shape[0], pts.shape[1]
+    out = np.zeros((rsets, n * n))
+    for r in range(rsets):
+        acc = out[r]
+        for i in range(npts):
+            cx = int(np.floor((pts[r, i, 0] + base[0] - origin[0]) / res))
+            cy = int(np.floor((pts[r, i, 1] + base[1] - origin[1]) / res))
+            for a in range(max(0, -cx), min(n, nx - cx)):
+                row = grid[cx + a]
+                for b in range(max(0, -cy), min(n, ny - cy)):
+                    acc[a * n + b] += row[cy + b]
+        for t in range(n * n):
+            acc[t] /= npts
+    return out

@@ -1,0 +1,82 @@
+"""The compiled scan matcher against its NumPy / KD-tree reference on fixed inputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from slam_hilbert._jit import HAVE_NUMBA
+from slam_hilbert.geometry import transform_points
+from slam_hilbert.sim import SimConfig, laser_ranges, office_world
+from slam_hilbert.slam.matching_kernels import _nearest, cell_index
+from slam_hilbert.slam.scan_matching import LikelihoodGrid, PointMap, _rotated, icp
+
+pytestmark = pytest.mark.skipif(not HAVE_NUMBA, reason="the compiled path needs numba")
+
+
+def _scan(pose: np.ndarray, seed: int) -> np.ndarray:
+    cfg = SimConfig(range_noise=0.01, dropout=0.0)
+    r = laser_ranges(office_world(), pose, cfg, np.random.default_rng(seed))
+    a = -0.5 * cfg.fov + cfg.fov / (cfg.beams - 1) * np.arange(cfg.beams)
+    ok = np.isfinite(r)
+    return np.column_stack([r[ok] * np.cos(a[ok]), r[ok] * np.sin(a[ok])])
+
+
+def test_cell_index_nearest_neighbour_is_the_kd_trees_for_any_cell_and_gate():
+    rng = np.random.default_rng(0)
+    wall = np.column_stack([np.linspace(0, 8, 2000), 3 + 0.002 * rng.normal(size=2000)])
+    pts = np.vstack([rng.uniform(0, 8, (300, 2)), wall])
+    queries = rng.uniform(-1, 9, (1500, 2))
+    tree = cKDTree(pts)
+    for cell in (0.03, 0.1, 0.37):
+        order, start, origin, c, nx, ny = cell_index(pts, cell)
+        for gate in (0.1, 0.5):
+            d, i = tree.query(queries, distance_upper_bound=gate)
+            rows = [_nearest(x, y, pts[order], start, origin, c, nx, ny, gate * gate)
+                    for x, y in queries]
+            mine = np.array([order[r] if r >= 0 else -1 for r in rows])
+            assert np.array_equal(mine, np.where(np.isfinite(d), i, -1))
+
+
+def test_compiled_icp_equals_the_numpy_reference():
+    rng = np.random.default_rng(1)
+    worst_pose, worst_cov, iterations = 0.0, 0.0, []
+    for trial in range(12):
+        p0 = np.array([6.0, 2.0, 0.1]) + rng.normal(0, 0.3, 3)
+        p1 = p0 + rng.normal(0, 0.2, 3)
+        poses = [p0 + np.array([0.1 * j, 0.0, 0.0]) for j in range(3)]
+        target = np.vstack([transform_points(p, _scan(p, 3 * trial + j))
+                            for j, p in enumerate(poses)])
+        compiled, reference = PointMap(target, compiled=True), PointMap(target, compiled=False)
+        # normals agree up to a sign (which point-to-line ICP does not see)
+        assert np.abs((compiled.normals * reference.normals).sum(1)).min() > 1 - 1e-9
+        guess = p1 + rng.normal(0, 0.1, 3)
+        a = icp(_scan(p1, 100 + trial), compiled, guess)
+        b = icp(_scan(p1, 100 + trial), reference, guess)
+        assert (a.iterations, a.converged, a.degenerate) == (b.iterations, b.converged,
+                                                             b.degenerate)
+        worst_pose = max(worst_pose, np.abs(a.pose - b.pose).max())
+        worst_cov = max(worst_cov, np.abs(a.covariance - b.covariance).max())
+        iterations.append(a.iterations)
+    assert worst_pose < 1e-9 and worst_cov < 1e-12
+    assert len(set(iterations)) > 2  # the cases differ: early and late convergence
+
+
+def test_stamped_likelihood_grid_and_window_scores_match_the_distance_transform():
+    rng = np.random.default_rng(2)
+    pts = rng.uniform(0, 10, (2000, 2))
+    src = rng.uniform(-5, 5, (120, 2))
+    for res in (0.03, 0.1):
+        fast = LikelihoodGrid(pts, res, 1.5 * res, 0.7, compiled=True)
+        exact = LikelihoodGrid(pts, res, 1.5 * res, 0.7, compiled=False)
+        assert fast.grid.shape == exact.grid.shape
+        assert np.abs(fast.grid - exact.grid).max() < 1e-6  # the truncated tail
+        sets = _rotated(src, np.linspace(-0.3, 0.3, 7)) + 5.0
+        base = np.array([-0.2, -0.2])
+        scores = fast.window_scores(sets, base, 9)
+        steps = base + res * np.stack(np.meshgrid(np.arange(9), np.arange(9), indexing="ij"),
+                                      -1).reshape(-1, 2)
+        reference = exact.score(sets[:, None, :, :] + steps[None, :, None, :])
+        assert scores.shape == (7, 81)
+        assert np.abs(scores - reference).max() < 1e-6
