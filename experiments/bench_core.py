@@ -2,14 +2,18 @@
 
 Prints, in one run on the same data: one-pass training throughput per feature, query
 throughput, the sparse map's build time against the ray-cast count grid's (a ratio
-measured in this process), and peak memory of the full sparse training.
+measured in this process), peak memory of the full sparse training, the online training
+rate of the SLAM path (keyframe-sized batches into a warm map, beside one call), the
+sparse query rate, and the 3D training rate on the OctoMap scan beside a voxel count grid.
 
-    python experiments/bench_core.py [--dense-scans 120]
+    python experiments/bench_core.py [--dense-scans 120] [--no-octomap]
 """
 
 from __future__ import annotations
 
 import argparse
+import bz2
+import copy
 import resource
 import time
 
@@ -24,6 +28,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--dense-scans", type=int, default=120,
                     help="scans used for the (slow) dense-feature throughput figures")
+    ap.add_argument("--no-octomap", dest="octomap", action="store_false",
+                    help="skip the 3D training rate on the OctoMap scan")
     args = ap.parse_args()
     posed = load_carmen_posed(require("intel/intel.gfs.log"))
     split = paper_split(posed, seed=0)
@@ -67,6 +73,14 @@ def main() -> None:
 
     print(table(rows, ["feature", "samples", "train_s", "train_samples_per_s",
                        "query_1000x1000_s", "features"]))
+    slam_path = keyframe_batches(split, hm)
+    print(f"\nonline training, the SLAM path (one keyframe's {slam_path['batch']} samples per "
+          f"partial_fit, warm map): {slam_path['samples_per_s']:,.0f} samples/s (target >= "
+          f"2,000,000); one pass of the same samples in one call: "
+          f"{slam_path['one_call_samples_per_s']:,.0f} samples/s")
+    query_rate = len(grid_pts) / t_query
+    print(f"sparse query {query_rate:,.0f} points/s (target >= 5,000,000)")
+    three_d = octomap_scan_training() if args.octomap else None
     ratio = t_sparse / t_grid
     print(f"\nsparse build {t_sparse:.2f} s vs ray-cast count grid (0.1 m) {t_grid:.2f} s: "
           f"ratio {ratio:.2f} (target <= 2); sample-count grid {t_grid_pts:.2f} s")
@@ -75,7 +89,70 @@ def main() -> None:
     print(f"peak RSS after the full sparse training: {rss_mb:.0f} MiB (target < 1024)")
     save_result("bench_core", {"rows": rows, "grid_raycast_s": t_grid,
                                "grid_samples_s": t_grid_pts, "sparse_over_grid": ratio,
-                               "peak_rss_mib": rss_mb})
+                               "peak_rss_mib": rss_mb, "slam_path": slam_path,
+                               "query_points_per_s": query_rate, "octomap_3d": three_d})
+
+
+def keyframe_batches(split: Split, warm: HilbertMap, batch: int = 660) -> dict:
+    """Training rate of the SLAM path: a warm map (``warm``, trained on the whole log)
+    given the log's samples again in keyframe-sized batches (Intel keyframes hold ~660
+    samples), against the same samples in one call (the per-call overhead's baseline)."""
+    X = np.vstack([x for x, _ in split.train])
+    y = np.concatenate([v for _, v in split.train])
+    hm = copy.deepcopy(warm)
+    t = time.perf_counter()
+    for s in range(0, len(X), batch):
+        hm.partial_fit(X[s : s + batch], y[s : s + batch])
+    t_batches = time.perf_counter() - t
+    hm = copy.deepcopy(warm)
+    t = time.perf_counter()
+    hm.partial_fit(X, y)
+    t_one = time.perf_counter() - t
+    return {"batch": batch, "samples": len(X), "samples_per_s": len(X) / t_batches,
+            "one_call_samples_per_s": len(X) / t_one}
+
+
+def ray_samples_3d(points: np.ndarray, rng: np.random.Generator, free_per_metre: float = 1.0,
+                   hit_margin: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Samples of rays from a sensor at the origin to ``points`` (N, 3): each return
+    occupied, plus free points drawn uniformly along the ray (``free_per_metre``, stopping
+    ``hit_margin`` short of the return) — the 2D sampling rule in 3D."""
+    r = np.linalg.norm(points, axis=1)
+    n_free = np.floor(r * free_per_metre).astype(int)
+    ray = np.repeat(np.arange(len(points)), n_free)
+    frac = rng.uniform(0.0, 1.0, len(ray)) * np.maximum(r[ray] - hit_margin, 0.0) / r[ray]
+    X = np.vstack([points, points[ray] * frac[:, None]])
+    y = np.concatenate([np.ones(len(points)), np.zeros(len(ray))])
+    order = rng.permutation(len(X))
+    return X[order], y[order]
+
+
+def octomap_scan_training(batch: int = 2000) -> dict:
+    """3D training rate on the OctoMap scan (sparse defaults, ``batch`` samples per call),
+    beside a 0.1 m voxel count grid of the same samples built in the same run."""
+    with bz2.open(require("octomap/scan.dat.bz2"), "rt") as fh:
+        points = np.loadtxt(fh)
+    X, y = ray_samples_3d(points, np.random.default_rng(0))
+    HilbertMap(make_features("sparse")).fit(X[:batch], y[:batch], epochs=1)  # compile
+    hm = HilbertMap(make_features("sparse"))
+    t = time.perf_counter()
+    for s in range(0, len(X), batch):
+        hm.partial_fit(X[s : s + batch], y[s : s + batch])
+    t_train = time.perf_counter() - t
+    t = time.perf_counter()
+    cells = np.floor(X / 0.1).astype(np.int64)
+    _, inverse = np.unique(cells, axis=0, return_inverse=True)
+    hits = np.bincount(inverse.ravel(), weights=y)
+    total = np.bincount(inverse.ravel())
+    t_grid = time.perf_counter() - t
+    out = {"points": len(points), "samples": len(X), "train_s": t_train,
+           "samples_per_s": len(X) / t_train, "voxel_grid_s": t_grid,
+           "voxels": len(total), "occupied_fraction": float((hits / total > 0.5).mean())}
+    print(f"3D, OctoMap scan: {len(points):,} returns, {len(X):,} samples; sparse training "
+          f"{out['samples_per_s']:,.0f} samples/s in batches of {batch} (target >= "
+          f"1,000,000); 0.1 m voxel count grid of the same samples {t_grid:.2f} s "
+          f"(ratio {t_train / t_grid:.1f})")
+    return out
 
 
 if __name__ == "__main__":

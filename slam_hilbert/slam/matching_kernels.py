@@ -74,7 +74,8 @@ def _nearest(x, y, pts, start, origin, cell, nx, ny, gate2):  # pragma: no cover
 @jit
 def knn_normals(pts, start, origin, cell, nx, ny, k):  # pragma: no cover - compiled
     """Unit normal (eigenvector of the smallest eigenvalue of the scatter of the ``k``
-    nearest sorted points, the point itself included) of every sorted point, (N, 2)."""
+    nearest sorted points, the point itself included, and of any point tied with the
+    k-th) of every sorted point, (N, 2)."""
     n = pts.shape[0]
     normals = np.empty((n, 2))
     bd = np.empty(k)
@@ -110,23 +111,29 @@ def knn_normals(pts, start, origin, cell, nx, ny, k):  # pragma: no cover - comp
                                 bd[j] = d2
                                 bi[j] = row
                     iy += step
+        # the neighbourhood: every point as near as the k-th (quantised ranges make ties
+        # common; taking them all makes the normal independent of the search order)
+        dk = bd[k - 1]
+        reach = int(np.ceil(np.sqrt(dk) / cell)) + 1
         mx, my, m = 0.0, 0.0, 0
-        for j in range(k):
-            if bi[j] >= 0:
-                mx += pts[bi[j], 0]
-                my += pts[bi[j], 1]
-                m += 1
+        sxx, sxy, syy = 0.0, 0.0, 0.0
+        for ix in range(max(cx - reach, 0), min(cx + reach, nx - 1) + 1):
+            for iy in range(max(cy - reach, 0), min(cy + reach, ny - 1) + 1):
+                c = ix * ny + iy
+                for row in range(start[c], start[c + 1]):
+                    dx = pts[row, 0] - x
+                    dy = pts[row, 1] - y
+                    if dx * dx + dy * dy <= dk:
+                        mx += dx
+                        my += dy
+                        sxx += dx * dx
+                        sxy += dx * dy
+                        syy += dy * dy
+                        m += 1
         mx /= m
         my /= m
-        a, b, c2 = 0.0, 0.0, 0.0
-        for j in range(k):
-            if bi[j] >= 0:
-                dx = pts[bi[j], 0] - mx
-                dy = pts[bi[j], 1] - my
-                a += dx * dx
-                b += dx * dy
-                c2 += dy * dy
-        normals[p, 0], normals[p, 1] = _smallest_eigenvector(a, b, c2)
+        normals[p, 0], normals[p, 1] = _smallest_eigenvector(
+            sxx / m - mx * mx, sxy / m - mx * my, syy / m - my * my)
     return normals
 
 

@@ -63,15 +63,24 @@ class PointMap:
             self.normals = np.empty_like(self.sorted_normals)
             self.normals[order] = self.sorted_normals
         else:
-            _, nb = self.tree.query(self.points, k=k)
-            nbp = self.points[np.atleast_2d(nb.T).T] if k > 1 else self.points[:, None, :]
-            c = nbp - nbp.mean(axis=1, keepdims=True)
-            _, evecs = np.linalg.eigh(np.einsum("nki,nkj->nij", c, c))
-            self.normals = evecs[:, :, 0]  # smallest eigenvalue: across the local line
+            self.normals = _reference_normals(self.points, self.tree, k)
 
     @cached_property
     def tree(self) -> cKDTree:
         return cKDTree(self.points)
+
+
+def _reference_normals(points: np.ndarray, tree: cKDTree, k: int) -> np.ndarray:
+    """Normals as ``knn_normals`` computes them (the ``k`` nearest and every point tied
+    with the k-th), with a KD-tree and a batched eigen-decomposition."""
+    dk = tree.query(points, k=[k])[0][:, 0]
+    normals = np.empty_like(points)
+    for i, nb in enumerate(tree.query_ball_point(points, dk * (1 + 1e-12) + 1e-15)):
+        d = points[nb] - points[i]
+        keep = (d**2).sum(1) <= dk[i] ** 2 * (1 + 1e-9)
+        c = d[keep] - d[keep].mean(0)
+        normals[i] = np.linalg.eigh(c.T @ c)[1][:, 0]  # smallest eigenvalue: across the line
+    return normals
 
 
 def icp(source: np.ndarray, target: PointMap, init: np.ndarray, max_iterations: int = 40,
