@@ -203,12 +203,10 @@ class ReplayPipeline:
                            np.array([kf.stamp for kf in system.keyframes]), key_poses)
         if system.hmap.is_fitted:
             self.metrics.update(self._truth_metrics(times, poses, keyscans))
-            no_picture = write_map_files(
+            self.metrics["map_picture_resolution_m"] = write_map_files(
                 self.out, system.hmap, cfg.to_dict(),
                 f"Hilbert map ({cfg.features.kind}, poses: {cfg.poses})",
                 cfg.output.render_resolution, times, poses, key_poses, keyscans)
-            if no_picture:
-                self.metrics["map_picture_skipped"] = no_picture
         self.metrics["odom_time_offset_s"] = self.offset
 
     def write_metrics(self) -> None:

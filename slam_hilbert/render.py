@@ -26,6 +26,7 @@ class Raster:
 
 
 MAX_IMAGE_SIDE = 16384  # pixels: PNGs are drawn one map cell per pixel
+MAX_IMAGE_CELLS = 25_000_000  # pixels in all (~200 MB of probabilities)
 
 
 def raster_shape(bounds: tuple[float, float, float, float], resolution: float
@@ -39,23 +40,38 @@ def raster_shape(bounds: tuple[float, float, float, float], resolution: float
     return ny, nx
 
 
+def finest_resolution(bounds: tuple[float, float, float, float]) -> float:
+    """The finest resolution (m per pixel) at which ``bounds`` fit the picture limits
+    (``MAX_IMAGE_SIDE`` per side, ``MAX_IMAGE_CELLS`` in all)."""
+    w, h = bounds[1] - bounds[0], bounds[3] - bounds[2]
+    res = max(max(w, h) / MAX_IMAGE_SIDE, float(np.sqrt(w * h / MAX_IMAGE_CELLS)))
+    while res > 0 and not _fits(bounds, res):  # ceil() of the sides can add a pixel
+        res *= 1.001
+    return res
+
+
+def _fits(bounds: tuple[float, float, float, float], resolution: float) -> bool:
+    ny, nx = raster_shape(bounds, resolution)
+    return max(nx, ny) <= MAX_IMAGE_SIDE and nx * ny <= MAX_IMAGE_CELLS
+
+
 def check_image_size(bounds: tuple[float, float, float, float], resolution: float) -> None:
-    """Refuse, before any work, a picture wider or taller than ``MAX_IMAGE_SIDE`` pixels."""
-    ny, nx = raster_shape(bounds, resolution)
-    if max(nx, ny) > MAX_IMAGE_SIDE:
+    """Refuse, before any work, a picture beyond ``MAX_IMAGE_SIDE`` pixels per side or
+    ``MAX_IMAGE_CELLS`` in all."""
+    if not _fits(bounds, resolution):
+        ny, nx = raster_shape(bounds, resolution)
         w, h = bounds[1] - bounds[0], bounds[3] - bounds[2]
-        finest = max(w, h) / MAX_IMAGE_SIDE
         raise InputError(f"a {w:.0f} m x {h:.0f} m map at {resolution} m per pixel is "
-                         f"{nx} x {ny} pixels (at most {MAX_IMAGE_SIDE}); use a resolution "
-                         f"of at least {finest:.3g} m")
+                         f"{nx} x {ny} pixels (at most {MAX_IMAGE_SIDE} per side, "
+                         f"{MAX_IMAGE_CELLS:,} in all); use a resolution of at least "
+                         f"{finest_resolution(bounds):.3g} m")
 
 
-def rasterize(occupancy, bounds: tuple[float, float, float, float], resolution: float,
-              max_cells: int = 25_000_000) -> Raster:
+def rasterize(occupancy, bounds: tuple[float, float, float, float], resolution: float
+              ) -> Raster:
     """Evaluate ``occupancy(points)`` at cell centres over ``bounds`` (xmin, xmax, ymin, ymax)."""
+    check_image_size(bounds, resolution)
     ny, nx = raster_shape(bounds, resolution)
-    if nx * ny > max_cells:
-        raise InputError(f"{nx} x {ny} cells is too many; use a coarser resolution")
     xmin, _, ymin, _ = bounds
     xs = xmin + (np.arange(nx) + 0.5) * resolution
     prob = np.empty((ny, nx))

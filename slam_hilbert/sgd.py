@@ -49,11 +49,23 @@ class SGDState:
         return len(self.weights)
 
     def grow(self, n_features: int) -> None:
-        """Extend the per-feature arrays with zeros to ``n_features`` entries."""
-        extra = n_features - self.n_features
-        if extra > 0:
-            for name in self.per_feature_names():
-                setattr(self, name, np.concatenate([getattr(self, name), np.zeros(extra)]))
+        """Extend the per-feature arrays with zeros to ``n_features`` entries.
+
+        The arrays are views of zero-filled buffers with room to spare (at least doubling),
+        so a lattice that grows a block at a time, as online mapping does, copies its
+        weights O(log n) times instead of at every new block."""
+        n = self.n_features
+        if n_features <= n:
+            return
+        buffers = self.__dict__.setdefault("_buffers", {})
+        for name in self.per_feature_names():
+            current = getattr(self, name)
+            buf = buffers.get(name)
+            if buf is None or current.base is not buf or len(buf) < n_features:
+                buf = np.zeros(max(n_features, 2 * n, 1024))
+                buf[:n] = current
+                buffers[name] = buf
+            setattr(self, name, buf[:n_features])
 
     def copy(self) -> SGDState:
         return SGDState(*(getattr(self, f.name).copy() for f in fields(self)))

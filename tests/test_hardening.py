@@ -274,6 +274,31 @@ def test_render_resolution_is_the_pixel_size(tmp_path, small_log, capsys):
     assert "suffix" in _error_line(capsys)
 
 
+def test_a_map_too_large_for_the_render_resolution_is_drawn_coarser(tmp_path, small_log,
+                                                                    monkeypatch):
+    """An outdoor log at the default 0.05 m can exceed the picture limits (Freiburg campus:
+    570 m x 600 m); the replay still finishes and draws the finest picture allowed. The
+    limits are lowered here so that the small log exceeds them quickly."""
+    from PIL import Image
+
+    from slam_hilbert import render
+
+    monkeypatch.setattr(render, "MAX_IMAGE_SIDE", 1500)
+    monkeypatch.setattr(render, "MAX_IMAGE_CELLS", 1_000_000)
+    cfg = RunConfig()
+    cfg.output.render_resolution = 0.002
+    m = run_replay(small_log, tmp_path / "run", cfg)
+    used = m["map_picture_resolution_m"]
+    b = load_map(tmp_path / "run" / "map.npz").map_metadata_["bounds"]
+    area = (b[1] - b[0]) * (b[3] - b[2])
+    assert area / 0.002**2 > 1_000_000  # really too large at the configured resolution
+    assert used > 0.002 and area / used**2 <= 1_000_000
+    ny, nx = render.raster_shape(b, used)
+    assert max(nx, ny) <= 1500 and nx * ny <= 1_000_000
+    w, h = Image.open(tmp_path / "run" / "map.png").size
+    assert nx < w < nx + 300 and ny < h < ny + 200  # one cell per pixel, plus margins
+
+
 # ---- CARMEN ----------------------------------------------------------------------------
 def _flaser(n_declared: int, n_values: int, t: float = 1.0) -> str:
     ranges = " ".join("2.0" for _ in range(n_values))

@@ -10,10 +10,9 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import InputError
 from ..geometry import compose, transform_points
 from ..hilbert_map import HilbertMap
-from ..render import check_image_size, rasterize, save_png
+from ..render import finest_resolution, rasterize, save_png
 from ..scan import ScanRecord
 from .files import write_text_atomic
 from .foxglove import FoxgloveWriter
@@ -47,25 +46,24 @@ def map_bounds(poses: np.ndarray, keyscans: list[ScanRecord], margin: float = 1.
 
 def write_map_files(out: Path, hmap: HilbertMap, config: dict[str, Any], title: str,
                     resolution: float, times: np.ndarray, poses: np.ndarray,
-                    key_poses: np.ndarray, keyscans: list[ScanRecord]) -> str | None:
-    """``map.npz`` (with the config and the bounds), ``map.png`` at ``resolution`` m per
-    pixel with the trajectory, and ``map.mcap`` for Foxglove (grid, keyframe poses, the
-    keyframes' scans placed by transforms). A map too large to draw at ``resolution``
-    keeps its map file and gets no picture or grid: the reason is returned."""
+                    key_poses: np.ndarray, keyscans: list[ScanRecord]) -> float:
+    """``map.npz`` (with the config and the bounds), ``map.png`` with the trajectory and
+    ``map.mcap`` for Foxglove (grid, keyframe poses, the keyframes' scans placed by
+    transforms). The picture and grid are drawn at ``resolution`` m per pixel, or at the
+    finest resolution the picture limits allow for a map too large for it (logged);
+    returns the resolution used."""
     bounds = map_bounds(key_poses, keyscans)
     hmap.save(out / "map.npz", extra={"config": config, "bounds": bounds})
-    try:
-        check_image_size(bounds, resolution)
-    except InputError as exc:
-        log.warning("no map.png or Foxglove grid: %s", exc)
-        raster, skipped = None, str(exc)
-    else:
-        raster, skipped = rasterize(hmap.occupancy, bounds, resolution), None
-        save_png(raster, out / "map.png", title, poses)
+    used = max(resolution, finest_resolution(bounds))
+    if used > resolution:
+        log.warning("map.png and the Foxglove grid at %.3g m per pixel: a %.0f m x %.0f m "
+                    "map at %g m would exceed the picture limits", used,
+                    bounds[1] - bounds[0], bounds[3] - bounds[2], resolution)
+    raster = rasterize(hmap.occupancy, bounds, used)
+    save_png(raster, out / "map.png", title, poses)
     with FoxgloveWriter(out / "map.mcap") as fw:
         t_end = float(times[-1]) if len(times) else 0.0
-        if raster is not None:
-            fw.grid(t_end, raster)
+        fw.grid(t_end, raster)
         fw.poses(t_end, key_poses)
         for rec, kp in zip(keyscans, key_poses, strict=True):
             t = rec.scan.stamp
@@ -73,7 +71,7 @@ def write_map_files(out: Path, hmap: HilbertMap, config: dict[str, Any], title: 
             fw.transform(t, "map", "base_link", kp)
             fw.transform(t, "base_link", frame, rec.mount)
             fw.scan(t, rec.scan.ranges, rec.scan.angle_min, rec.scan.angle_increment, frame)
-    return skipped
+    return used
 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:

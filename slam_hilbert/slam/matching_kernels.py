@@ -16,6 +16,7 @@ import numpy as np
 from .._jit import jit
 
 MAX_CELLS = 1 << 18  # cell index size cap: wider extents get coarser cells
+TIE_TOLERANCE = 1e-9  # relative, on squared distances: neighbours this close to the k-th tie
 
 
 def cell_index(points: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray,
@@ -74,23 +75,28 @@ def _nearest(x, y, pts, start, origin, cell, nx, ny, gate2):  # pragma: no cover
 @jit
 def knn_normals(pts, start, origin, cell, nx, ny, k):  # pragma: no cover - compiled
     """Unit normal (eigenvector of the smallest eigenvalue of the scatter of the ``k``
-    nearest sorted points, the point itself included, and of any point tied with the
-    k-th) of every sorted point, (N, 2)."""
+    nearest sorted points, the point itself included, and of every point tied with the
+    k-th to ``TIE_TOLERANCE``) of every sorted point, (N, 2).
+
+    Quantised ranges make ties common; taking them all makes the normal independent of
+    the order the search meets them in. Points that could still belong to the set are
+    kept as they are met (a superset, since the k-th distance only shrinks)."""
     n = pts.shape[0]
     normals = np.empty((n, 2))
     bd = np.empty(k)
-    bi = np.empty(k, dtype=np.int64)
+    cap = 512
+    cand = np.empty(cap, dtype=np.int64)
+    cand_d2 = np.empty(cap)
+    grow = 1.0 + TIE_TOLERANCE
     for p in range(n):
         x, y = pts[p, 0], pts[p, 1]
-        for j in range(k):
-            bd[j] = np.inf
-            bi[j] = -1
+        bd[:] = np.inf
+        nc = 0
         cx = int(np.floor((x - origin[0]) / cell))
         cy = int(np.floor((y - origin[1]) / cell))
-        rmax = max(nx, ny)
-        for ring in range(rmax + 1):
+        for ring in range(max(nx, ny) + 1):
             bound = (ring - 1) * cell
-            if ring > 0 and bound > 0.0 and bound * bound >= bd[k - 1]:
+            if ring > 0 and bound > 0.0 and bound * bound > bd[k - 1] * grow:
                 break
             for ix in range(max(cx - ring, 0), min(cx + ring, nx - 1) + 1):
                 step = 1 if (ix == cx - ring or ix == cx + ring) else 2 * ring
@@ -102,34 +108,50 @@ def knn_normals(pts, start, origin, cell, nx, ny, k):  # pragma: no cover - comp
                             dx = pts[row, 0] - x
                             dy = pts[row, 1] - y
                             d2 = dx * dx + dy * dy
+                            if d2 <= bd[k - 1] * grow:
+                                if nc < cap:
+                                    cand[nc] = row
+                                    cand_d2[nc] = d2
+                                nc += 1
                             if d2 < bd[k - 1]:  # insert, keeping bd sorted
                                 j = k - 1
                                 while j > 0 and bd[j - 1] > d2:
                                     bd[j] = bd[j - 1]
-                                    bi[j] = bi[j - 1]
                                     j -= 1
                                 bd[j] = d2
-                                bi[j] = row
                     iy += step
-        # the neighbourhood: every point as near as the k-th (quantised ranges make ties
-        # common; taking them all makes the normal independent of the search order)
-        dk = bd[k - 1]
-        reach = int(np.ceil(np.sqrt(dk) / cell)) + 1
-        mx, my, m = 0.0, 0.0, 0
-        sxx, sxy, syy = 0.0, 0.0, 0.0
-        for ix in range(max(cx - reach, 0), min(cx + reach, nx - 1) + 1):
-            for iy in range(max(cy - reach, 0), min(cy + reach, ny - 1) + 1):
-                c = ix * ny + iy
-                for row in range(start[c], start[c + 1]):
-                    dx = pts[row, 0] - x
-                    dy = pts[row, 1] - y
-                    if dx * dx + dy * dy <= dk:
-                        mx += dx
-                        my += dy
-                        sxx += dx * dx
-                        sxy += dx * dy
-                        syy += dy * dy
-                        m += 1
+        dk = bd[k - 1] * grow
+        mx, my, sxx, sxy, syy, m = 0.0, 0.0, 0.0, 0.0, 0.0, 0
+        if nc <= cap:
+            for j in range(nc):
+                if cand_d2[j] <= dk:
+                    dx = pts[cand[j], 0] - x
+                    dy = pts[cand[j], 1] - y
+                    mx += dx
+                    my += dy
+                    sxx += dx * dx
+                    sxy += dx * dy
+                    syy += dy * dy
+                    m += 1
+        else:  # more candidates than kept: scan the cells a point this near can be in
+            r = np.sqrt(dk) + 1e-12
+            ix0 = max(int(np.floor((x - r - origin[0]) / cell)), 0)
+            ix1 = min(int(np.floor((x + r - origin[0]) / cell)), nx - 1)
+            iy0 = max(int(np.floor((y - r - origin[1]) / cell)), 0)
+            iy1 = min(int(np.floor((y + r - origin[1]) / cell)), ny - 1)
+            for ix in range(ix0, ix1 + 1):
+                for iy in range(iy0, iy1 + 1):
+                    c = ix * ny + iy
+                    for row in range(start[c], start[c + 1]):
+                        dx = pts[row, 0] - x
+                        dy = pts[row, 1] - y
+                        if dx * dx + dy * dy <= dk:
+                            mx += dx
+                            my += dy
+                            sxx += dx * dx
+                            sxy += dx * dy
+                            syy += dy * dy
+                            m += 1
         mx /= m
         my /= m
         normals[p, 0], normals[p, 1] = _smallest_eigenvector(

@@ -17,6 +17,7 @@ from scipy.spatial import cKDTree
 from .._jit import HAVE_NUMBA
 from ..geometry import transform_points
 from .matching_kernels import (
+    TIE_TOLERANCE,
     cell_index,
     icp_loop,
     knn_normals,
@@ -73,11 +74,11 @@ class PointMap:
 def _reference_normals(points: np.ndarray, tree: cKDTree, k: int) -> np.ndarray:
     """Normals as ``knn_normals`` computes them (the ``k`` nearest and every point tied
     with the k-th), with a KD-tree and a batched eigen-decomposition."""
-    dk = tree.query(points, k=[k])[0][:, 0]
+    dk2 = tree.query(points, k=[k])[0][:, 0] ** 2 * (1 + TIE_TOLERANCE)
     normals = np.empty_like(points)
-    for i, nb in enumerate(tree.query_ball_point(points, dk * (1 + 1e-12) + 1e-15)):
+    for i, nb in enumerate(tree.query_ball_point(points, np.sqrt(dk2) * (1 + 1e-12) + 1e-15)):
         d = points[nb] - points[i]
-        keep = (d**2).sum(1) <= dk[i] ** 2 * (1 + 1e-9)
+        keep = (d**2).sum(1) <= dk2[i]
         c = d[keep] - d[keep].mean(0)
         normals[i] = np.linalg.eigh(c.T @ c)[1][:, 0]  # smallest eigenvalue: across the line
     return normals
