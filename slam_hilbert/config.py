@@ -127,7 +127,7 @@ class AdaptationConfig:
     distribution: bool = _f(True, doc="Gaussian inputs from the pose marginals")
     min_shift: float = _f(0.05, _non_negative, "m (or rad): keyframes that moved less stay")
     rewarm_clock: float = _f(20.0, _non_negative, "touched weights restart their clock here")
-    max_sigma: float = _f(0.3, _positive, "m: wider Gaussian inputs are scaled down to it")
+    max_sigma: float = _f(0.3, _positive, "m: wider Gaussian inputs are presented as points")
     range_sigma: float = _f(0.01, _non_negative, "m: sensor range noise")
     final_map: str = _f("rebuild", _one_of("rebuild", "online"))
 

@@ -12,6 +12,7 @@ import numpy as np
 
 from .config import AdaptationConfig, RunConfig, SamplesConfig
 from .features import make_features
+from .features.base import stack_rows
 from .geometry import between, compose, transform_points
 from .hilbert_map import HilbertMap
 from .scan import BeamSamples, LaserScan, SamplingConfig, sample_beams
@@ -33,17 +34,16 @@ def make_map(cfg: RunConfig) -> HilbertMap:
                       query_batch=m.query_batch)
 
 
-def cap_spread(covs: np.ndarray, max_sigma: float) -> tuple[np.ndarray, int]:
-    """Scale covariances ``(N, D, D)`` whose largest standard deviation exceeds
-    ``max_sigma`` m down to it (shape kept); returns them and how many were scaled. Far
-    from the graph's anchor absolute marginals reach metres, which would smear a scan over
-    the whole map and make every feature row dense."""
-    sig = np.sqrt(np.clip(np.linalg.eigvalsh(covs)[:, -1], 0.0, None))
-    wide = sig > max_sigma
-    if wide.any():
-        covs = covs.copy()
-        covs[wide] *= ((max_sigma / sig[wide]) ** 2)[:, None, None]
-    return covs, int(wide.sum())
+ADAPT_CHUNK = 1 << 18  # inputs featurised and presented at a time: bounds memory
+
+
+def wide_inputs(covs: np.ndarray, max_sigma: float) -> np.ndarray:
+    """Mask of covariances ``(N, D, D)`` whose largest standard deviation exceeds
+    ``max_sigma`` m. Far from the graph's anchor absolute marginals reach metres: as
+    Gaussian inputs they would smear a scan over the map, at a cost (quadrature nodes ×
+    lattice cells) that grows with the square of the spread; adaptation presents them
+    as points instead, so its cost scales with the number of samples."""
+    return np.sqrt(np.clip(np.linalg.eigvalsh(covs)[:, -1], 0.0, None)) > max_sigma
 
 
 class MapUpdater:
@@ -193,16 +193,23 @@ class MapUpdater:
                 y.append(kf.samples.labels)
                 self._trained_at[k] = poses[k].copy()
             X, C, y = np.vstack(X), np.concatenate(C), np.concatenate(y)
-            if distribution:
-                C, narrowed = cap_spread(C, c.max_sigma)
-                if narrowed:
-                    self.counts[Count.ADAPTATION_INPUTS_NARROWED] += narrowed
+            wide = wide_inputs(C, c.max_sigma) if distribution else np.ones(len(X), bool)
+            if distribution and wide.any():
+                self.counts[Count.ADAPTATION_INPUTS_AS_POINTS] += int(wide.sum())
             self.counts[Count.ADAPTED_KEYFRAMES] += len(moved)
 
         def present(hmap: HilbertMap) -> None:
-            phi = hmap.featurize(X, C if distribution else None)
-            hmap.rewarm(phi, c.rewarm_clock)
-            hmap.partial_fit_features(phi, y, np.ones(len(y)), passes=passes)
+            # in chunks of inputs (each shuffled), so memory stays bounded on long logs
+            for s in range(0, len(X), ADAPT_CHUNK):
+                part = slice(s, s + ADAPT_CHUNK)
+                points, gaussians = wide[part], ~wide[part]
+                rows = [hmap.featurize(X[part][points])] if points.any() else []
+                if gaussians.any():
+                    rows.append(hmap.featurize(X[part][gaussians], C[part][gaussians]))
+                phi = stack_rows(rows, hmap.features.n_features_)
+                labels = np.concatenate([y[part][points], y[part][gaussians]])
+                hmap.rewarm(phi, c.rewarm_clock)
+                hmap.partial_fit_features(phi, labels, np.ones(len(labels)), passes=passes)
 
         self._run(Stage.ADAPTATION, present)
         return len(moved)

@@ -48,7 +48,7 @@ class Count:
     CLOSURES_INCONSISTENT = "closures_rejected_inconsistent_with_graph"
     FAILED_OPTIMISATIONS = "failed_optimisations"
     ADAPTED_KEYFRAMES = "adapted_keyframes"
-    ADAPTATION_INPUTS_NARROWED = "adaptation_inputs_narrowed_to_max_sigma"
+    ADAPTATION_INPUTS_AS_POINTS = "adaptation_inputs_wider_than_max_sigma_as_points"
 
 
 class Skip:

@@ -12,7 +12,8 @@ from slam_hilbert.demo import demo_log
 from slam_hilbert.evaluation import world_auc
 from slam_hilbert.geometry import compose, transform_points
 from slam_hilbert.io import index_log, read_log, read_world
-from slam_hilbert.mapping import cap_spread, make_map
+from slam_hilbert.mapping import make_map, wide_inputs
+from slam_hilbert.pipeline import run_replay
 from slam_hilbert.sim import World
 from slam_hilbert.slam.system import SlamSystem
 
@@ -52,15 +53,21 @@ def test_one_adaptation_pass_recovers_the_map(distribution):
     assert adapted - before >= 0.9 * (scratch - before)
 
 
-def test_wide_marginals_are_narrowed_before_featurising():
-    """Absolute marginals of metres would make every expected-feature row cover the map;
-    adaptation scales such inputs down to ``[adaptation] max_sigma`` keeping their shape."""
+def test_marginals_wider_than_max_sigma_are_presented_as_points(tmp_path):
+    """Absolute marginals of metres would make every expected-feature row cover the map
+    (cost grows with the square of the spread): adaptation presents inputs wider than
+    ``[adaptation] max_sigma`` as points, counts them, and the map stays right."""
     rot = np.array([[np.cos(0.4), -np.sin(0.4)], [np.sin(0.4), np.cos(0.4)]])
     wide = rot @ np.diag([2.0**2, 0.5**2]) @ rot.T
     narrow = np.diag([0.1**2, 0.05**2])
-    out, narrowed = cap_spread(np.stack([wide, narrow]), 0.3)
-    evals, evecs = np.linalg.eigh(out[0])
-    np.testing.assert_allclose(np.sqrt(evals), [0.075, 0.3], atol=1e-12)  # ratio 4 kept
-    assert abs(abs(evecs[:, 1] @ rot[:, 0]) - 1.0) < 1e-12  # same principal axis
-    np.testing.assert_array_equal(out[1], narrow)
-    assert narrowed == 1
+    assert wide_inputs(np.stack([wide, narrow, np.diag([0.29**2, 0.0])]), 0.3).tolist() == [
+        True, False, False]
+    cfg = RunConfig()
+    cfg.adaptation.max_sigma = 1e-4  # every input is wider: all presented as points
+    cfg.adaptation.min_shift = 0.002  # the demo's closures move keyframes by millimetres
+    m = run_replay(DEMO, tmp_path / "run", cfg)
+    counts = m["slam_counts"]
+    assert counts["adapted_keyframes"] > 0
+    assert counts["adaptation_inputs_wider_than_max_sigma_as_points"] >= 100 * counts[
+        "adapted_keyframes"]
+    assert m["auc"] > 0.99  # against the simulator's true world
