@@ -25,12 +25,13 @@ import json, sys, time
 t0 = time.perf_counter()
 from numba.core import event
 from slam_hilbert.cli import main
-compiled = []
+compiled, open_ = [], []
 class Compiles(event.Listener):
-    def on_start(self, ev):
+    def on_start(self, ev):  # compilations nest (a kernel compiles the kernels it calls)
+        open_.append(len(compiled))
         compiled.append([ev.data["dispatcher"].py_func.__qualname__, time.perf_counter()])
     def on_end(self, ev):
-        compiled[-1].append(time.perf_counter())
+        compiled[open_.pop()].append(time.perf_counter())
 listener = Compiles()
 event.register("numba:compile", listener)
 status = main(["demo", "--out", sys.argv[1], "--overwrite"])

@@ -22,6 +22,7 @@ POOLED = {"removed_beams.py", "sgd_convergence.py", "gpom_synthetic.py", "sensit
 # (script, takes --quick); the order puts the benchmarks first, then the paper's sections
 SCRIPTS = [
     ("bench_core.py", False), ("bench_io.py", False), ("bench_replay.py", False),
+    ("bench_startup.py", False),
     ("intel_features.py", True), ("removed_beams.py", True), ("campus_removed.py", True),
     ("sgd_convergence.py", True), ("gpom_synthetic.py", True), ("sensitivity.py", True),
     ("noisy_inputs.py", True), ("table4_adaptation.py", True), ("compression.py", True),

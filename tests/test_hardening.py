@@ -50,7 +50,14 @@ def test_a_stopped_replay_writes_what_it_computed(tmp_path, sig, status):
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "slam_hilbert", "demo", "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(4.0)
+    # signal half a second into the replay itself (the run folder says "running" once
+    # the log is indexed; the demo's 1,800 scans then take a few seconds)
+    manifest = out / "manifest.json"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (
+            manifest.exists() and "running" in manifest.read_text()):
+        time.sleep(0.05)
+    time.sleep(0.5)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == status, err
