@@ -35,6 +35,7 @@ def make_map(cfg: RunConfig) -> HilbertMap:
 
 
 ADAPT_CHUNK = 1 << 18  # inputs featurised and presented at a time: bounds memory
+MAX_QUEUED_INPUTS = 1 << 20  # samples waiting for the map thread at most (~100 MB)
 
 
 def wide_inputs(covs: np.ndarray, max_sigma: float) -> np.ndarray:
@@ -78,7 +79,7 @@ class MapUpdater:
         self._fitted = hmap.is_fitted  # samples were given to the map (maybe still queued)
         self._thread = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="map")
                         if background else None)
-        self._queued: deque[Future] = deque()
+        self._queued: deque[tuple[Future, int]] = deque()  # work, its samples
 
     # ---- the map and its thread ------------------------------------------------------------
     @property
@@ -101,7 +102,7 @@ class MapUpdater:
         error: BaseException | None = None
         with self.timer.stage(Stage.MAP_WAIT):
             while self._queued:
-                exc = self._queued.popleft().exception()
+                exc = self._queued.popleft()[0].exception()
                 error = error or exc
         if error is not None:
             raise error
@@ -116,14 +117,19 @@ class MapUpdater:
                 self._thread.shutdown()
                 self._thread = None
 
-    def _run(self, stage: str, work: Callable[[HilbertMap], None]) -> None:
-        """``work(map)`` timed as ``stage``: queued on the map thread, or run now."""
+    def _run(self, stage: str, work: Callable[[HilbertMap], None], inputs: int) -> None:
+        """``work(map)`` on ``inputs`` samples, timed as ``stage``: queued on the map
+        thread, or run now. While more than ``MAX_QUEUED_INPUTS`` wait in the queue the
+        caller waits too (charged to ``map_wait``), so memory stays bounded when the map
+        falls behind (a long log's adaptation passes)."""
         if self._thread is None:
             with self.timer.stage(stage):
                 work(self._hmap)
             return
-        while self._queued and self._queued[0].done():
-            self._queued.popleft().result()  # raises the map thread's error here
+        while self._queued and (self._queued[0][0].done()
+                                or sum(n for _, n in self._queued) > MAX_QUEUED_INPUTS):
+            with self.timer.stage(Stage.MAP_WAIT):
+                self._queued.popleft()[0].result()  # raises the map thread's error here
 
         def timed(hmap: HilbertMap) -> None:
             t = time.perf_counter()
@@ -132,7 +138,7 @@ class MapUpdater:
             finally:
                 self.timer.add(stage, time.perf_counter() - t)
 
-        self._queued.append(self._thread.submit(timed, self._hmap))
+        self._queued.append((self._thread.submit(timed, self._hmap), inputs))
 
     # ---- updates ---------------------------------------------------------------------------
     def samples(self, scan: LaserScan) -> BeamSamples:
@@ -152,7 +158,7 @@ class MapUpdater:
             return
         X, y = self._world_samples(k, pose), kf.samples.labels
         self._fitted = True
-        self._run(Stage.MAPPING, lambda hmap: hmap.partial_fit(X, y))
+        self._run(Stage.MAPPING, lambda hmap: hmap.partial_fit(X, y), len(X))
 
     def on_closure(self) -> None:
         """After a loop closure: adapt with the configured passes (unless ``mode = none``)."""
@@ -211,7 +217,7 @@ class MapUpdater:
                 hmap.rewarm(phi, c.rewarm_clock)
                 hmap.partial_fit_features(phi, labels, np.ones(len(labels)), passes=passes)
 
-        self._run(Stage.ADAPTATION, present)
+        self._run(Stage.ADAPTATION, present, len(X))
         return len(moved)
 
     def finish(self, slam: bool) -> None:
@@ -237,4 +243,4 @@ class MapUpdater:
             for X, y in batches:
                 hmap.partial_fit(X, y)
 
-        self._run(Stage.MAPPING, retrain)
+        self._run(Stage.MAPPING, retrain, sum(len(X) for X, _ in batches))

@@ -218,6 +218,27 @@ def _rotated(source: np.ndarray, thetas: np.ndarray) -> np.ndarray:
     return np.stack([c * x - s * y, s * x + c * y], axis=-1)
 
 
+SEARCH_MAX_CELLS = 1 << 22  # cells of a search's finest likelihood grid before it is bounded
+SEARCH_RANGE = 30.0  # m: returns a bounded search keeps
+
+
+def _bounded_search(source: np.ndarray, target: np.ndarray, center: np.ndarray,
+                    xy_window: float, resolution: float) -> tuple[np.ndarray, np.ndarray]:
+    """Source and target points for a search whose grid would exceed
+    ``SEARCH_MAX_CELLS`` (long-range lasers: a scan reaching 80 m spans 160 m, 28 M cells
+    at 0.03 m): the returns within ``SEARCH_RANGE`` and the target points they can reach.
+    Smaller searches are returned unchanged."""
+    span = np.ptp(target, axis=0) + 2 * (xy_window + 0.5)
+    if np.prod(span / resolution) <= SEARCH_MAX_CELLS:
+        return source, target
+    near = np.hypot(source[:, 0], source[:, 1]) <= SEARCH_RANGE
+    if near.sum() >= 30:
+        source = source[near]
+    reach = float(np.hypot(source[:, 0], source[:, 1]).max()) + xy_window + 0.5
+    keep = np.all(np.abs(target - np.asarray(center)[:2]) <= reach, axis=1)
+    return source, (target[keep] if keep.sum() >= 30 else target)
+
+
 def correlative_match(source: np.ndarray, target_points: np.ndarray, center: np.ndarray,
                       xy_window: float, theta_window: float, coarse: float = 0.1,
                       fine: float | None = 0.03, max_points: int = 120,
@@ -228,6 +249,8 @@ def correlative_match(source: np.ndarray, target_points: np.ndarray, center: np.
     Gaussian-blurred map of the target (1 = every point on a target point). With
     ``fine=None`` only the coarse level runs (a starting point for ICP).
     """
+    source, target_points = _bounded_search(source, target_points, center, xy_window,
+                                            fine or coarse)
     if len(source) > max_points:
         source = source[np.linspace(0, len(source) - 1, max_points).astype(int)]
     best = (np.array(center, float), -1.0)
