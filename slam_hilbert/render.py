@@ -27,6 +27,8 @@ class Raster:
 
 MAX_IMAGE_SIDE = 16384  # pixels: PNGs are drawn one map cell per pixel
 MAX_IMAGE_CELLS = 25_000_000  # pixels in all (~200 MB of probabilities)
+# a replay draws its own map.png within this (matplotlib needs ~0.5 KB and ~5 µs a pixel)
+REPLAY_PICTURE_CELLS = 4_000_000
 
 
 def raster_shape(bounds: tuple[float, float, float, float], resolution: float
@@ -40,19 +42,30 @@ def raster_shape(bounds: tuple[float, float, float, float], resolution: float
     return ny, nx
 
 
-def finest_resolution(bounds: tuple[float, float, float, float]) -> float:
+def finest_resolution(bounds: tuple[float, float, float, float],
+                      max_cells: int | None = None) -> float:
     """The finest resolution (m per pixel) at which ``bounds`` fit the picture limits
-    (``MAX_IMAGE_SIDE`` per side, ``MAX_IMAGE_CELLS`` in all)."""
+    (``MAX_IMAGE_SIDE`` per side, ``max_cells`` — default ``MAX_IMAGE_CELLS`` — in all)."""
+    cells = MAX_IMAGE_CELLS if max_cells is None else min(max_cells, MAX_IMAGE_CELLS)
     w, h = bounds[1] - bounds[0], bounds[3] - bounds[2]
-    res = max(max(w, h) / MAX_IMAGE_SIDE, float(np.sqrt(w * h / MAX_IMAGE_CELLS)))
-    while res > 0 and not _fits(bounds, res):  # ceil() of the sides can add a pixel
+    res = max(max(w, h) / MAX_IMAGE_SIDE, float(np.sqrt(w * h / cells)))
+    while res > 0 and not _fits(bounds, res, cells):  # ceil() of the sides can add a pixel
         res *= 1.001
     return res
 
 
-def _fits(bounds: tuple[float, float, float, float], resolution: float) -> bool:
+def replay_picture_resolution(bounds: tuple[float, float, float, float],
+                              resolution: float) -> float:
+    """The resolution of a replay's own ``map.png``: ``resolution``, or coarser for a map
+    beyond ``REPLAY_PICTURE_CELLS`` (a picture, not the map: ``render`` draws finer)."""
+    return max(resolution, finest_resolution(bounds, REPLAY_PICTURE_CELLS))
+
+
+def _fits(bounds: tuple[float, float, float, float], resolution: float,
+          max_cells: int | None = None) -> bool:
     ny, nx = raster_shape(bounds, resolution)
-    return max(nx, ny) <= MAX_IMAGE_SIDE and nx * ny <= MAX_IMAGE_CELLS
+    cells = MAX_IMAGE_CELLS if max_cells is None else max_cells
+    return max(nx, ny) <= MAX_IMAGE_SIDE and nx * ny <= cells
 
 
 def check_image_size(bounds: tuple[float, float, float, float], resolution: float) -> None:

@@ -284,8 +284,8 @@ def test_render_resolution_is_the_pixel_size(tmp_path, small_log, capsys):
 def test_a_map_too_large_for_the_render_resolution_is_drawn_coarser(tmp_path, small_log,
                                                                     monkeypatch):
     """An outdoor log at the default 0.05 m can exceed the picture limits (Freiburg campus:
-    570 m x 600 m); the replay still finishes and draws the finest picture allowed. The
-    limits are lowered here so that the small log exceeds them quickly."""
+    300 m x 280 m); the replay still finishes and draws a coarser picture within them.
+    The limits are lowered here so that the small log exceeds them quickly."""
     from PIL import Image
 
     from slam_hilbert import render

@@ -12,7 +12,7 @@ import numpy as np
 
 from ..geometry import compose, transform_points
 from ..hilbert_map import HilbertMap
-from ..render import finest_resolution, rasterize, save_png
+from ..render import rasterize, replay_picture_resolution, save_png
 from ..scan import ScanRecord
 from .files import write_text_atomic
 from .foxglove import FoxgloveWriter
@@ -49,15 +49,16 @@ def write_map_files(out: Path, hmap: HilbertMap, config: dict[str, Any], title: 
                     key_poses: np.ndarray, keyscans: list[ScanRecord]) -> float:
     """``map.npz`` (with the config and the bounds), ``map.png`` with the trajectory and
     ``map.mcap`` for Foxglove (grid, keyframe poses, the keyframes' scans placed by
-    transforms). The picture and grid are drawn at ``resolution`` m per pixel, or at the
-    finest resolution the picture limits allow for a map too large for it (logged);
-    returns the resolution used."""
+    transforms). The picture and grid are drawn at ``resolution`` m per pixel, or coarser
+    for a map too large for it (``render.replay_picture_resolution``, logged); returns
+    the resolution used."""
     bounds = map_bounds(key_poses, keyscans)
     hmap.save(out / "map.npz", extra={"config": config, "bounds": bounds})
-    used = max(resolution, finest_resolution(bounds))
+    used = replay_picture_resolution(bounds, resolution)
     if used > resolution:
         log.warning("map.png and the Foxglove grid at %.3g m per pixel: a %.0f m x %.0f m "
-                    "map at %g m would exceed the picture limits", used,
+                    "map at %g m would be too large a picture (slam-hilbert render draws "
+                    "finer)", used,
                     bounds[1] - bounds[0], bounds[3] - bounds[2], resolution)
     raster = rasterize(hmap.occupancy, bounds, used)
     save_png(raster, out / "map.png", title, poses)
