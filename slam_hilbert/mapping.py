@@ -3,7 +3,6 @@ the final rebuild; plus ``make_map``, the Hilbert map a run configuration descri
 
 from __future__ import annotations
 
-import time
 from collections import Counter, deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -80,6 +79,7 @@ class MapUpdater:
         self._thread = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="map")
                         if background else None)
         self._queued: deque[tuple[Future, int]] = deque()  # work, its samples
+        self._queued_inputs = 0  # samples in the queue
 
     # ---- the map and its thread ------------------------------------------------------------
     @property
@@ -102,7 +102,7 @@ class MapUpdater:
         error: BaseException | None = None
         with self.timer.stage(Stage.MAP_WAIT):
             while self._queued:
-                exc = self._queued.popleft()[0].exception()
+                exc = self._pop_queued().exception()
                 error = error or exc
         if error is not None:
             raise error
@@ -127,18 +127,17 @@ class MapUpdater:
                 work(self._hmap)
             return
         while self._queued and (self._queued[0][0].done()
-                                or sum(n for _, n in self._queued) > MAX_QUEUED_INPUTS):
+                                or self._queued_inputs > MAX_QUEUED_INPUTS):
             with self.timer.stage(Stage.MAP_WAIT):
-                self._queued.popleft()[0].result()  # raises the map thread's error here
+                self._pop_queued().result()  # raises the map thread's error here
+        self._queued.append((self._thread.submit(self.timer.timed, stage, work, self._hmap),
+                             inputs))
+        self._queued_inputs += inputs
 
-        def timed(hmap: HilbertMap) -> None:
-            t = time.perf_counter()
-            try:
-                work(hmap)
-            finally:
-                self.timer.add(stage, time.perf_counter() - t)
-
-        self._queued.append((self._thread.submit(timed, self._hmap), inputs))
+    def _pop_queued(self) -> Future:
+        future, inputs = self._queued.popleft()
+        self._queued_inputs -= inputs
+        return future
 
     # ---- updates ---------------------------------------------------------------------------
     def samples(self, scan: LaserScan) -> BeamSamples:
@@ -207,13 +206,12 @@ class MapUpdater:
         def present(hmap: HilbertMap) -> None:
             # in chunks of inputs (each shuffled), so memory stays bounded on long logs
             for s in range(0, len(X), ADAPT_CHUNK):
-                part = slice(s, s + ADAPT_CHUNK)
-                points, gaussians = wide[part], ~wide[part]
-                rows = [hmap.featurize(X[part][points])] if points.any() else []
-                if gaussians.any():
-                    rows.append(hmap.featurize(X[part][gaussians], C[part][gaussians]))
+                xs, cs, ys, points = (a[s : s + ADAPT_CHUNK] for a in (X, C, y, wide))
+                rows = [hmap.featurize(xs[points])] if points.any() else []
+                if not points.all():
+                    rows.append(hmap.featurize(xs[~points], cs[~points]))
                 phi = stack_rows(rows, hmap.features.n_features_)
-                labels = np.concatenate([y[part][points], y[part][gaussians]])
+                labels = np.concatenate([ys[points], ys[~points]])
                 hmap.rewarm(phi, c.rewarm_clock)
                 hmap.partial_fit_features(phi, labels, np.ones(len(labels)), passes=passes)
 
@@ -222,10 +220,9 @@ class MapUpdater:
 
     def finish(self, slam: bool) -> None:
         """End of log: with SLAM and ``final_map = "rebuild"``, retrain the map in one pass
-        over all keyframes at their final poses; then wait for the map thread."""
+        over all keyframes at their final poses (queued like any update)."""
         if slam and self.cfg.final_map == "rebuild" and self.keyframes:
             self.rebuild()
-        self.close()
 
     def rebuild(self) -> None:
         """Retrain the map from scratch: one pass over all keyframes at their current poses

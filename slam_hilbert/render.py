@@ -62,16 +62,15 @@ def replay_picture_resolution(bounds: tuple[float, float, float, float],
 
 
 def _fits(bounds: tuple[float, float, float, float], resolution: float,
-          max_cells: int | None = None) -> bool:
+          max_cells: int) -> bool:
     ny, nx = raster_shape(bounds, resolution)
-    cells = MAX_IMAGE_CELLS if max_cells is None else max_cells
-    return max(nx, ny) <= MAX_IMAGE_SIDE and nx * ny <= cells
+    return max(nx, ny) <= MAX_IMAGE_SIDE and nx * ny <= max_cells
 
 
 def check_image_size(bounds: tuple[float, float, float, float], resolution: float) -> None:
     """Refuse, before any work, a picture beyond ``MAX_IMAGE_SIDE`` pixels per side or
     ``MAX_IMAGE_CELLS`` in all."""
-    if not _fits(bounds, resolution):
+    if not _fits(bounds, resolution, MAX_IMAGE_CELLS):
         ny, nx = raster_shape(bounds, resolution)
         w, h = bounds[1] - bounds[0], bounds[3] - bounds[2]
         raise InputError(f"a {w:.0f} m x {h:.0f} m map at {resolution} m per pixel is "

@@ -10,8 +10,11 @@ from __future__ import annotations
 import threading
 import time
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from typing import Any, TypeVar
+
+T = TypeVar("T")
 
 
 class Stage:
@@ -101,6 +104,15 @@ class StageTimer:
         """Charge ``seconds`` measured elsewhere (another thread) to ``name``."""
         with self._lock:
             self.totals[name] += seconds
+
+    def timed(self, name: str, work: Callable[..., T], *args: Any) -> T:
+        """``work(*args)`` with its wall time charged to ``name`` by ``add``: for work run
+        on another thread, beside the caller's own (nested) stages."""
+        t = time.perf_counter()
+        try:
+            return work(*args)
+        finally:
+            self.add(name, time.perf_counter() - t)
 
     def rounded(self, digits: int = 3) -> dict[str, float]:
         with self._lock:

@@ -3,7 +3,6 @@ maps and scan matching, turned into odometry / scan-match factors of the pose gr
 
 from __future__ import annotations
 
-import time
 from collections import Counter
 from concurrent.futures import Future, ThreadPoolExecutor
 
@@ -67,16 +66,15 @@ class FrontEnd:
             kp = self.graph.pose(k)
             if self._thread is None:
                 return self._track(pts, target, kp, delta, self.counts)
-        return self._thread.submit(self._timed_track, pts, target, kp, delta)
+        return self._thread.submit(self.timer.timed, Stage.TRACKING, self._counted_track,
+                                   pts, target, kp, delta)
 
-    def _timed_track(self, pts: np.ndarray, target: PointMap, kp: np.ndarray,
-                     delta: np.ndarray) -> tuple[np.ndarray, Counter]:
-        t = time.perf_counter()
+    def _counted_track(self, pts: np.ndarray, target: PointMap, kp: np.ndarray,
+                       delta: np.ndarray) -> tuple[np.ndarray, Counter]:
+        """``_track`` on the tracking thread: the pose and its own counts (merged by the
+        caller in scan order)."""
         counts: Counter = Counter()
-        try:
-            return self._track(pts, target, kp, delta, counts), counts
-        finally:
-            self.timer.add(Stage.TRACKING, time.perf_counter() - t)
+        return self._track(pts, target, kp, delta, counts), counts
 
     def _track(self, pts: np.ndarray, target: PointMap, kp: np.ndarray, delta: np.ndarray,
                counts: Counter) -> np.ndarray:

@@ -40,35 +40,50 @@ def cell_index(points: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray,
 
 
 @jit
+def _ring_size(ring):  # pragma: no cover - compiled
+    """Cells at Chebyshev distance ``ring`` from a cell."""
+    return 1 if ring == 0 else 8 * ring
+
+
+@jit
+def _ring_cell(cx, cy, ring, t):  # pragma: no cover - compiled
+    """The ``t``-th cell (ix, iy) of the ring around (cx, cy), column by column (ix
+    ascending, iy ascending within a column): the order both searches visit cells in."""
+    if ring == 0:
+        return cx, cy
+    side = 2 * ring + 1
+    if t < side:
+        return cx - ring, cy - ring + t
+    t -= side
+    if t < 2 * (side - 2):  # the columns between: their top and bottom cells
+        return cx - ring + 1 + t // 2, (cy - ring if t % 2 == 0 else cy + ring)
+    return cx + ring, cy - ring + t - 2 * (side - 2)
+
+
+@jit
 def _nearest(x, y, pts, start, origin, cell, nx, ny, gate2):  # pragma: no cover - compiled
     """Row of the nearest sorted point to (x, y) closer than sqrt(gate2), or -1.
 
     Rings of cells around the query's cell are visited outwards and the search stops when
     the next ring cannot hold anything closer than the best so far (or the gate)."""
-    fx = (x - origin[0]) / cell
-    fy = (y - origin[1]) / cell
-    cx = int(np.floor(fx))
-    cy = int(np.floor(fy))
-    rmax = int(np.ceil(np.sqrt(gate2) / cell)) + 1
+    cx = int(np.floor((x - origin[0]) / cell))
+    cy = int(np.floor((y - origin[1]) / cell))
     best, best_d2 = -1, gate2
-    for ring in range(rmax + 1):
+    for ring in range(int(np.ceil(np.sqrt(gate2) / cell)) + 2):
         bound = (ring - 1) * cell
         if ring > 0 and bound > 0.0 and bound * bound >= best_d2:
             break
-        for ix in range(max(cx - ring, 0), min(cx + ring, nx - 1) + 1):
-            step = 1 if (ix == cx - ring or ix == cx + ring) else 2 * ring
-            iy = cy - ring
-            while iy <= cy + ring:
-                if 0 <= iy < ny:
-                    c = ix * ny + iy
-                    for row in range(start[c], start[c + 1]):
-                        dx = pts[row, 0] - x
-                        dy = pts[row, 1] - y
-                        d2 = dx * dx + dy * dy
-                        if d2 < best_d2:
-                            best_d2 = d2
-                            best = row
-                iy += step
+        for t in range(_ring_size(ring)):
+            ix, iy = _ring_cell(cx, cy, ring, t)
+            if 0 <= ix < nx and 0 <= iy < ny:
+                c = ix * ny + iy
+                for row in range(start[c], start[c + 1]):
+                    dx = pts[row, 0] - x
+                    dy = pts[row, 1] - y
+                    d2 = dx * dx + dy * dy
+                    if d2 < best_d2:
+                        best_d2 = d2
+                        best = row
     return best
 
 
@@ -84,9 +99,8 @@ def knn_normals(pts, start, origin, cell, nx, ny, k):  # pragma: no cover - comp
     n = pts.shape[0]
     normals = np.empty((n, 2))
     bd = np.empty(k)
-    cap = 512
-    cand = np.empty(cap, dtype=np.int64)
-    cand_d2 = np.empty(cap)
+    cand = np.empty(64, dtype=np.int64)
+    cand_d2 = np.empty(64)
     grow = 1.0 + TIE_TOLERANCE
     for p in range(n):
         x, y = pts[p, 0], pts[p, 1]
@@ -98,60 +112,40 @@ def knn_normals(pts, start, origin, cell, nx, ny, k):  # pragma: no cover - comp
             bound = (ring - 1) * cell
             if ring > 0 and bound > 0.0 and bound * bound > bd[k - 1] * grow:
                 break
-            for ix in range(max(cx - ring, 0), min(cx + ring, nx - 1) + 1):
-                step = 1 if (ix == cx - ring or ix == cx + ring) else 2 * ring
-                iy = cy - ring
-                while iy <= cy + ring:
-                    if 0 <= iy < ny:
-                        c = ix * ny + iy
-                        for row in range(start[c], start[c + 1]):
-                            dx = pts[row, 0] - x
-                            dy = pts[row, 1] - y
-                            d2 = dx * dx + dy * dy
-                            if d2 <= bd[k - 1] * grow:
-                                if nc < cap:
-                                    cand[nc] = row
-                                    cand_d2[nc] = d2
-                                nc += 1
-                            if d2 < bd[k - 1]:  # insert, keeping bd sorted
-                                j = k - 1
-                                while j > 0 and bd[j - 1] > d2:
-                                    bd[j] = bd[j - 1]
-                                    j -= 1
-                                bd[j] = d2
-                    iy += step
+            for t in range(_ring_size(ring)):
+                ix, iy = _ring_cell(cx, cy, ring, t)
+                if not (0 <= ix < nx and 0 <= iy < ny):
+                    continue
+                c = ix * ny + iy
+                for row in range(start[c], start[c + 1]):
+                    dx = pts[row, 0] - x
+                    dy = pts[row, 1] - y
+                    d2 = dx * dx + dy * dy
+                    if d2 <= bd[k - 1] * grow:
+                        if nc == cand.shape[0]:  # room for more candidates
+                            cand = np.concatenate((cand, np.empty_like(cand)))
+                            cand_d2 = np.concatenate((cand_d2, np.empty_like(cand_d2)))
+                        cand[nc] = row
+                        cand_d2[nc] = d2
+                        nc += 1
+                    if d2 < bd[k - 1]:  # insert, keeping bd sorted
+                        j = k - 1
+                        while j > 0 and bd[j - 1] > d2:
+                            bd[j] = bd[j - 1]
+                            j -= 1
+                        bd[j] = d2
         dk = bd[k - 1] * grow
         mx, my, sxx, sxy, syy, m = 0.0, 0.0, 0.0, 0.0, 0.0, 0
-        if nc <= cap:
-            for j in range(nc):
-                if cand_d2[j] <= dk:
-                    dx = pts[cand[j], 0] - x
-                    dy = pts[cand[j], 1] - y
-                    mx += dx
-                    my += dy
-                    sxx += dx * dx
-                    sxy += dx * dy
-                    syy += dy * dy
-                    m += 1
-        else:  # more candidates than kept: scan the cells a point this near can be in
-            r = np.sqrt(dk) + 1e-12
-            ix0 = max(int(np.floor((x - r - origin[0]) / cell)), 0)
-            ix1 = min(int(np.floor((x + r - origin[0]) / cell)), nx - 1)
-            iy0 = max(int(np.floor((y - r - origin[1]) / cell)), 0)
-            iy1 = min(int(np.floor((y + r - origin[1]) / cell)), ny - 1)
-            for ix in range(ix0, ix1 + 1):
-                for iy in range(iy0, iy1 + 1):
-                    c = ix * ny + iy
-                    for row in range(start[c], start[c + 1]):
-                        dx = pts[row, 0] - x
-                        dy = pts[row, 1] - y
-                        if dx * dx + dy * dy <= dk:
-                            mx += dx
-                            my += dy
-                            sxx += dx * dx
-                            sxy += dx * dy
-                            syy += dy * dy
-                            m += 1
+        for j in range(nc):
+            if cand_d2[j] <= dk:
+                dx = pts[cand[j], 0] - x
+                dy = pts[cand[j], 1] - y
+                mx += dx
+                my += dy
+                sxx += dx * dx
+                sxy += dx * dy
+                syy += dy * dy
+                m += 1
         mx /= m
         my /= m
         normals[p, 0], normals[p, 1] = _smallest_eigenvector(
