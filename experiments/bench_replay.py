@@ -47,7 +47,7 @@ STAGE_LIMIT, ADAPTATION_LIMIT = 0.40, 0.25  # shares of the wall time (the targe
 def adaptation_pass(system: SlamSystem) -> dict:
     """Seconds for one SGD pass over every keyframe (points, then Gaussian inputs), each
     on a copy of the final map; the marginals are computed once beforehand. A negative
-    ``min_shift`` makes ``adapt`` take every keyframe, moved or not."""
+    ``min_shift`` and no budget make ``adapt`` take every keyframe, moved or not."""
     t = time.perf_counter()
     system.keyframe_covariances()
     out = {"marginals_s": time.perf_counter() - t, "keyframes": len(system.keyframes)}
@@ -55,7 +55,7 @@ def adaptation_pass(system: SlamSystem) -> dict:
     for name, distribution in (("points_s", False), ("gaussian_s", True)):
         system.hmap = copy.deepcopy(final)
         t = time.perf_counter()
-        system.mapper.adapt(passes=1, min_shift=-1.0, distribution=distribution)
+        system.mapper.adapt(passes=1, min_shift=-1.0, distribution=distribution, budget=0)
         system.mapper.sync()
         out[name] = time.perf_counter() - t
     system.hmap = final

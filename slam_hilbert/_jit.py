@@ -67,10 +67,15 @@ except ImportError:  # pragma: no cover
     CACHE = False
 
 
-def jit(func: F) -> F:
-    """Compile ``func`` in nopython mode when numba is available; keep ``.py_func`` always."""
+def jit(func: F | None = None, *, inline: bool = False) -> F:
+    """Compile ``func`` in nopython mode when numba is available; keep ``.py_func`` always.
+    ``inline=True`` (as ``@jit(inline=True)``) inlines a small helper into its callers at
+    compile time, which keeps its scalars in registers in the hottest loops."""
+    if func is None:
+        return lambda f: jit(f, inline=inline)  # type: ignore[return-value]
     if HAVE_NUMBA:
-        compiled = _numba.njit(cache=CACHE, nogil=True)(func)
+        options = {"inline": "always"} if inline else {}
+        compiled = _numba.njit(cache=CACHE, nogil=True, **options)(func)
         return compiled  # numba dispatchers expose the original as .py_func
     func.py_func = func  # type: ignore[attr-defined]
     return func

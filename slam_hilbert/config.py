@@ -128,6 +128,9 @@ class AdaptationConfig:
     min_shift: float = _f(0.05, _non_negative, "m (or rad): keyframes that moved less stay")
     rewarm_clock: float = _f(20.0, _non_negative, "touched weights restart their clock here")
     max_sigma: float = _f(0.3, _positive, "m: wider Gaussian inputs are presented as points")
+    budget: float = _f(1.0, _non_negative,
+                       "a pass re-presents at most this many times the samples mapped since "
+                       "the last one (most-moved keyframes first); 0 = no limit")
     range_sigma: float = _f(0.01, _non_negative, "m: sensor range noise")
     final_map: str = _f("rebuild", _one_of("rebuild", "online"))
 

@@ -17,7 +17,7 @@ import scipy.sparse as sp
 
 from ._jit import warn_if_interpreted
 from .errors import InputError, NotFittedError, SlamHilbertError
-from .features import FEATURE_CLASSES, Features, SparseFeatures
+from .features import FEATURE_CLASSES, FeatureRows, Features, SparseFeatures
 from .params import ParamsMixin
 from .sgd import SGDState, logistic_objective, sgd_csr_pass, sgd_dense_pass
 from .validation import as_covariances, as_labels, as_points, as_weights
@@ -195,12 +195,17 @@ class HilbertMap(ParamsMixin):
         sw = as_weights(sample_weight, len(X))
         if len(X) == 0:
             raise InputError("partial_fit got an empty batch")
-        phi = self.featurize(X, covariances, gaussian_method)
+        if covariances is not None:
+            phi = self.featurize(X, covariances, gaussian_method)
+        else:  # the per-scan hot path: points validated once, no SciPy matrix per call
+            if not self.features.is_fitted:
+                self.features.fit(X)
+            phi = self.features.training_rows(X)
         return self.partial_fit_features(phi, y, sw)
 
     def partial_fit_features(
         self,
-        phi: np.ndarray | sp.csr_matrix,
+        phi: np.ndarray | sp.csr_matrix | FeatureRows,
         y: np.ndarray,
         sample_weight: np.ndarray,
         passes: int = 1,
@@ -208,10 +213,13 @@ class HilbertMap(ParamsMixin):
         """SGD passes over precomputed feature rows (``featurize`` output) — the hot loop."""
         self._validate_params()
         warn_if_interpreted("Hilbert map SGD")
-        n = phi.shape[0]
+        if sp.issparse(phi):
+            phi = FeatureRows.of_csr(phi)
+        n, n_features = ((phi.n_rows, phi.n_features) if isinstance(phi, FeatureRows)
+                         else phi.shape)
         if n == 0:
             raise InputError("partial_fit got an empty batch")
-        self._ensure_state(phi.shape[1])
+        self._ensure_state(n_features)
         if self._t0 is None:
             self._calibrate_t0(phi, y, sample_weight)
         for _ in range(passes):
@@ -243,10 +251,11 @@ class HilbertMap(ParamsMixin):
         a = state if state is not None else self.sgd_
         t0v = float(t0 if t0 is not None else self._t0)
         if sp.issparse(phi):
-            phi = phi.tocsr()
+            phi = FeatureRows.of_csr(phi)
+        if isinstance(phi, FeatureRows):
             sgd_csr_pass(
-                phi.indptr.astype(np.int64),
-                phi.indices.astype(np.int64),
+                phi.indptr,
+                phi.indices,
                 phi.data,
                 y,
                 sw,
@@ -285,6 +294,8 @@ class HilbertMap(ParamsMixin):
 
     def _calibrate_t0(self, phi, y, sw) -> None:
         """Pick η₀ from a grid by one pass on a small sample (Bottou 2012); t₀ = 1/(α η₀)."""
+        if isinstance(phi, FeatureRows):
+            phi = phi.to_csr()
         n = phi.shape[0]
         k = min(n, self.calibration_samples)
         idx = np.sort(self._rng.choice(n, k, replace=False))
@@ -337,8 +348,7 @@ class HilbertMap(ParamsMixin):
         out = np.empty(len(X))
         step = self._batch_rows()
         for s in range(0, len(X), step):
-            phi = self.features.transform(X[s : s + step])
-            out[s : s + step] = np.asarray(phi @ w[: phi.shape[1]]).ravel()
+            out[s : s + step] = self.features.dot(X[s : s + step], w)
         return out + self.intercept_
 
     def _batch_rows(self) -> int:

@@ -12,8 +12,9 @@ import numpy as np
 
 from ._jit import jit
 
-_BITS = 21  # per dimension: +-2**20 blocks, i.e. +-16.7 million cells with block 16
-_OFFSET = 1 << (_BITS - 1)
+# bits of a packed block key per dimension: +-2**20 blocks (+-16.7 million cells, block 16)
+KEY_BITS = 21
+KEY_OFFSET = 1 << (KEY_BITS - 1)
 
 
 @jit
@@ -21,18 +22,18 @@ def pack_block_key(bcoords: np.ndarray) -> np.int64:
     """One int64 key for a block's integer coordinates ``(D,)`` (D <= 3)."""
     key = np.int64(0)
     for d in range(bcoords.shape[0]):
-        key = (key << np.int64(_BITS)) | np.int64(bcoords[d] + _OFFSET)
+        key = (key << np.int64(KEY_BITS)) | np.int64(bcoords[d] + KEY_OFFSET)
     return key
 
 
 def unpack_block_keys(keys: np.ndarray, dim: int) -> np.ndarray:
     """Inverse of ``pack_block_key`` for an array of keys: ``(N, D)`` block coordinates."""
     out = np.empty((len(keys), dim), dtype=np.int64)
-    mask = np.int64((1 << _BITS) - 1)
+    mask = np.int64((1 << KEY_BITS) - 1)
     k = keys.copy()
     for d in range(dim - 1, -1, -1):
-        out[:, d] = (k & mask) - _OFFSET
-        k = k >> _BITS
+        out[:, d] = (k & mask) - KEY_OFFSET
+        k = k >> KEY_BITS
     return out
 
 
@@ -62,7 +63,7 @@ class LatticeIndex:
     def _pack(self, bcoords: np.ndarray) -> np.ndarray:
         key = np.zeros(bcoords.shape[0], dtype=np.int64)
         for d in range(self.dim):
-            key = (key << _BITS) | (bcoords[:, d] + _OFFSET)
+            key = (key << KEY_BITS) | (bcoords[:, d] + KEY_OFFSET)
         return key
 
     def lookup_keys(self, keys: np.ndarray, lin: np.ndarray, allocate: bool) -> np.ndarray:

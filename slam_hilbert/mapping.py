@@ -80,6 +80,7 @@ class MapUpdater:
                         if background else None)
         self._queued: deque[tuple[Future, int]] = deque()  # work, its samples
         self._queued_inputs = 0  # samples in the queue
+        self._mapped_since_adaptation = 0  # samples trained online since the last pass
 
     # ---- the map and its thread ------------------------------------------------------------
     @property
@@ -157,6 +158,7 @@ class MapUpdater:
             return
         X, y = self._world_samples(k, pose), kf.samples.labels
         self._fitted = True
+        self._mapped_since_adaptation += len(X)
         self._run(Stage.MAPPING, lambda hmap: hmap.partial_fit(X, y), len(X))
 
     def on_closure(self) -> None:
@@ -165,15 +167,19 @@ class MapUpdater:
             self.adapt(self.cfg.passes)
 
     def adapt(self, passes: int = 1, min_shift: float | None = None,
-              distribution: bool | None = None) -> int:
+              distribution: bool | None = None, budget: float | None = None) -> int:
         """Re-present stored keyframes whose pose moved by more than ``min_shift`` since
         they last trained the map, at their current poses, as Gaussian inputs (pose
         marginal + sensor noise) when ``distribution``, for ``passes`` SGD passes (warm
-        start; the touched weights' learning-rate clocks are re-warmed). Returns the number
-        of keyframes re-presented (the SGD work may still be queued)."""
+        start; the touched weights' learning-rate clocks are re-warmed). With a
+        ``budget`` > 0 a pass re-presents at most ``budget`` × the samples mapped since the
+        last pass, the keyframes that moved most first; the others wait for the next pass
+        (their shift keeps counting from the pose they trained at). Returns the number of
+        keyframes re-presented (the SGD work may still be queued)."""
         c = self.cfg
         min_shift = c.min_shift if min_shift is None else min_shift
         distribution = c.distribution if distribution is None else distribution
+        budget = c.budget if budget is None else budget
         if not self.keyframes or not self._fitted:
             return 0
         with self.timer.stage(Stage.ADAPTATION):
@@ -185,6 +191,9 @@ class MapUpdater:
             moved = [k for k in moved if len(self.keyframes[k].samples)]
             if not moved:
                 return 0
+            if budget > 0:
+                moved = self._within_budget(moved, d, budget * self._mapped_since_adaptation)
+            self._mapped_since_adaptation = 0
             use_marginals = distribution and self.covariances is not None
             covs_pose = (self.covariances(np.asarray(moved)) if use_marginals
                          else np.zeros((len(moved), 3, 3)))
@@ -217,6 +226,22 @@ class MapUpdater:
 
         self._run(Stage.ADAPTATION, present, len(X))
         return len(moved)
+
+    def _within_budget(self, moved: list[int], shifts: np.ndarray, allowance: float
+                       ) -> list[int]:
+        """The keyframes of ``moved`` that moved most (mean displacement of their samples:
+        translation + rotation × mean range), as many as fit in ``allowance`` samples
+        (always the first), in keyframe order; the rest are counted as deferred."""
+        sizes = np.array([len(self.keyframes[k].samples) for k in moved], dtype=np.int64)
+        if sizes.sum() <= allowance:
+            return moved
+        d = shifts[moved]
+        reach = np.array([self.keyframes[k].samples.range.mean() for k in moved])
+        by_shift = np.argsort(-(np.hypot(d[:, 0], d[:, 1]) + np.abs(d[:, 2]) * reach),
+                              kind="stable")
+        n = max(1, int(np.searchsorted(np.cumsum(sizes[by_shift]), allowance, side="right")))
+        self.counts[Count.ADAPTATION_KEYFRAMES_DEFERRED] += len(moved) - n
+        return [moved[i] for i in np.sort(by_shift[:n])]
 
     def finish(self, slam: bool) -> None:
         """End of log: with SLAM and ``final_map = "rebuild"``, retrain the map in one pass

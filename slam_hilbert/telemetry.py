@@ -52,6 +52,7 @@ class Count:
     FAILED_OPTIMISATIONS = "failed_optimisations"
     ADAPTED_KEYFRAMES = "adapted_keyframes"
     ADAPTATION_INPUTS_AS_POINTS = "adaptation_inputs_wider_than_max_sigma_as_points"
+    ADAPTATION_KEYFRAMES_DEFERRED = "adaptation_keyframes_deferred_by_budget"
 
 
 class Skip:

@@ -28,7 +28,7 @@ def as_labels(y: object, n: int) -> np.ndarray:
     if arr.dtype == bool:
         return arr.astype(np.float64)
     arrf = arr.astype(np.float64)
-    if not np.isin(arrf, (0.0, 1.0)).all():
+    if not ((arrf == 0.0) | (arrf == 1.0)).all():  # np.isin: 20x slower on a scan
         raise InputError("y must contain only 0 (free) and 1 (occupied)")
     return arrf
 

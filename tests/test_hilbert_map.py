@@ -141,6 +141,22 @@ def test_compiled_and_interpreted_sgd_agree():
     np.testing.assert_allclose(results[0], results[1], rtol=1e-12, atol=1e-14)
 
 
+def test_per_scan_path_learns_exactly_what_the_feature_matrix_path_learns():
+    """``partial_fit`` of points (rows straight from the compiled search, no SciPy matrix)
+    ends with the weights of ``featurize`` + ``partial_fit_features``, bit for bit."""
+    X, y = disc_world(6000, seed=12)
+    direct, via_matrix = HilbertMap(SparseFeatures()), HilbertMap(SparseFeatures())
+    for s in range(0, len(X), 600):
+        direct.partial_fit(X[s : s + 600], y[s : s + 600])
+        phi = via_matrix.featurize(X[s : s + 600])
+        via_matrix.partial_fit_features(phi, y[s : s + 600], np.ones(len(phi.indptr) - 1))
+    assert direct.features.n_features_ == via_matrix.features.n_features_
+    np.testing.assert_array_equal(direct.coef_, via_matrix.coef_)
+    Xt, yt = disc_world(3000, seed=13)
+    np.testing.assert_array_equal(direct.occupancy(Xt), via_matrix.occupancy(Xt))
+    assert roc_auc(yt, direct.occupancy(Xt)) > 0.97
+
+
 def test_sample_weights_scale_the_update():
     X, y = disc_world(200, seed=10)
     a = HilbertMap(SparseFeatures(radius=1.0), t0=1e4).partial_fit(X, y, sample_weight=0 * y)

@@ -71,3 +71,46 @@ def test_marginals_wider_than_max_sigma_are_presented_as_points(tmp_path):
     assert counts["adaptation_inputs_wider_than_max_sigma_as_points"] >= 100 * counts[
         "adapted_keyframes"]
     assert m["auc"] > 0.99  # against the simulator's true world
+
+
+def test_adaptation_budget_presents_the_most_moved_keyframes_first():
+    """With ``[adaptation] budget`` a pass re-presents at most budget × the samples
+    mapped since the last pass: the keyframes whose samples moved most (translation +
+    rotation × mean range) first, the rest deferred (and counted) to the next pass."""
+    from collections import Counter
+
+    from slam_hilbert.mapping import MapUpdater
+    from slam_hilbert.scan import BeamSamples
+    from slam_hilbert.slam.keyframes import Keyframe
+    from slam_hilbert.telemetry import StageTimer
+
+    cfg = RunConfig()
+    rng = np.random.default_rng(0)
+    keyframes = []
+    for k in range(6):
+        n = 100 * (k + 1)
+        samples = BeamSamples(rng.uniform(0.5, 5.0, n), rng.uniform(-np.pi, np.pi, n),
+                              (rng.random(n) < 0.3).astype(float), np.arange(n))
+        keyframes.append(Keyframe(0.0, np.zeros(3), np.zeros(3), np.zeros((0, 2)), samples,
+                                  None))
+    poses = np.zeros((6, 3))
+    counts = Counter()
+    updater = MapUpdater(make_map(cfg), cfg.sampling, cfg.adaptation, 0, keyframes,
+                         lambda: poses, None, counts, StageTimer())
+    for k in range(6):
+        updater.train(k)  # 2,100 samples mapped
+    poses[:, 0] = [0.3, 0.0, 1.0, 0.2, 0.5, 0.1]  # metres
+    poses[1, 2] = 0.2  # radians: its samples move by 0.2 × their mean range
+    displacement = np.abs(poses[:, 0]) + 0.2 * np.array([0, 1, 0, 0, 0, 0]) * [
+        kf.samples.range.mean() for kf in keyframes]
+    sizes = np.array([len(kf.samples) for kf in keyframes])
+    order = np.argsort(-displacement)
+    fits = order[: np.searchsorted(np.cumsum(sizes[order]), 1100, side="right")]
+    assert updater.adapt(budget=1100 / 2100) == len(fits) == 4
+    assert counts["adaptation_keyframes_deferred_by_budget"] == 6 - len(fits)
+    retrained = [k for k in range(6) if np.allclose(updater._trained_at[k], poses[k])]
+    assert retrained == sorted(fits)
+    # nothing mapped since: the next pass still takes the most moved of the rest
+    assert updater.adapt(budget=1100 / 2100) == 1
+    assert np.allclose(updater._trained_at[order[len(fits)]], poses[order[len(fits)]])
+    assert updater.adapt(budget=0) == 1  # no limit: the last one

@@ -17,7 +17,14 @@ from __future__ import annotations
 from typing import Any
 
 from ..errors import ConfigError
-from .base import GAUSSIAN_METHODS, Features, covariance_factors, gauss_hermite_rule, stack_rows
+from .base import (
+    GAUSSIAN_METHODS,
+    FeatureRows,
+    Features,
+    covariance_factors,
+    gauss_hermite_rule,
+    stack_rows,
+)
 from .dense import FourierFeatures, NystroemFeatures, RBFFeatures, rbf
 from .kernels import sparse_kernel, sparse_kernel_dr_over_r
 from .sparse import SparseCentresFeatures, SparseFeatures
@@ -47,6 +54,7 @@ __all__ = [
     "CONFIGURABLE_KINDS",
     "FEATURE_CLASSES",
     "GAUSSIAN_METHODS",
+    "FeatureRows",
     "Features",
     "FourierFeatures",
     "NystroemFeatures",

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from functools import lru_cache
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -48,6 +48,31 @@ def _hermite_rule_table(orders: np.ndarray) -> tuple[np.ndarray, ...]:
     start = np.cumsum([0] + [len(w) for _, w in rules])
     return (rule_of.ravel(), start, np.vstack([z for z, _ in rules]),
             np.concatenate([w for _, w in rules]))
+
+
+class FeatureRows(NamedTuple):
+    """Sparse feature rows as CSR arrays: int64 ``indptr`` ``(N + 1,)``, int64 ``indices``
+    and ``data`` of the nonzeros, over ``n_features`` columns. What SGD reads; cheaper to
+    make per scan than a SciPy matrix (whose constructor checks cost ~0.1 ms a call)."""
+
+    indptr: np.ndarray
+    indices: np.ndarray
+    data: np.ndarray
+    n_features: int
+
+    @property
+    def n_rows(self) -> int:
+        return len(self.indptr) - 1
+
+    @classmethod
+    def of_csr(cls, matrix: sp.spmatrix) -> FeatureRows:
+        m = matrix.tocsr()
+        return cls(m.indptr.astype(np.int64, copy=False), m.indices.astype(np.int64, copy=False),
+                   m.data, m.shape[1])
+
+    def to_csr(self) -> sp.csr_matrix:
+        return sp.csr_matrix((self.data, self.indices, self.indptr),
+                             shape=(self.n_rows, self.n_features))
 
 
 def stack_rows(parts: list, n_features: int):
@@ -108,6 +133,20 @@ class Features(ParamsMixin, ABC):
     def transform_fit(self, X: np.ndarray) -> np.ndarray | sp.csr_matrix:
         """Like ``transform``, but lazily allocated features may grow to cover ``X``."""
         return self._transform(self._check(X), allocate=True)
+
+    def training_rows(self, X: np.ndarray) -> np.ndarray | FeatureRows:
+        """``transform_fit`` of points already validated (finite ``(N, dim_)`` float64),
+        as SGD reads them: dense rows, or ``FeatureRows`` for sparse features."""
+        phi = self._transform(X, allocate=True)
+        return FeatureRows.of_csr(phi) if sp.issparse(phi) else phi
+
+    def dot(self, X: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """Φ(x)ᵀw for each point of validated ``X``: ``(N,)``; weights past ``len(w)`` count
+        as zero (features allocated after the weights were sized)."""
+        phi = self._transform(X, allocate=False)
+        if phi.shape[1] > len(w):
+            phi = phi[:, : len(w)]
+        return np.asarray(phi @ w[: phi.shape[1]]).ravel()
 
     @abstractmethod
     def _transform(self, X: np.ndarray, allocate: bool) -> np.ndarray | sp.csr_matrix: ...

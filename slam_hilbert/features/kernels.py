@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from .._jit import jit
-from ..lattice import pack_block_key
+from ..lattice import KEY_BITS, KEY_OFFSET, pack_block_key
 
 
 def sparse_kernel(r: np.ndarray) -> np.ndarray:
@@ -69,64 +69,123 @@ def lattice_column(cell, bc, shift, sorted_keys, sorted_ids, cache):
     return key, -1 - lin
 
 
+def padded_to_3d(stencil: np.ndarray, omega: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The stencil ``(S, D)`` and metric ``(D, D)`` padded with zeros to three axes, the
+    form ``lattice_rows`` and ``lattice_log_odds`` take for D = 2 and 3 alike."""
+    dim = omega.shape[0]
+    stencil3 = np.zeros((len(stencil), 3), np.int64)
+    stencil3[:, :dim] = stencil
+    omega3 = np.zeros((3, 3))
+    omega3[:dim, :dim] = omega
+    return stencil3, omega3
+
+
+@jit(inline=True)
+def _point_support(X, i, spacing, stencil3, omega3, shift, sorted_keys, sorted_ids,
+                   block_cache, table, skip_unallocated, keys, cols, vals, k):
+    """Write the lattice nodes within the support of point ``X[i]`` at ``keys`` / ``cols``
+    / ``vals[k:]`` (packed block key, feature index or −1 − offset in block while the block
+    is unallocated, kernel value), in stencil order; returns the new end ``k``.
+
+    Written with scalars over three axes (2D points have a zero third axis), r² summed in
+    the order of the D × D form: kept in registers this is ~3x faster than loops over
+    small arrays. The block
+    of a node is one of the 2**D around the point, so ``block_cache`` (2, 8) holds the
+    last (key, id) seen per block-coordinate parity."""
+    dim = X.shape[1]
+    mask = (np.int64(1) << shift) - 1
+    nk = sorted_keys.shape[0]
+    o00, o01, o02 = omega3[0, 0], omega3[0, 1], omega3[0, 2]
+    o10, o11, o12 = omega3[1, 0], omega3[1, 1], omega3[1, 2]
+    o20, o21, o22 = omega3[2, 0], omega3[2, 1], omega3[2, 2]
+    x0 = X[i, 0]
+    x1 = X[i, 1]
+    x2 = X[i, 2] if dim == 3 else 0.0
+    b0 = np.int64(np.floor(x0 / spacing + 0.5))
+    b1 = np.int64(np.floor(x1 / spacing + 0.5))
+    b2 = np.int64(np.floor(x2 / spacing + 0.5))
+    for s in range(stencil3.shape[0]):
+        c0 = b0 + stencil3[s, 0]
+        c1 = b1 + stencil3[s, 1]
+        c2 = b2 + stencil3[s, 2]
+        d0 = x0 - c0 * spacing
+        d1 = x1 - c1 * spacing
+        if dim == 3:
+            d2 = x2 - c2 * spacing
+            r2 = (d0 * o00 * d0 + d0 * o01 * d1 + d0 * o02 * d2
+                  + d1 * o10 * d0 + d1 * o11 * d1 + d1 * o12 * d2
+                  + d2 * o20 * d0 + d2 * o21 * d1 + d2 * o22 * d2)
+        else:
+            r2 = d0 * o00 * d0 + d0 * o01 * d1 + d1 * o10 * d0 + d1 * o11 * d1
+        if r2 >= 1.0:
+            continue
+        q0 = c0 >> shift
+        q1 = c1 >> shift
+        key = ((q0 + KEY_OFFSET) << KEY_BITS) | (q1 + KEY_OFFSET)
+        lin = ((c0 & mask) << shift) | (c1 & mask)
+        slot = (q0 & 1) | ((q1 & 1) << 1)
+        if dim == 3:
+            q2 = c2 >> shift
+            key = (key << KEY_BITS) | (q2 + KEY_OFFSET)
+            lin = (lin << shift) | (c2 & mask)
+            slot |= (q2 & 1) << 2
+        if block_cache[0, slot] != key:
+            block_cache[0, slot] = key
+            j = np.searchsorted(sorted_keys, key)
+            block_cache[1, slot] = sorted_ids[j] if j < nk and sorted_keys[j] == key else -1
+        block_id = block_cache[1, slot]
+        if block_id < 0 and skip_unallocated:
+            continue
+        keys[k] = key
+        cols[k] = (block_id << (shift * dim)) | lin if block_id >= 0 else -1 - lin
+        vals[k] = sparse_kernel_of_r2(r2, table)
+        k += 1
+    return k
+
+
 @jit
-def lattice_candidates(X, spacing, stencil, omega, shift, sorted_keys, sorted_ids, table):
-    """Lattice nodes within the support of each point (the nearest node plus a precomputed
-    stencil covers them all). Returns per candidate: row, packed block key, feature index
-    (−1 − offset-in-block while its block is unallocated), x − c, r², kernel value.
-    Blocks are 2**shift cells wide; consecutive candidates mostly share a block, so its id
-    is cached."""
-    n, dim = X.shape
-    ns = stencil.shape[0]
-    cap = n * ns
-    rows = np.empty(cap, np.int64)
+def lattice_rows(X, spacing, stencil3, omega3, shift, sorted_keys, sorted_ids, table,
+                 skip_unallocated):
+    """Lattice feature rows of points ``X`` ``(N, D)`` in CSR form: (indptr ``(N + 1,)``,
+    packed block key, feature index (−1 − offset in block while its block is
+    unallocated, unless ``skip_unallocated`` drops those), kernel value). A nearest node
+    plus the precomputed stencil covers every node within the support."""
+    n = X.shape[0]
+    cap = n * stencil3.shape[0]
+    indptr = np.empty(n + 1, np.int64)
     keys = np.empty(cap, np.int64)
     cols = np.empty(cap, np.int64)
-    diffs = np.empty((cap, dim))
-    r2s = np.empty(cap)
     vals = np.empty(cap)
-    base = np.empty(dim, np.int64)
-    cell = np.empty(dim, np.int64)
-    bc = np.empty(dim, np.int64)
-    d = np.empty(dim)
-    mask = (np.int64(1) << shift) - 1
-    last_key = np.int64(-1)
-    last_id = np.int64(-1)
-    nk = sorted_keys.shape[0]
+    block_cache = np.full((2, 8), -1, np.int64)
+    indptr[0] = 0
     k = 0
     for i in range(n):
-        for a in range(dim):
-            base[a] = np.int64(np.floor(X[i, a] / spacing + 0.5))
-        for s in range(ns):
-            r2 = 0.0
-            for a in range(dim):
-                cell[a] = base[a] + stencil[s, a]
-                d[a] = X[i, a] - cell[a] * spacing
-            for a in range(dim):
-                for b in range(dim):
-                    r2 += d[a] * omega[a, b] * d[b]
-            if r2 >= 1.0:
-                continue
-            # the block lookup of lattice_column, written out: as a call it made this,
-            # the hottest loop of training and queries, 1.7x slower (bench_core)
-            lin = np.int64(0)
-            for a in range(dim):
-                bc[a] = cell[a] >> shift
-                lin = (lin << shift) | (cell[a] & mask)
-            key = pack_block_key(bc)
-            if key != last_key:
-                last_key = key
-                j = np.searchsorted(sorted_keys, key)
-                last_id = sorted_ids[j] if j < nk and sorted_keys[j] == key else -1
-            rows[k] = i
-            keys[k] = key
-            cols[k] = (last_id << (shift * dim)) | lin if last_id >= 0 else -1 - lin
-            for a in range(dim):
-                diffs[k, a] = d[a]
-            r2s[k] = r2
-            vals[k] = sparse_kernel_of_r2(r2, table)
-            k += 1
-    return rows[:k], keys[:k], cols[:k], diffs[:k], r2s[:k], vals[:k]
+        k = _point_support(X, i, spacing, stencil3, omega3, shift, sorted_keys, sorted_ids,
+                           block_cache, table, skip_unallocated, keys, cols, vals, k)
+        indptr[i + 1] = k
+    return indptr, keys[:k].copy(), cols[:k].copy(), vals[:k].copy()
+
+
+@jit
+def lattice_log_odds(X, w, spacing, stencil3, omega3, shift, sorted_keys, sorted_ids,
+                     table, out):
+    """wᵀΦ(x) for each point of ``X`` into ``out`` ``(N,)``, the feature rows never
+    stored; summed in stencil order (as the CSR product of ``lattice_rows``). Weights
+    past the end of ``w`` count as zero."""
+    ns = stencil3.shape[0]
+    keys = np.empty(ns, np.int64)
+    cols = np.empty(ns, np.int64)
+    vals = np.empty(ns)
+    block_cache = np.full((2, 8), -1, np.int64)
+    nw = w.shape[0]
+    for i in range(X.shape[0]):
+        k = _point_support(X, i, spacing, stencil3, omega3, shift, sorted_keys, sorted_ids,
+                           block_cache, table, True, keys, cols, vals, 0)
+        f = 0.0
+        for t in range(k):
+            if cols[t] < nw:
+                f += w[cols[t]] * vals[t]
+        out[i] = f
 
 
 @jit

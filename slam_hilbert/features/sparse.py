@@ -22,31 +22,41 @@ from .._jit import HAVE_NUMBA
 from ..errors import InputError
 from ..lattice import LatticeIndex
 from ..validation import as_points
-from .base import Features, stack_rows
+from .base import FeatureRows, Features, stack_rows
 from .kernels import (
     KERNEL_TABLE,
     TABLE_SIZE,
-    lattice_candidates,
     lattice_expected_rows,
+    lattice_log_odds,
+    lattice_rows,
+    padded_to_3d,
     sparse_kernel_dr_over_r,
 )
 
 _CHUNK = 65536  # rows per neighbour-search batch: bounds temporary memory
+_QUERY_CHUNK = 16384  # query rows per compiled call (calls share the cores)
+_CORES = os.cpu_count() or 1
+_ROWS_PER_THREAD = 1024  # training rows are searched on several cores from 2 x this many
 _GAUSSIAN_CHUNK = 4096  # Gaussian inputs per compiled-kernel call (one thread each) ...
 _GAUSSIAN_BUFFER = 1 << 22  # ... fewer when their output buffer would exceed this
 
 
 @lru_cache(maxsize=1)
 def _thread_pool() -> ThreadPoolExecutor:
-    return ThreadPoolExecutor(max_workers=os.cpu_count() or 1)
+    return ThreadPoolExecutor(max_workers=_CORES)
+
+
+def _indptr_of(rows: np.ndarray, n_rows: int) -> np.ndarray:
+    """CSR row pointers of nonzeros grouped by ascending row."""
+    indptr = np.zeros(n_rows + 1, dtype=np.int64)
+    np.cumsum(np.bincount(rows, minlength=n_rows), out=indptr[1:])
+    return indptr
 
 
 def _csr_from_rows(rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, n_rows: int,
                    n_features: int) -> sp.csr_matrix:
     """CSR matrix from nonzeros already grouped by ascending row."""
-    indptr = np.zeros(n_rows + 1, dtype=np.int64)
-    np.cumsum(np.bincount(rows, minlength=n_rows), out=indptr[1:])
-    return sp.csr_matrix((vals, cols, indptr), shape=(n_rows, n_features))
+    return sp.csr_matrix((vals, cols, _indptr_of(rows, n_rows)), shape=(n_rows, n_features))
 
 
 class _SparseKernelFeatures(Features):
@@ -90,19 +100,20 @@ class _SparseKernelFeatures(Features):
         grouped by ascending row."""
         raise NotImplementedError
 
-    def _csr_rows(self, X: np.ndarray, allocate: bool) -> tuple[np.ndarray, ...]:
-        """(row, column, value) of the nonzeros of the feature rows of ``X``."""
+    def _csr_part(self, X: np.ndarray, allocate: bool) -> tuple[np.ndarray, ...]:
+        """(indptr, column, value) of the feature rows of ``X``."""
         rows, cols, _, r2 = self._candidates(X, allocate)
         vals = np.interp(r2, np.linspace(0.0, 1.0, TABLE_SIZE + 1), KERNEL_TABLE)
-        return rows, cols, vals
+        return _indptr_of(rows, len(X)), cols, vals
 
     def _transform(self, X: np.ndarray, allocate: bool) -> sp.csr_matrix:
         if not hasattr(self, "omega_"):
             self._setup(X.shape[1])
-        parts = [(len(X[s : s + _CHUNK]), self._csr_rows(X[s : s + _CHUNK], allocate))
+        parts = [(len(X[s : s + _CHUNK]), self._csr_part(X[s : s + _CHUNK], allocate))
                  for s in range(0, max(len(X), 1), _CHUNK)]
         n = self.n_features_
-        blocks = [_csr_from_rows(*p, n_rows, n) for n_rows, p in parts]
+        blocks = [sp.csr_matrix((vals, cols, indptr), shape=(n_rows, n))
+                  for n_rows, (indptr, cols, vals) in parts]
         return blocks[0] if len(blocks) == 1 else stack_rows(blocks, n)
 
     def gradient_dot(self, X: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -158,6 +169,7 @@ class SparseFeatures(_SparseKernelFeatures):
         self.lattice_ = LatticeIndex(self.dim_, self.block)
         self._shift = int(np.log2(self.block))
         self.stencil_ = self._lattice_stencil()
+        self._stencil3, self._omega3 = padded_to_3d(self.stencil_, self.omega_)
 
     def transform_fit(self, X: np.ndarray) -> sp.csr_matrix:
         X = as_points(X)
@@ -187,39 +199,78 @@ class SparseFeatures(_SparseKernelFeatures):
     # ---- neighbour search ----------------------------------------------------------------
     def _candidates(self, X: np.ndarray, allocate: bool) -> tuple[np.ndarray, ...]:
         if HAVE_NUMBA:
-            rows, _, cols, diff, r2, _ = self._compiled_candidates(X, allocate)
-        else:
-            base = np.floor(X / self.spacing + 0.5).astype(np.int64)
-            s = len(self.stencil_)
-            cells = (base[:, None, :] + self.stencil_[None, :, :]).reshape(-1, self.dim_)
-            diff = np.repeat(X, s, axis=0) - cells * self.spacing
-            r2 = np.einsum("ni,ij,nj->n", diff, self.omega_, diff)
-            inside = r2 < 1.0
-            rows, diff, r2 = np.repeat(np.arange(len(X)), s)[inside], diff[inside], r2[inside]
-            cols = self.lattice_.lookup(cells[inside], allocate=allocate)
+            indptr, cols, _ = self._compiled_rows(X, allocate)
+            rows = np.repeat(np.arange(len(X)), np.diff(indptr))
+            diff = X[rows] - self.center_positions(cols)
+            return rows, cols, diff, np.einsum("ni,ij,nj->n", diff, self.omega_, diff)
+        base = np.floor(X / self.spacing + 0.5).astype(np.int64)
+        s = len(self.stencil_)
+        cells = (base[:, None, :] + self.stencil_[None, :, :]).reshape(-1, self.dim_)
+        diff = np.repeat(X, s, axis=0) - cells * self.spacing
+        r2 = np.einsum("ni,ij,nj->n", diff, self.omega_, diff)
+        inside = r2 < 1.0
+        rows, diff, r2 = np.repeat(np.arange(len(X)), s)[inside], diff[inside], r2[inside]
+        cols = self.lattice_.lookup(cells[inside], allocate=allocate)
         keep = cols >= 0
         return rows[keep], cols[keep], diff[keep], r2[keep]
 
-    def _compiled_candidates(self, X: np.ndarray, allocate: bool) -> tuple[np.ndarray, ...]:
+    def _search_args(self) -> tuple:
         sorted_keys, sorted_ids = self.lattice_.search_arrays()
-        out = lattice_candidates(X, self.spacing, self.stencil_, self.omega_, self._shift,
-                                 sorted_keys, sorted_ids, KERNEL_TABLE)
-        cols = out[2]
-        if allocate:
-            missing = cols < 0
-            if missing.any():
-                cols[missing] = self.lattice_.lookup_keys(out[1][missing], -1 - cols[missing],
-                                                          True)
-        return out
+        return (self.spacing, self._stencil3, self._omega3, self._shift, sorted_keys,
+                sorted_ids, KERNEL_TABLE)
 
-    def _csr_rows(self, X: np.ndarray, allocate: bool) -> tuple[np.ndarray, ...]:
+    def _compiled_rows(self, X: np.ndarray, allocate: bool) -> tuple[np.ndarray, ...]:
+        """(indptr, column, value) of the feature rows of ``X``; with ``allocate`` the
+        blocks they reach are allocated (in sorted key order, as ``LatticeIndex`` does),
+        otherwise nodes in unallocated blocks are left out."""
+        args = (*self._search_args(), not allocate)
+        parts = min(_CORES, len(X) // _ROWS_PER_THREAD)
+        if parts > 1:  # the compiled kernel releases the GIL: row ranges on all cores
+            bounds = np.linspace(0, len(X), parts + 1).astype(int)
+            done = list(_thread_pool().map(lambda a, b: lattice_rows(X[a:b], *args),
+                                           bounds[:-1], bounds[1:]))
+            ends = np.cumsum([0] + [p[0][-1] for p in done])
+            indptr = np.concatenate([p[0][:-1] + e for p, e in zip(done, ends[:-1], strict=True)]
+                                    + [ends[-1:]])
+            keys, cols, vals = (np.concatenate([p[i] for p in done]) for i in (1, 2, 3))
+        else:
+            indptr, keys, cols, vals = lattice_rows(X, *args)
+        missing = cols < 0
+        if allocate and missing.any():
+            cols[missing] = self.lattice_.lookup_keys(keys[missing], -1 - cols[missing], True)
+        return indptr, cols, vals
+
+    def _csr_part(self, X: np.ndarray, allocate: bool) -> tuple[np.ndarray, ...]:
         if not HAVE_NUMBA:
-            return super()._csr_rows(X, allocate)
-        rows, _, cols, _, _, vals = self._compiled_candidates(X, allocate)
-        if not allocate:
-            keep = cols >= 0
-            rows, cols, vals = rows[keep], cols[keep], vals[keep]
-        return rows, cols, vals
+            return super()._csr_part(X, allocate)
+        return self._compiled_rows(X, allocate)
+
+    def training_rows(self, X: np.ndarray) -> FeatureRows:
+        if not hasattr(self, "omega_"):
+            self._setup(X.shape[1])
+        if not HAVE_NUMBA or len(X) > _CHUNK:
+            return super().training_rows(X)
+        indptr, cols, vals = self._compiled_rows(X, allocate=True)
+        return FeatureRows(indptr, cols, vals, self.n_features_)
+
+    def dot(self, X: np.ndarray, w: np.ndarray) -> np.ndarray:
+        if not HAVE_NUMBA:
+            return super().dot(X, w)
+        out = np.empty(len(X))
+        args = self._search_args()
+
+        def run(s: int) -> None:
+            sl = slice(s, s + _QUERY_CHUNK)
+            lattice_log_odds(X[sl], w, *args, out[sl])
+
+        # the compiled kernel releases the GIL: chunks of a large query run on all cores
+        starts = range(0, len(X), _QUERY_CHUNK)
+        if len(X) > _QUERY_CHUNK:
+            list(_thread_pool().map(run, starts))
+        else:
+            for s in starts:
+                run(s)
+        return out
 
     def _expected_rows(self, means, factors, rule_of, rule_start, nodes, weights, allocate):
         if not HAVE_NUMBA:

@@ -88,43 +88,64 @@ def _nearest(x, y, pts, start, origin, cell, nx, ny, gate2):  # pragma: no cover
 
 
 @jit
-def knn_normals(pts, start, origin, cell, nx, ny, k):  # pragma: no cover - compiled
-    """Unit normal (eigenvector of the smallest eigenvalue of the scatter of the ``k``
-    nearest sorted points, the point itself included, and of every point tied with the
-    k-th to ``TIE_TOLERANCE``) of every sorted point, (N, 2).
+def _ring_position(dx, dy):  # pragma: no cover - compiled
+    """Inverse of ``_ring_cell``: (ring, t) of the cell offset (dx, dy) from the centre."""
+    ring = max(abs(dx), abs(dy))
+    if ring == 0:
+        return 0, 0
+    side = 2 * ring + 1
+    if dx == -ring:
+        return ring, dy + ring
+    if dx == ring:
+        return ring, side + 2 * (side - 2) + dy + ring
+    return ring, side + 2 * (dx + ring - 1) + (0 if dy == -ring else 1)
 
-    Quantised ranges make ties common; taking them all makes the normal independent of
-    the order the search meets them in. Points that could still belong to the set are
-    kept as they are met (a superset, since the k-th distance only shrinks)."""
+
+@jit
+def knn_normals(pts, cells, origin, cell, fine_order, fine_start, fine_origin, fine_cell,
+                fnx, fny, k):  # pragma: no cover - compiled
+    """Unit normal (eigenvector of the smallest eigenvalue of the scatter of the ``k``
+    nearest points, the point itself included, and of every point tied with the k-th to
+    ``TIE_TOLERANCE``) of every point of ``pts`` (N, 2), sorted by the matcher's cells
+    (``cells`` (N, 2): each point's cell at ``cell`` metres from ``origin``).
+
+    Quantised ranges make ties common; taking them all makes the set independent of the
+    order the search meets them in. The set is found through a finer index (rows
+    ``fine_order`` of ``pts`` by cell, ``fine_start`` …): dense local maps put dozens of
+    points in a matcher cell, and the k nearest are a few centimetres away. The scatter is
+    summed in the order the matcher's cells would visit the set (ring, position in the
+    ring, row), so normals do not depend on the finer index. Candidates are kept as they
+    are met (a superset, since the k-th distance only shrinks)."""
     n = pts.shape[0]
     normals = np.empty((n, 2))
     bd = np.empty(k)
-    cand = np.empty(64, dtype=np.int64)
-    cand_d2 = np.empty(64)
+    # each point is met at most once per query, so n bounds the candidates (arrays that
+    # can grow made the loop 3.5x slower)
+    cand = np.empty(n, dtype=np.int64)
+    cand_d2 = np.empty(n)
+    order_key = np.empty(n, dtype=np.int64)
     grow = 1.0 + TIE_TOLERANCE
     for p in range(n):
         x, y = pts[p, 0], pts[p, 1]
         bd[:] = np.inf
         nc = 0
-        cx = int(np.floor((x - origin[0]) / cell))
-        cy = int(np.floor((y - origin[1]) / cell))
-        for ring in range(max(nx, ny) + 1):
-            bound = (ring - 1) * cell
+        fx = int(np.floor((x - fine_origin[0]) / fine_cell))
+        fy = int(np.floor((y - fine_origin[1]) / fine_cell))
+        for ring in range(max(fnx, fny) + 1):
+            bound = (ring - 1) * fine_cell
             if ring > 0 and bound > 0.0 and bound * bound > bd[k - 1] * grow:
                 break
             for t in range(_ring_size(ring)):
-                ix, iy = _ring_cell(cx, cy, ring, t)
-                if not (0 <= ix < nx and 0 <= iy < ny):
+                ix, iy = _ring_cell(fx, fy, ring, t)
+                if not (0 <= ix < fnx and 0 <= iy < fny):
                     continue
-                c = ix * ny + iy
-                for row in range(start[c], start[c + 1]):
+                c = ix * fny + iy
+                for slot in range(fine_start[c], fine_start[c + 1]):
+                    row = fine_order[slot]
                     dx = pts[row, 0] - x
                     dy = pts[row, 1] - y
                     d2 = dx * dx + dy * dy
                     if d2 <= bd[k - 1] * grow:
-                        if nc == cand.shape[0]:  # room for more candidates
-                            cand = np.concatenate((cand, np.empty_like(cand)))
-                            cand_d2 = np.concatenate((cand_d2, np.empty_like(cand_d2)))
                         cand[nc] = row
                         cand_d2[nc] = d2
                         nc += 1
@@ -135,17 +156,31 @@ def knn_normals(pts, start, origin, cell, nx, ny, k):  # pragma: no cover - comp
                             j -= 1
                         bd[j] = d2
         dk = bd[k - 1] * grow
-        mx, my, sxx, sxy, syy, m = 0.0, 0.0, 0.0, 0.0, 0.0, 0
+        # the set, ordered as the matcher's cells visit it: (ring, t) then row
+        cx = int(np.floor((x - origin[0]) / cell))
+        cy = int(np.floor((y - origin[1]) / cell))
+        m = 0
         for j in range(nc):
             if cand_d2[j] <= dk:
-                dx = pts[cand[j], 0] - x
-                dy = pts[cand[j], 1] - y
-                mx += dx
-                my += dy
-                sxx += dx * dx
-                sxy += dx * dy
-                syy += dy * dy
+                row = cand[j]
+                ring, t = _ring_position(cells[row, 0] - cx, cells[row, 1] - cy)
+                key = ((2 * ring + 1) * (2 * ring + 1) + t) * n + row
+                i = m
+                while i > 0 and order_key[i - 1] > key:
+                    order_key[i] = order_key[i - 1]
+                    i -= 1
+                order_key[i] = key
                 m += 1
+        mx, my, sxx, sxy, syy = 0.0, 0.0, 0.0, 0.0, 0.0
+        for j in range(m):
+            row = order_key[j] % n
+            dx = pts[row, 0] - x
+            dy = pts[row, 1] - y
+            mx += dx
+            my += dy
+            sxx += dx * dx
+            sxy += dx * dy
+            syy += dy * dy
         mx /= m
         my /= m
         normals[p, 0], normals[p, 1] = _smallest_eigenvector(

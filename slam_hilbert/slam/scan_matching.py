@@ -39,6 +39,7 @@ class MatchResult:
 
 
 INDEX_CELL = 0.1  # m: cell of the compiled matcher's neighbour index
+NORMALS_CELL = 0.05  # m: cell of the index the normals' neighbours are found through
 
 
 class PointMap:
@@ -59,8 +60,10 @@ class PointMap:
             order, start, origin, cell, nx, ny = cell_index(self.points, INDEX_CELL)
             self.sorted_points = self.points[order]
             self.index = (start, origin, cell, nx, ny)
-            self.sorted_normals = knn_normals(self.sorted_points, start, origin, cell, nx,
-                                              ny, k)
+            cells = np.minimum(np.floor((self.sorted_points - origin) / cell).astype(np.int64),
+                               [nx - 1, ny - 1])
+            self.sorted_normals = knn_normals(self.sorted_points, cells, origin, cell,
+                                              *cell_index(self.sorted_points, NORMALS_CELL), k)
             self.normals = np.empty_like(self.sorted_normals)
             self.normals[order] = self.sorted_normals
         else:

@@ -188,3 +188,31 @@ def test_sparse_compiled_expectations_match_the_generic_path(method):
     np.testing.assert_allclose([a[k] for k in a], [b[k] for k in a], atol=1e-12)
     # rows sum to the expected kernel mass, > 0 everywhere (nothing dropped)
     assert (np.asarray(fast.sum(axis=1)).ravel() > 0).all()
+
+
+@pytest.mark.parametrize("dim, omega", [
+    (2, None), (3, None), (2, np.array([[4.0, 1.0], [1.0, 2.0]])),
+    (3, np.array([[5.0, 1.0, 0.3], [1.0, 3.0, -0.5], [0.3, -0.5, 4.0]]))])
+def test_compiled_lattice_rows_and_dot_match_the_vectorised_path(dim, omega, monkeypatch):
+    """The compiled neighbour search (training rows, query products without stored rows)
+    gives the nonzeros of the NumPy path: same columns in the same order, values within
+    the kernel table's interpolation, and Φ(x)ᵀw bit-identical to the CSR product."""
+    import slam_hilbert.features.sparse as sparse_module
+
+    if not sparse_module.HAVE_NUMBA:
+        pytest.skip("numba not installed: only the vectorised path exists")
+    rng = np.random.default_rng(11)
+    X = rng.uniform(-4, 4, (40_000, dim))  # > one query chunk: threads share the query
+    fast = SparseFeatures(omega=omega).fit(X[:100])
+    slow = SparseFeatures(omega=omega).fit(X[:100])
+    rows = fast.training_rows(X[:3000])
+    monkeypatch.setattr(sparse_module, "HAVE_NUMBA", False)
+    ref = slow.transform_fit(X[:3000])
+    monkeypatch.undo()
+    assert fast.n_features_ == slow.n_features_
+    np.testing.assert_array_equal(rows.indptr, ref.indptr)
+    np.testing.assert_array_equal(rows.indices, ref.indices)
+    np.testing.assert_allclose(rows.data, ref.data, atol=1e-12)
+    w = rng.normal(size=fast.n_features_ - 7)  # the last 7 features have no weight yet
+    product = fast.transform(X)[:, : len(w)] @ w
+    np.testing.assert_array_equal(fast.dot(X, w), product)

@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 from slam_hilbert._jit import HAVE_NUMBA
 from slam_hilbert.geometry import transform_points
 from slam_hilbert.sim import SimConfig, laser_ranges, office_world
-from slam_hilbert.slam.matching_kernels import _nearest, cell_index
+from slam_hilbert.slam.matching_kernels import _nearest, cell_index, knn_normals
 from slam_hilbert.slam.scan_matching import LikelihoodGrid, PointMap, _rotated, icp
 
 pytestmark = pytest.mark.skipif(not HAVE_NUMBA, reason="the compiled path needs numba")
@@ -37,6 +37,26 @@ def test_cell_index_nearest_neighbour_is_the_kd_trees_for_any_cell_and_gate():
                     for x, y in queries]
             mine = np.array([order[r] if r >= 0 else -1 for r in rows])
             assert np.array_equal(mine, np.where(np.isfinite(d), i, -1))
+
+
+def test_normals_do_not_depend_on_the_finer_index_they_are_searched_through():
+    """Dense maps (overlapping scans: dozens of points per matcher cell) find each point's
+    neighbours through a finer index; the scatter is still summed in the matcher cells'
+    order, so normals are bit-identical whatever that index, and match the KD-tree's."""
+    rng = np.random.default_rng(5)
+    wall = np.column_stack([rng.uniform(0, 6, 4000), 2 + 3e-4 * rng.normal(size=4000)])
+    ties = np.round(rng.uniform(0, 6, (1000, 2)), 2)  # centimetre-quantised: many ties
+    pts = np.vstack([wall, ties, rng.uniform(-3, 9, (50, 2))])  # and isolated points
+    order, start, origin, cell, nx, ny = cell_index(pts, 0.1)
+    sp = pts[order]
+    cells = np.minimum(np.floor((sp - origin) / cell).astype(np.int64), [nx - 1, ny - 1])
+    normals = [knn_normals(sp, cells, origin, cell, *cell_index(sp, fine), 6)
+               for fine in (0.1, 0.05, 0.013)]
+    assert all(np.array_equal(normals[0], n) for n in normals[1:])
+    reference = PointMap(pts, compiled=False).normals[order]
+    assert np.abs((normals[0] * reference).sum(1)).min() > 1 - 1e-9
+    on_wall = order < 4000
+    assert np.abs(normals[0][on_wall, 1]).mean() > 0.95  # across the wall: ±y
 
 
 def test_compiled_icp_equals_the_numpy_reference():
