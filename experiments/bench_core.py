@@ -47,6 +47,7 @@ def main() -> None:
     lo, hi = xs.min(0), xs.max(0)
     gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], 1000), np.linspace(lo[1], hi[1], 1000))
     grid_pts = np.column_stack([gx.ravel(), gy.ravel()])
+    hm.occupancy(grid_pts[:10])  # the query kernel loaded, as training's were above
     t = time.perf_counter()
     hm.occupancy(grid_pts)
     t_query = time.perf_counter() - t

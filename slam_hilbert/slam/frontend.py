@@ -115,7 +115,8 @@ class FrontEnd:
         res = icp(points, target, guess, max_distance=max_distance)
         if s.search_xy > 0 and not self._good_fit(res):
             start, _ = correlative_match(points, target.points, guess, s.search_xy,
-                                         s.search_theta, coarse=0.05, fine=None)
+                                         s.search_theta, coarse=0.05, fine=None,
+                                         grids=target.grids)
             alt = icp(points, target, start, max_distance=max_distance)
             counts[counter] += 1
             if alt.converged and (alt.inlier_fraction, -alt.rms) > (res.inlier_fraction,

@@ -74,19 +74,18 @@ def verify(source: np.ndarray, submap: np.ndarray, guess: np.ndarray, cov_k: np.
     sig_th = float(np.sqrt(max(cov_k[2, 2], 0.0)))
     win_xy = float(np.clip(cfg.gate_sigmas * sig_xy, 0.3, cfg.search_max_xy))
     win_th = float(np.clip(cfg.gate_sigmas * sig_th, 0.1, cfg.search_max_theta))
-    target = PointMap(submap)
 
     def good(r: MatchResult) -> bool:
         return (r.converged and not r.degenerate and r.rms <= cfg.max_rms
                 and r.inlier_fraction >= cfg.min_inliers)
 
     if win_xy <= 0.3 and win_th <= 0.1:  # the guess is inside ICP's basin: refine directly
-        res = icp(source, target, guess, max_distance=0.3)
+        res = icp(source, PointMap(submap), guess, max_distance=0.3)
         return (res if good(res) else None), res.inlier_fraction
     start, score = correlative_match(source, submap, guess, win_xy, win_th)
-    if score < cfg.min_score:
+    if score < cfg.min_score:  # most candidates end here: no normals needed
         return None, score
-    res = icp(source, target, start, max_distance=0.3)
+    res = icp(source, PointMap(submap), start, max_distance=0.3)
     return (res if good(res) else None), score
 
 

@@ -31,12 +31,33 @@ def cell_index(points: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray,
     while np.prod(np.floor(extent / cell) + 1) > MAX_CELLS:
         cell *= 2.0
     nx, ny = (np.floor(extent / cell).astype(np.int64) + 1).tolist()
-    ij = np.minimum(np.floor((points - lo) / cell).astype(np.int64), [nx - 1, ny - 1])
-    key = ij[:, 0] * ny + ij[:, 1]
-    order = np.argsort(key, kind="stable")
-    start = np.zeros(nx * ny + 1, dtype=np.int64)
-    np.cumsum(np.bincount(key, minlength=nx * ny), out=start[1:])
-    return order, start, lo.astype(np.float64), float(cell), int(nx), int(ny)
+    lo = lo.astype(np.float64)
+    order, start = _counting_sort_by_cell(points, lo, float(cell), int(nx), int(ny))
+    return order, start, lo, float(cell), int(nx), int(ny)
+
+
+@jit
+def _counting_sort_by_cell(points, lo, cell, nx, ny):  # pragma: no cover - compiled
+    """(order, start) of ``cell_index``: a stable counting sort of the points by cell
+    ``ix * ny + iy`` (the same order as a stable argsort of the keys, in O(N + cells))."""
+    n = points.shape[0]
+    key = np.empty(n, np.int64)
+    start = np.zeros(nx * ny + 1, np.int64)
+    for p in range(n):
+        ix = min(int(np.floor((points[p, 0] - lo[0]) / cell)), nx - 1)
+        iy = min(int(np.floor((points[p, 1] - lo[1]) / cell)), ny - 1)
+        key[p] = ix * ny + iy
+        start[key[p] + 1] += 1
+    for c in range(nx * ny):
+        start[c + 1] += start[c]
+    order = np.empty(n, np.int64)
+    for p in range(n):  # start[c] as the fill cursor of cell c: it ends at start[c + 1]
+        order[start[key[p]]] = p
+        start[key[p]] += 1
+    for c in range(nx * ny, 0, -1):  # shift back: the array is as large as the grid,
+        start[c] = start[c - 1]  # so it is not copied (its pages cost more than the sort)
+    start[0] = 0
+    return order, start
 
 
 @jit

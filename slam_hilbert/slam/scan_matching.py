@@ -55,6 +55,7 @@ class PointMap:
         if not len(self.points):
             raise ValueError("a point map needs at least one point")
         self.compiled = HAVE_NUMBA if compiled is None else compiled
+        self.grids: dict = {}  # likelihood grids of searches against this map
         k = min(k, len(self.points))
         if self.compiled:
             order, start, origin, cell, nx, ny = cell_index(self.points, INDEX_CELL)
@@ -214,6 +215,17 @@ class LikelihoodGrid:
         return self.score(pts[:, None, :, :] + steps[None, :, None, :])
 
 
+def _likelihood_grid(points: np.ndarray, resolution: float, margin: float,
+                     cache: dict | None) -> LikelihoodGrid:
+    """The search's grid of ``points`` (σ = 1.5 cells), from ``cache`` when it has it."""
+    if cache is None:
+        return LikelihoodGrid(points, resolution, 1.5 * resolution, margin)
+    key = (resolution, margin)
+    if key not in cache:
+        cache[key] = LikelihoodGrid(points, resolution, 1.5 * resolution, margin)
+    return cache[key]
+
+
 def _rotated(source: np.ndarray, thetas: np.ndarray) -> np.ndarray:
     """``source`` (N, 2) rotated by each of ``thetas`` (R,): (R, N, 2)."""
     c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
@@ -245,19 +257,24 @@ def _bounded_search(source: np.ndarray, target: np.ndarray, center: np.ndarray,
 def correlative_match(source: np.ndarray, target_points: np.ndarray, center: np.ndarray,
                       xy_window: float, theta_window: float, coarse: float = 0.1,
                       fine: float | None = 0.03, max_points: int = 120,
-                      ) -> tuple[np.ndarray, float]:
+                      grids: dict | None = None) -> tuple[np.ndarray, float]:
     """Exhaustive coarse-to-fine search of the source pose around ``center``.
 
     Returns the best pose and its score: the mean likelihood of the source points on a
     Gaussian-blurred map of the target (1 = every point on a target point). With
-    ``fine=None`` only the coarse level runs (a starting point for ICP).
+    ``fine=None`` only the coarse level runs (a starting point for ICP). ``grids`` keeps
+    the target's likelihood grids for the next search on the same target (the scans
+    tracked against one local map).
     """
-    source, target_points = _bounded_search(source, target_points, center, xy_window,
-                                            fine or coarse)
+    bounded_source, bounded_target = _bounded_search(source, target_points, center,
+                                                     xy_window, fine or coarse)
+    if bounded_target is not target_points:
+        grids = None  # a grid of part of the target serves this search only
+    source, target_points = bounded_source, bounded_target
     if len(source) > max_points:
         source = source[np.linspace(0, len(source) - 1, max_points).astype(int)]
     best = (np.array(center, float), -1.0)
-    coarse_grid = LikelihoodGrid(target_points, coarse, 1.5 * coarse, xy_window + 0.5)
+    coarse_grid = _likelihood_grid(target_points, coarse, xy_window + 0.5, grids)
     radius = np.quantile(np.linalg.norm(source, axis=1), 0.9) if len(source) else 1.0
     dth = float(np.clip(coarse / max(radius, 1.0), np.radians(0.5), np.radians(2.0)))
     ths = center[2] + np.arange(-theta_window, theta_window + 1e-12, dth)
@@ -270,7 +287,7 @@ def correlative_match(source: np.ndarray, target_points: np.ndarray, center: np.
     if fine is None:
         sc, th, t = cands[0]
         return np.array([center[0] + t[0], center[1] + t[1], th]), float(sc)
-    fine_grid = LikelihoodGrid(target_points, fine, 1.5 * fine, xy_window + 0.5)
+    fine_grid = _likelihood_grid(target_points, fine, xy_window + 0.5, grids)
     fo = np.arange(-coarse, coarse + 1e-12, fine)
     nf = len(fo)
     for _, th0, t0 in cands[:5]:

@@ -47,7 +47,7 @@ def test_normals_do_not_depend_on_the_finer_index_they_are_searched_through():
     wall = np.column_stack([rng.uniform(0, 6, 4000), 2 + 3e-4 * rng.normal(size=4000)])
     ties = np.round(rng.uniform(0, 6, (1000, 2)), 2)  # centimetre-quantised: many ties
     pts = np.vstack([wall, ties, rng.uniform(-3, 9, (50, 2))])  # and isolated points
-    order, start, origin, cell, nx, ny = cell_index(pts, 0.1)
+    order, _, origin, cell, nx, ny = cell_index(pts, 0.1)
     sp = pts[order]
     cells = np.minimum(np.floor((sp - origin) / cell).astype(np.int64), [nx - 1, ny - 1])
     normals = [knn_normals(sp, cells, origin, cell, *cell_index(sp, fine), 6)

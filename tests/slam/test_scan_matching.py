@@ -38,3 +38,19 @@ def test_icp_flags_a_featureless_corridor_as_degenerate():
     target = PointMap(transform_points(p, _scan_points(corridor, p, 1)))
     res = icp(_scan_points(corridor, p, 2), target, np.array([0.3, 0.0, 0.0]))
     assert res.degenerate
+
+
+def test_searches_against_one_map_reuse_its_likelihood_grids():
+    """Scans tracked against one local map share its likelihood grids (kept on the
+    map): the searches find the same poses as with fresh grids, and the true one."""
+    w = office_world()
+    p0 = np.array([6.0, 2.0, 0.1])
+    target = PointMap(transform_points(p0, _scan_points(w, p0, 1)))
+    for seed, p1 in enumerate([np.array([6.4, 2.1, 0.15]), np.array([6.2, 1.8, 0.0])]):
+        src = _scan_points(w, p1, 10 + seed)
+        guess = p1 + np.array([0.3, -0.2, 0.1])
+        fresh = correlative_match(src, target.points, guess, 1.0, 0.35)
+        kept = correlative_match(src, target.points, guess, 1.0, 0.35, grids=target.grids)
+        assert np.array_equal(fresh[0], kept[0]) and fresh[1] == kept[1]
+        assert np.all(np.abs(kept[0] - p1) < [0.04, 0.04, np.radians(1.0)])
+    assert len(target.grids) == 2  # the coarse and the fine grid, built once
