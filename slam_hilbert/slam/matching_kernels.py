@@ -82,6 +82,16 @@ def _ring_cell(cx, cy, ring, t):  # pragma: no cover - compiled
 
 
 @jit
+def _border_margin(x, y, origin, cell, cx, cy):  # pragma: no cover - compiled
+    """Distance from (x, y) to the nearest border of its cell (cx, cy), less 1e-9 m: any
+    point in ring r of the cells around it is at least (r − 1) · cell + this far, so a
+    search can stop before a ring whose nearest point cannot beat the best so far."""
+    ux = (x - origin[0]) / cell - cx
+    uy = (y - origin[1]) / cell - cy
+    return max(0.0, cell * min(ux, 1.0 - ux, uy, 1.0 - uy) - 1e-9)
+
+
+@jit
 def _nearest(x, y, pts, start, origin, cell, nx, ny, gate2):  # pragma: no cover - compiled
     """Row of the nearest sorted point to (x, y) closer than sqrt(gate2), or -1.
 
@@ -89,9 +99,10 @@ def _nearest(x, y, pts, start, origin, cell, nx, ny, gate2):  # pragma: no cover
     the next ring cannot hold anything closer than the best so far (or the gate)."""
     cx = int(np.floor((x - origin[0]) / cell))
     cy = int(np.floor((y - origin[1]) / cell))
+    margin = _border_margin(x, y, origin, cell, cx, cy)
     best, best_d2 = -1, gate2
     for ring in range(int(np.ceil(np.sqrt(gate2) / cell)) + 2):
-        bound = (ring - 1) * cell
+        bound = (ring - 1) * cell + margin
         if ring > 0 and bound > 0.0 and bound * bound >= best_d2:
             break
         for t in range(_ring_size(ring)):
@@ -125,10 +136,35 @@ def _ring_position(dx, dy):  # pragma: no cover - compiled
 @jit
 def knn_normals(pts, cells, origin, cell, fine_order, fine_start, fine_origin, fine_cell,
                 fnx, fny, k):  # pragma: no cover - compiled
+    """Unit normals (N, 2) of every point of ``pts`` (N, 2) (see ``fill_normals``)."""
+    n = pts.shape[0]
+    normals = np.empty((n, 2))
+    fill_normals(np.arange(n), normals, np.zeros(n, np.bool_), pts, origin, cell,
+                 normals_buffers(cells, fine_order, fine_start, fine_origin, fine_cell, fnx,
+                                 fny, k))
+    return normals
+
+
+@jit
+def normals_buffers(cells, fine_order, fine_start, fine_origin, fine_cell, fnx, fny, k
+                    ):  # pragma: no cover - compiled
+    """What ``fill_normals`` needs besides the points: their matcher cells, the finer
+    index, k, and its candidate buffers (each point is met at most once per query, so N
+    bounds them; buffers that could grow made the search 3.5x slower)."""
+    n = cells.shape[0]
+    return (cells, fine_order, fine_start, fine_origin, fine_cell, fnx, fny, k,
+            np.empty(n, np.int64), np.empty(n), np.empty(n, np.int64))
+
+
+@jit
+def fill_normals(rows, normals, ready, pts, origin, cell, search
+                 ):  # pragma: no cover - compiled
     """Unit normal (eigenvector of the smallest eigenvalue of the scatter of the ``k``
     nearest points, the point itself included, and of every point tied with the k-th to
-    ``TIE_TOLERANCE``) of every point of ``pts`` (N, 2), sorted by the matcher's cells
-    (``cells`` (N, 2): each point's cell at ``cell`` metres from ``origin``).
+    ``TIE_TOLERANCE``) of the points ``rows`` of ``pts`` (N, 2) not yet ``ready``, into
+    ``normals`` (N, 2). ``pts`` are sorted by the matcher's cells (``cell`` metres from
+    ``origin``); ``search`` is ``normals_buffers(cells …)``, ``cells`` (N, 2) each
+    point's matcher cell.
 
     Quantised ranges make ties common; taking them all makes the set independent of the
     order the search meets them in. The set is found through a finer index (rows
@@ -137,23 +173,22 @@ def knn_normals(pts, cells, origin, cell, fine_order, fine_start, fine_origin, f
     summed in the order the matcher's cells would visit the set (ring, position in the
     ring, row), so normals do not depend on the finer index. Candidates are kept as they
     are met (a superset, since the k-th distance only shrinks)."""
+    cells, fine_order, fine_start, fine_origin, fine_cell, fnx, fny, k, cand, cand_d2, \
+        order_key = search
     n = pts.shape[0]
-    normals = np.empty((n, 2))
     bd = np.empty(k)
-    # each point is met at most once per query, so n bounds the candidates (arrays that
-    # can grow made the loop 3.5x slower)
-    cand = np.empty(n, dtype=np.int64)
-    cand_d2 = np.empty(n)
-    order_key = np.empty(n, dtype=np.int64)
     grow = 1.0 + TIE_TOLERANCE
-    for p in range(n):
+    for p in rows:
+        if ready[p]:
+            continue
         x, y = pts[p, 0], pts[p, 1]
         bd[:] = np.inf
         nc = 0
         fx = int(np.floor((x - fine_origin[0]) / fine_cell))
         fy = int(np.floor((y - fine_origin[1]) / fine_cell))
+        margin = _border_margin(x, y, fine_origin, fine_cell, fx, fy)
         for ring in range(max(fnx, fny) + 1):
-            bound = (ring - 1) * fine_cell
+            bound = (ring - 1) * fine_cell + margin
             if ring > 0 and bound > 0.0 and bound * bound > bd[k - 1] * grow:
                 break
             for t in range(_ring_size(ring)):
@@ -206,7 +241,17 @@ def knn_normals(pts, cells, origin, cell, fine_order, fine_start, fine_origin, f
         my /= m
         normals[p, 0], normals[p, 1] = _smallest_eigenvector(
             sxx / m - mx * mx, sxy / m - mx * my, syy / m - my * my)
-    return normals
+        ready[p] = True
+
+
+@jit
+def _fill_matched_normals(rows, normals, ready, pts, origin, cell, search
+                          ):  # pragma: no cover - compiled
+    """``fill_normals`` of the ``rows`` not ready, if any."""
+    for p in rows:
+        if not ready[p]:
+            fill_normals(rows, normals, ready, pts, origin, cell, search)
+            return
 
 
 @jit
@@ -256,10 +301,13 @@ def _solve3(A, b):  # pragma: no cover - compiled
 
 
 @jit
-def icp_loop(source, pts, normals, start, origin, cell, nx, ny, init, max_iterations,
-             max_distance, min_distance, tol, min_points):  # pragma: no cover - compiled
+def icp_loop(source, pts, normals, ready, start, origin, cell, nx, ny, normals_search,
+             init, max_iterations, max_distance, min_distance, tol, min_points,
+             ):  # pragma: no cover - compiled
     """The ICP iterations of ``scan_matching.icp`` on sorted target points: returns
-    (pose, H, rms, inlier fraction, iterations, converged)."""
+    (pose, H, rms, inlier fraction, iterations, converged). The normals of matched
+    points are computed on first use (``fill_normals`` with ``normals_search`` from
+    ``normals_buffers``): a local map's scans meet only part of it."""
     n = source.shape[0]
     pose = init.copy()
     gate = max_distance
@@ -281,8 +329,11 @@ def icp_loop(source, pts, normals, start, origin, cell, nx, ny, init, max_iterat
             row = _nearest(x, y, pts, start, origin, cell, nx, ny, gate2)
             if row >= 0:
                 px[m], py[m], match[m] = x, y, row
-                r[m] = (x - pts[row, 0]) * normals[row, 0] + (y - pts[row, 1]) * normals[row, 1]
                 m += 1
+        _fill_matched_normals(match[:m], normals, ready, pts, origin, cell, normals_search)
+        for i in range(m):
+            row = match[i]
+            r[i] = (px[i] - pts[row, 0]) * normals[row, 0] + (py[i] - pts[row, 1]) * normals[row, 1]
         if m < min_points:
             ran_out = False
             break

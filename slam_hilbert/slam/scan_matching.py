@@ -7,6 +7,7 @@ are returned in the body frame of the estimated pose, GTSAM's Pose2 tangent conv
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -19,10 +20,11 @@ from ..geometry import transform_points
 from .matching_kernels import (
     TIE_TOLERANCE,
     cell_index,
+    fill_normals,
     icp_loop,
-    knn_normals,
     likelihood_grid,
     match_covariance,
+    normals_buffers,
     window_scores,
 )
 
@@ -59,16 +61,31 @@ class PointMap:
         k = min(k, len(self.points))
         if self.compiled:
             order, start, origin, cell, nx, ny = cell_index(self.points, INDEX_CELL)
+            self._order = order
             self.sorted_points = self.points[order]
             self.index = (start, origin, cell, nx, ny)
             cells = np.minimum(np.floor((self.sorted_points - origin) / cell).astype(np.int64),
                                [nx - 1, ny - 1])
-            self.sorted_normals = knn_normals(self.sorted_points, cells, origin, cell,
-                                              *cell_index(self.sorted_points, NORMALS_CELL), k)
-            self.normals = np.empty_like(self.sorted_normals)
-            self.normals[order] = self.sorted_normals
+            # normals are computed when ICP first matches a point (``icp_loop``): the
+            # scans tracked against a local map meet only part of it
+            fine = cell_index(self.sorted_points, NORMALS_CELL)
+            self.normals_search = normals_buffers(cells, *fine, k)
+            self.sorted_normals = np.zeros_like(self.sorted_points)
+            self.normals_ready = np.zeros(len(self.points), dtype=bool)
+            self.lock = threading.Lock()  # matches on two threads fill the same normals
         else:
             self.normals = _reference_normals(self.points, self.tree, k)
+
+    @cached_property
+    def normals(self) -> np.ndarray:
+        """Unit normal of every point, (N, 2), in the order of ``points``."""
+        _, origin, cell, _, _ = self.index
+        with self.lock:
+            fill_normals(np.arange(len(self.points)), self.sorted_normals, self.normals_ready,
+                         self.sorted_points, origin, cell, self.normals_search)
+        out = np.empty_like(self.sorted_normals)
+        out[self._order] = self.sorted_normals
+        return out
 
     @cached_property
     def tree(self) -> cKDTree:
@@ -106,10 +123,12 @@ def icp(source: np.ndarray, target: PointMap, init: np.ndarray, max_iterations: 
     init = np.array(init, dtype=np.float64)
     if compiled:
         start, origin, cell, nx, ny = target.index
-        pose, H, rms, frac, it, converged = icp_loop(
-            np.ascontiguousarray(source, dtype=np.float64), target.sorted_points,
-            target.sorted_normals, start, origin, cell, nx, ny, init, max_iterations,
-            max_distance, min_distance, tol, min_points)
+        with target.lock:
+            pose, H, rms, frac, it, converged = icp_loop(
+                np.ascontiguousarray(source, dtype=np.float64), target.sorted_points,
+                target.sorted_normals, target.normals_ready, start, origin, cell, nx, ny,
+                target.normals_search, init, max_iterations, max_distance, min_distance,
+                tol, min_points)
     else:
         pose, H, rms, frac, it, converged = _icp_iterations(
             source, target, init, max_iterations, max_distance, min_distance, tol,
