@@ -248,10 +248,9 @@ class HilbertMap(ParamsMixin):
 
     def _run(self, phi, y, sw, order, state: SGDState | None = None,
              t0: float | None = None) -> None:
+        """One SGD pass over ``phi`` (``FeatureRows`` or dense rows) in ``order``."""
         a = state if state is not None else self.sgd_
         t0v = float(t0 if t0 is not None else self._t0)
-        if sp.issparse(phi):
-            phi = FeatureRows.of_csr(phi)
         if isinstance(phi, FeatureRows):
             sgd_csr_pass(
                 phi.indptr,
@@ -300,11 +299,12 @@ class HilbertMap(ParamsMixin):
         k = min(n, self.calibration_samples)
         idx = np.sort(self._rng.choice(n, k, replace=False))
         sub, ys, ws = phi[idx], y[idx], sw[idx]
+        rows = FeatureRows.of_csr(sub) if sp.issparse(sub) else sub  # as SGD reads them
         best = (np.inf, _ETA0_GRID[0])
         for eta0 in _ETA0_GRID:
             trial = self.sgd_.copy()
             t0 = 1.0 / (self.effective_alpha * eta0)
-            self._run(sub, ys, ws, np.arange(k, dtype=np.int64), trial, t0)
+            self._run(rows, ys, ws, np.arange(k, dtype=np.int64), trial, t0)
             wq = trial.average if self.average else trial.weights
             f = np.asarray(sub @ wq).ravel() + trial.counters[1]
             touch = (

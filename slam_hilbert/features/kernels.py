@@ -89,9 +89,8 @@ def _point_support(X, i, spacing, stencil3, omega3, shift, sorted_keys, sorted_i
 
     Written with scalars over three axes (2D points have a zero third axis), r² summed in
     the order of the D × D form: kept in registers this is ~3x faster than loops over
-    small arrays. The block
-    of a node is one of the 2**D around the point, so ``block_cache`` (2, 8) holds the
-    last (key, id) seen per block-coordinate parity."""
+    small arrays. The block of a node is one of the 2**D around the point, so
+    ``block_cache`` (2, 8) holds the last (key, id) seen per block-coordinate parity."""
     dim = X.shape[1]
     mask = (np.int64(1) << shift) - 1
     nk = sorted_keys.shape[0]

@@ -36,6 +36,13 @@ def cell_index(points: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray,
     return order, start, lo, float(cell), int(nx), int(ny)
 
 
+def sorted_cells(start: np.ndarray, ny: int) -> np.ndarray:
+    """Cell (ix, iy) of each point sorted by ``cell_index`` (its ``start``, ``ny``),
+    (N, 2): the cells the matcher's searches order equally near points by."""
+    key = np.repeat(np.arange(len(start) - 1), np.diff(start))
+    return np.column_stack([key // ny, key % ny])
+
+
 @jit
 def _counting_sort_by_cell(points, lo, cell, nx, ny):  # pragma: no cover - compiled
     """(order, start) of ``cell_index``: a stable counting sort of the points by cell

@@ -25,6 +25,7 @@ from .matching_kernels import (
     likelihood_grid,
     match_covariance,
     normals_buffers,
+    sorted_cells,
     window_scores,
 )
 
@@ -64,12 +65,10 @@ class PointMap:
             self._order = order
             self.sorted_points = self.points[order]
             self.index = (start, origin, cell, nx, ny)
-            cells = np.minimum(np.floor((self.sorted_points - origin) / cell).astype(np.int64),
-                               [nx - 1, ny - 1])
             # normals are computed when ICP first matches a point (``icp_loop``): the
             # scans tracked against a local map meet only part of it
             fine = cell_index(self.sorted_points, NORMALS_CELL)
-            self.normals_search = normals_buffers(cells, *fine, k)
+            self.normals_search = normals_buffers(sorted_cells(start, ny), *fine, k)
             self.sorted_normals = np.zeros_like(self.sorted_points)
             self.normals_ready = np.zeros(len(self.points), dtype=bool)
             self.lock = threading.Lock()  # matches on two threads fill the same normals

@@ -9,7 +9,12 @@ from scipy.spatial import cKDTree
 from slam_hilbert._jit import HAVE_NUMBA
 from slam_hilbert.geometry import transform_points
 from slam_hilbert.sim import SimConfig, laser_ranges, office_world
-from slam_hilbert.slam.matching_kernels import _nearest, cell_index, knn_normals
+from slam_hilbert.slam.matching_kernels import (
+    _nearest,
+    cell_index,
+    knn_normals,
+    sorted_cells,
+)
 from slam_hilbert.slam.scan_matching import LikelihoodGrid, PointMap, _rotated, icp
 
 pytestmark = pytest.mark.skipif(not HAVE_NUMBA, reason="the compiled path needs numba")
@@ -47,9 +52,9 @@ def test_normals_do_not_depend_on_the_finer_index_they_are_searched_through():
     wall = np.column_stack([rng.uniform(0, 6, 4000), 2 + 3e-4 * rng.normal(size=4000)])
     ties = np.round(rng.uniform(0, 6, (1000, 2)), 2)  # centimetre-quantised: many ties
     pts = np.vstack([wall, ties, rng.uniform(-3, 9, (50, 2))])  # and isolated points
-    order, _, origin, cell, nx, ny = cell_index(pts, 0.1)
+    order, start, origin, cell, _, ny = cell_index(pts, 0.1)
     sp = pts[order]
-    cells = np.minimum(np.floor((sp - origin) / cell).astype(np.int64), [nx - 1, ny - 1])
+    cells = sorted_cells(start, ny)
     normals = [knn_normals(sp, cells, origin, cell, *cell_index(sp, fine), 6)
                for fine in (0.1, 0.05, 0.013)]
     assert all(np.array_equal(normals[0], n) for n in normals[1:])
