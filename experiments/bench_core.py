@@ -21,6 +21,7 @@ import numpy as np
 from common import grid_counts, make_features, require, save_result, table, train_online
 
 from slam_hilbert import HilbertMap
+from slam_hilbert.cloud import ray_samples
 from slam_hilbert.evaluation import Split, load_carmen_posed, paper_split
 
 
@@ -113,27 +114,14 @@ def keyframe_batches(split: Split, warm: HilbertMap, batch: int = 660) -> dict:
             "one_call_samples_per_s": len(X) / t_one}
 
 
-def ray_samples_3d(points: np.ndarray, rng: np.random.Generator, free_per_metre: float = 1.0,
-                   hit_margin: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
-    """Samples of rays from a sensor at the origin to ``points`` (N, 3): each return
-    occupied, plus free points drawn uniformly along the ray (``free_per_metre``, stopping
-    ``hit_margin`` short of the return) — the 2D sampling rule in 3D."""
-    r = np.linalg.norm(points, axis=1)
-    n_free = np.floor(r * free_per_metre).astype(int)
-    ray = np.repeat(np.arange(len(points)), n_free)
-    frac = rng.uniform(0.0, 1.0, len(ray)) * np.maximum(r[ray] - hit_margin, 0.0) / r[ray]
-    X = np.vstack([points, points[ray] * frac[:, None]])
-    y = np.concatenate([np.ones(len(points)), np.zeros(len(ray))])
-    order = rng.permutation(len(X))
-    return X[order], y[order]
-
-
 def octomap_scan_training(batch: int = 2000) -> dict:
     """3D training rate on the OctoMap scan (sparse defaults, ``batch`` samples per call),
     beside a 0.1 m voxel count grid of the same samples built in the same run."""
     with bz2.open(require("octomap/scan.dat.bz2"), "rt") as fh:
         points = np.loadtxt(fh)
-    X, y = ray_samples_3d(points, np.random.default_rng(0))
+    X, y, _ = ray_samples(points, np.eye(4), rng=np.random.default_rng(0))
+    order = np.random.default_rng(1).permutation(len(X))
+    X, y = X[order], y[order]
     HilbertMap(make_features("sparse")).fit(X[:batch], y[:batch], epochs=1)  # compile
     hm = HilbertMap(make_features("sparse"))
     t = time.perf_counter()

@@ -27,6 +27,7 @@ SCRIPTS = [
     ("sgd_convergence.py", True), ("gpom_synthetic.py", True), ("sensitivity.py", True),
     ("noisy_inputs.py", True), ("table4_adaptation.py", True), ("compression.py", True),
     ("twin_rooms.py", True), ("odom_lag.py", False), ("bag_formats.py", False),
+    ("table5_3d.py", True),
 ]
 
 

@@ -1,4 +1,5 @@
-"""``slam-hilbert`` command line: demo, simulate, convert, replay, batch, evaluate, render.
+"""``slam-hilbert`` command line: demo, simulate, convert, replay, batch, evaluate, render,
+export.
 
 One small function per sub-command; the work is done by library functions. Errors of the
 project (bad file, topic, config) and of the operating system are caught in ``main`` and
@@ -37,11 +38,16 @@ def _progress(desc: str, unit: str = "scan", total: int | None = None
 
 def summary(metrics: dict, out: str | Path) -> str:
     """The aligned table printed after a replay."""
-    rows = [("scans", metrics["scans"]), ("keyframes", metrics["keyframes"]),
-            ("loop closures", metrics["loop_closures"]), ("poses", metrics["poses"])]
+    if metrics.get("dimension") == 3:
+        rows = [("clouds", metrics["scans"]), ("samples", metrics["samples"]),
+                ("poses", f"given ({metrics.get('pose_source')})")]
+    else:
+        rows = [("scans", metrics["scans"]), ("keyframes", metrics["keyframes"]),
+                ("loop closures", metrics["loop_closures"]), ("poses", metrics["poses"])]
     if metrics.get("auc") is not None:
-        rows += [("AUC", f"{metrics['auc']:.4f} against the true world"),
-                 ("trajectory error", f"{metrics['ate_rms_m']:.4f} m RMS")]
+        rows.append(("AUC", f"{metrics['auc']:.4f} against the true world"))
+        if metrics.get("ate_rms_m") is not None:
+            rows.append(("trajectory error", f"{metrics['ate_rms_m']:.4f} m RMS"))
     else:
         rows.append(("AUC / trajectory error", "no ground-truth world in the log"))
     rows.append(("wall time", f"{metrics['wall_time_s']:.2f} s (map training "
@@ -100,9 +106,31 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from .sim import SimConfig, simulate
 
     check_output_file(args.out)
-    info = simulate(args.out, SimConfig(world=args.world, seed=args.seed,
-                                        duration=args.duration))
+    if args.three_d:
+        from .sim3d import LidarSimConfig, simulate_3d
+
+        info = simulate_3d(args.out, LidarSimConfig(
+            world=args.world or "warehouse", seed=args.seed,
+            duration=args.duration if args.duration is not None else 60.0))
+        print(f"wrote {args.out}: {info['scans']} clouds of {info['rays_per_cloud']} beams "
+              f"in 3D world {info['world']}")
+        return 0
+    info = simulate(args.out, SimConfig(world=args.world or "office", seed=args.seed,
+                                        duration=args.duration if args.duration is not None
+                                        else 180.0))
     print(f"wrote {args.out}: {info['scans']} scans in world {info['world']}")
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from .hilbert_map import load_map
+    from .io.files import check_output_file
+    from .octomap_bridge import export_bt
+
+    check_output_file(args.bt)
+    info = export_bt(load_map(args.map), args.bt, args.resolution)
+    print(f"wrote {args.bt}: {info['occupied_cells']:,} occupied and {info['free_cells']:,} "
+          f"free cells at {info['resolution']} m, {info['bytes']:,} bytes")
     return 0
 
 
@@ -198,8 +226,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("simulate", help="write a simulated MCAP log")
     p.add_argument("--out", required=True)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--world", default="office")
-    p.add_argument("--duration", type=_positive_float, default=180.0)
+    p.add_argument("--world", default=None,
+                   help="office, campus, twin_rooms, distinct_rooms; with --3d: warehouse")
+    p.add_argument("--duration", type=_positive_float, default=None,
+                   help="seconds driven (default 180; 60 with --3d)")
+    p.add_argument("--3d", dest="three_d", action="store_true",
+                   help="a 3D world and a 16-ring lidar: PointCloud2 + TF + odometry")
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("convert", help="convert a CARMEN log or a ROS bag to MCAP")
@@ -241,6 +273,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.add_argument("--resolution", type=_positive_float, default=0.05)
     p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("export", help="write a 3D map as an OctoMap binary tree (.bt)")
+    p.add_argument("map")
+    p.add_argument("--bt", required=True, help="output .bt file")
+    p.add_argument("--resolution", type=_positive_float, default=0.1)
+    p.set_defaults(func=cmd_export)
     return parser
 
 

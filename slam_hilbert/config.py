@@ -116,6 +116,7 @@ class SamplesConfig:
     free_per_metre: float = _f(1.0, _non_negative)
     hit_margin: float = _f(0.1, _non_negative)
     no_return_length: float = _f(2.0, _non_negative)
+    voxel: float = _f(0.0, _non_negative, "m: 3D clouds keep one return per voxel (0 = all)")
 
 
 @dataclass
@@ -198,6 +199,7 @@ class OutputConfig:
     """What a run writes besides the map itself."""
 
     render_resolution: float = _f(0.05, _positive, "m per pixel of map.png / Foxglove grid")
+    voxel_resolution: float = _f(0.1, _positive, "m: cells of a 3D map's Foxglove cloud")
 
 
 @dataclass

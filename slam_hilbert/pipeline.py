@@ -265,8 +265,18 @@ def run_replay(log_path: str | Path, out_dir: str | Path, cfg: RunConfig,
                overwrite: bool = False) -> dict[str, Any]:
     """Map a whole log and write map.npz, trajectory.tum, keyframes.tum, map.png,
     map.mcap, metrics.json, config.toml and manifest.json into ``out_dir``; returns the
-    metrics. ``on_finish`` gets the SLAM system once the outputs are written."""
-    pipeline = ReplayPipeline(log_path, out_dir, cfg, progress, overwrite)
+    metrics. ``on_finish`` gets the SLAM system once the outputs are written. Logs of
+    PointCloud2 without LaserScan are mapped in 3D with their own poses
+    (``pipeline3d``)."""
+    from .io.cloud_log import is_cloud_log
+
+    if is_cloud_log(log_path):
+        from .pipeline3d import CloudReplayPipeline
+
+        pipeline: ReplayPipeline = CloudReplayPipeline(log_path, out_dir, cfg, progress,
+                                                       overwrite)
+    else:
+        pipeline = ReplayPipeline(log_path, out_dir, cfg, progress, overwrite)
     metrics = pipeline.run()
     if on_finish:
         on_finish(pipeline.system)

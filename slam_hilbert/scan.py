@@ -94,6 +94,16 @@ class BeamSamples:
         return BeamSamples(self.range[mask], self.bearing[mask], self.labels[mask], self.beam[mask])
 
 
+def free_along_rays(lengths: np.ndarray, per_metre: float, rng: np.random.Generator
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Free samples on rays of free ``lengths`` (m): about ``per_metre`` per metre each
+    (the count rounded at random, so the mean is exact), uniform along the ray. Returns
+    (ray index, distance from the ray origin) per sample. 2D beams and 3D rays share it."""
+    n_free = np.floor(lengths * per_metre + rng.random(len(lengths))).astype(np.int64)
+    ray = np.repeat(np.arange(len(lengths)), n_free)
+    return ray, rng.random(len(ray)) * lengths[ray]
+
+
 def sample_beams(
     scan: LaserScan,
     config: SamplingConfig | None = None,
@@ -114,9 +124,7 @@ def sample_beams(
         np.maximum(np.where(hit, r, 0.0) - cfg.hit_margin, 0.0),
         min(cfg.no_return_length, scan.range_max),
     )
-    n_free = np.floor(free_len * cfg.free_per_metre + rng.random(len(r))).astype(np.int64)
-    beam_free = np.repeat(np.arange(len(r)), n_free)
-    dist_free = rng.random(len(beam_free)) * free_len[beam_free]
+    beam_free, dist_free = free_along_rays(free_len, cfg.free_per_metre, rng)
     hits = np.flatnonzero(hit)
     rng_all = np.concatenate([r[hits], dist_free])
     beam_all = np.concatenate([hits, beam_free])

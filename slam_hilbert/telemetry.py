@@ -76,6 +76,9 @@ class Skip:
     ODOMETRY_JUMPS_BRIDGED = "odometry_jumps_bridged"  # a repair
     STOPPED_EARLY = "stopped_early"
     REVERSING_ODOMETRY = "odometry_forward_while_reversing"  # a repair, not a skip
+    NONFINITE_POINTS = "nonfinite_cloud_points"  # points of clouds, not whole clouds
+    NO_TRANSFORM = "no_transform_to_fixed_frame_at_stamp"
+    CLOSE_POINTS = "cloud_points_closer_than_min_range"  # points, not clouds
 
 
 class StageTimer:

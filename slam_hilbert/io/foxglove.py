@@ -1,5 +1,6 @@
-"""``map.mcap`` for Foxglove: the map as ``foxglove.Grid``, the trajectory as
-``foxglove.PosesInFrame``, scans as ``foxglove.LaserScan`` placed by ``foxglove.FrameTransform``.
+"""``map.mcap`` for Foxglove: the map as ``foxglove.Grid`` (2D) or ``foxglove.PointCloud``
+of occupied cells (3D), the trajectory as ``foxglove.PosesInFrame``, scans as
+``foxglove.LaserScan`` placed by ``foxglove.FrameTransform``.
 
 JSON-encoded channels with JSON-schema schemas named exactly as Foxglove's.
 """
@@ -50,6 +51,17 @@ SCHEMAS = {
                        "child_frame_id": {"type": "string"}, "translation": _VEC,
                        "rotation": _QUAT},
     },
+    "foxglove.PointCloud": {
+        "title": "foxglove.PointCloud", "type": "object",
+        "properties": {
+            "timestamp": _TIME, "frame_id": {"type": "string"}, "pose": _POSE,
+            "point_stride": {"type": "integer"},
+            "fields": {"type": "array", "items": {"type": "object", "properties": {
+                "name": {"type": "string"}, "offset": {"type": "integer"},
+                "type": {"type": "integer"}}}},
+            "data": {"type": "string", "contentEncoding": "base64"},
+        },
+    },
     "foxglove.LaserScan": {
         "title": "foxglove.LaserScan", "type": "object",
         "properties": {"timestamp": _TIME, "frame_id": {"type": "string"}, "pose": _POSE,
@@ -63,6 +75,14 @@ SCHEMAS = {
 def _time(t: float) -> dict:
     ns = round(t * 1e9)
     return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+
+def _pose3d(T: np.ndarray) -> dict:
+    from ..geometry3d import matrix_to_quaternion
+
+    q = matrix_to_quaternion(T[:3, :3])
+    return {"position": dict(zip("xyz", (float(v) for v in T[:3, 3]), strict=True)),
+            "orientation": dict(zip("xyzw", (float(v) for v in q), strict=True))}
 
 
 def _pose(p: np.ndarray) -> dict:
@@ -103,10 +123,25 @@ class FoxgloveWriter(McapFile):
             "data": base64.b64encode(data).decode(),
         })
 
+    def point_cloud(self, t: float, points: np.ndarray, values: np.ndarray,
+                    value_name: str = "occupancy", topic: str = "/map",
+                    frame: str = "map") -> None:
+        """Points ``(N, 3)`` with one float32 field ``value_name`` per point (x, y, z and
+        the value packed as four float32)."""
+        packed = np.column_stack([points, values]).astype("<f4")
+        self.write(topic, "foxglove.PointCloud", t, {
+            "timestamp": _time(t), "frame_id": frame, "pose": _pose(np.zeros(3)),
+            "point_stride": 16,
+            "fields": [{"name": n, "offset": 4 * i, "type": FLOAT32}
+                       for i, n in enumerate(("x", "y", "z", value_name))],
+            "data": base64.b64encode(packed.tobytes()).decode()})
+
     def poses(self, t: float, poses: np.ndarray, topic: str = "/trajectory",
               frame: str = "map") -> None:
+        """Planar poses ``(N, 3)`` or 3D transforms ``(N, 4, 4)``."""
+        as_dict = _pose3d if np.ndim(poses) == 3 else _pose
         self.write(topic, "foxglove.PosesInFrame", t, {
-            "timestamp": _time(t), "frame_id": frame, "poses": [_pose(p) for p in poses]})
+            "timestamp": _time(t), "frame_id": frame, "poses": [as_dict(p) for p in poses]})
 
     def transform(self, t: float, parent: str, child: str, pose: np.ndarray) -> None:
         q = yaw_to_quaternion(np.array([pose[2]]))[0]

@@ -12,10 +12,12 @@ from .ros2_msgs import (
     LASER_SCAN,
     MSGDEFS,
     ODOMETRY,
+    POINT_CLOUD2,
     TF_MESSAGE,
     encode_laser_scan,
     encode_odometry,
     encode_tf,
+    encode_tf3d,
 )
 
 
@@ -65,6 +67,20 @@ class LogWriter(McapFile):
     def write_tf(self, stamp: float, parent: str, child: str, pose: np.ndarray,
                  topic: str = "/tf") -> None:
         self._add(topic, TF_MESSAGE, stamp, encode_tf([(stamp, parent, child, pose)]))
+
+    def write_tf3d(self, stamp: float, parent: str, child: str, translation: np.ndarray,
+                   quaternion: np.ndarray, topic: str = "/tf") -> None:
+        """A 3D transform (translation (3,), quaternion x y z w) on ``topic``."""
+        self._add(topic, TF_MESSAGE, stamp,
+                  encode_tf3d([(stamp, parent, child, translation, quaternion)]))
+
+    def write_cloud(self, stamp: float, points: np.ndarray, frame_id: str = "lidar",
+                    topic: str = "/points", height: int = 1) -> None:
+        """A PointCloud2 of float32 x y z (NaN rows kept: ``is_dense`` false)."""
+        from .pointcloud2 import encode_point_cloud2
+
+        self._add(topic, POINT_CLOUD2, stamp,
+                  encode_point_cloud2(stamp, frame_id, points, height=height))
 
     def write_mount(self, stamp: float, mount: np.ndarray, laser_frame: str = "laser") -> None:
         """Static base_link → laser transform on ``/tf_static``."""

@@ -1,6 +1,7 @@
 """ROS 2 message definitions and a fast CDR codec for the messages the project exchanges.
 
-``sensor_msgs/msg/LaserScan``, ``nav_msgs/msg/Odometry`` and ``tf2_msgs/msg/TFMessage`` in
+``sensor_msgs/msg/LaserScan``, ``nav_msgs/msg/Odometry``, ``tf2_msgs/msg/TFMessage`` (and
+``sensor_msgs/msg/PointCloud2``, whose codec is ``io.pointcloud2``) in
 little-endian CDR (XCDR1), the encoding ROS 2 bags use. Decoding a scan is a handful of
 ``struct``/``np.frombuffer`` calls, so reading stays far faster than a generic dynamic
 decoder; the tests check every message against an independent decoder.
@@ -33,6 +34,7 @@ def _defs(main: str, deps: list[tuple[str, str]]) -> str:
 LASER_SCAN = "sensor_msgs/msg/LaserScan"
 ODOMETRY = "nav_msgs/msg/Odometry"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+POINT_CLOUD2 = "sensor_msgs/msg/PointCloud2"
 
 MSGDEFS = {
     LASER_SCAN: _defs(
@@ -67,6 +69,15 @@ MSGDEFS = {
             ("geometry_msgs/Vector3", _VEC3),
             ("geometry_msgs/Quaternion", _QUAT),
         ],
+    ),
+    POINT_CLOUD2: _defs(
+        "std_msgs/Header header\nuint32 height\nuint32 width\nPointField[] fields\n"
+        "bool is_bigendian\nuint32 point_step\nuint32 row_step\nuint8[] data\nbool is_dense\n",
+        [("std_msgs/Header", _HEADER), ("builtin_interfaces/Time", _TIME),
+         ("sensor_msgs/PointField",
+          "uint8 INT8=1\nuint8 UINT8=2\nuint8 INT16=3\nuint8 UINT16=4\nuint8 INT32=5\n"
+          "uint8 UINT32=6\nuint8 FLOAT32=7\nuint8 FLOAT64=8\n"
+          "string name\nuint32 offset\nuint8 datatype\nuint32 count\n")],
     ),
 }
 
@@ -191,13 +202,15 @@ def decode_laser_scan(data: bytes, what: str = "LaserScan") -> ScanMsg:
 
 def encode_odometry(stamp: float, frame_id: str, child_frame_id: str, pose: np.ndarray,
                     velocity: tuple[float, float] = (0.0, 0.0)) -> bytes:
-    """Planar odometry: ``pose`` (x, y, θ); ``velocity`` (forward m/s, yaw rate rad/s)."""
+    """Odometry: ``pose`` planar (x, y, θ) or 3D (x, y, z, qx, qy, qz, qw); ``velocity``
+    (forward m/s, yaw rate rad/s)."""
     w = _Writer()
     w.header(stamp, frame_id)
     w.string(child_frame_id)
-    half = 0.5 * float(pose[2])
-    w.pack("7d", float(pose[0]), float(pose[1]), 0.0, 0.0, 0.0, np.sin(half), np.cos(half),
-           align=8)
+    if len(pose) == 3:
+        half = 0.5 * float(pose[2])
+        pose = (pose[0], pose[1], 0.0, 0.0, 0.0, np.sin(half), np.cos(half))
+    w.pack("7d", *(float(v) for v in pose), align=8)
     w.pack("36d", *([0.0] * 36), align=8)
     w.pack("6d", float(velocity[0]), 0.0, 0.0, 0.0, 0.0, float(velocity[1]), align=8)
     w.pack("36d", *([0.0] * 36), align=8)
@@ -215,6 +228,16 @@ def decode_odometry(data: bytes, what: str = "Odometry"
                     ) -> tuple[float, str, str, np.ndarray, float]:
     """(stamp, frame_id, child_frame_id, pose (x, y, yaw), forward velocity m/s);
     offsets computed directly."""
+    stamp, frame, child, pose7, vx = decode_odometry3d(data, what)
+    x, y, _z, qx, qy, qz, qw = pose7
+    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    return stamp, frame, child, np.array([x, y, yaw]), vx
+
+
+def decode_odometry3d(data: bytes, what: str = "Odometry"
+                      ) -> tuple[float, str, str, tuple[float, ...], float]:
+    """(stamp, frame_id, child_frame_id, pose (x, y, z, qx, qy, qz, qw), forward velocity
+    m/s)."""
     try:
         if data[1] != 1:
             raise LogFormatError(f"{what}: not little-endian CDR")
@@ -227,36 +250,54 @@ def decode_odometry(data: bytes, what: str = "Odometry"
         child = data[off + 4 : off + 3 + n2].decode(errors="replace")
         off += 4 + n2
         off += (-(off - 4)) % 8
-        x, y, _z, qx, qy, qz, qw = _POSE7.unpack_from(data, off)
+        x, y, z, qx, qy, qz, qw = _POSE7.unpack_from(data, off)
         (vx,) = _F64.unpack_from(data, off + _TWIST_OFFSET)  # after pose and its covariance
     except (struct.error, IndexError) as exc:
         raise LogFormatError(f"{what}: message is truncated") from exc
-    stamp = sec + nsec * 1e-9
-    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-    return stamp, frame, child, np.array([x, y, yaw]), vx
+    return sec + nsec * 1e-9, frame, child, (x, y, z, qx, qy, qz, qw), vx
 
 
 def encode_tf(transforms: list[tuple[float, str, str, np.ndarray]]) -> bytes:
     """TFMessage of planar transforms (stamp, parent, child, (x, y, θ))."""
+    out = []
+    for stamp, parent, child, pose in transforms:
+        half = 0.5 * float(pose[2])
+        out.append((stamp, parent, child, np.array([pose[0], pose[1], 0.0]),
+                    np.array([0.0, 0.0, np.sin(half), np.cos(half)])))
+    return encode_tf3d(out)
+
+
+def encode_tf3d(transforms: list[tuple[float, str, str, np.ndarray, np.ndarray]]) -> bytes:
+    """TFMessage of transforms (stamp, parent, child, translation (3,), quaternion
+    (x, y, z, w))."""
     w = _Writer()
     w.pack("I", len(transforms))
-    for stamp, parent, child, pose in transforms:
+    for stamp, parent, child, trans, quat in transforms:
         w.header(stamp, parent)
         w.string(child)
-        half = 0.5 * float(pose[2])
-        w.pack("7d", float(pose[0]), float(pose[1]), 0.0, 0.0, 0.0, np.sin(half),
-               np.cos(half), align=8)
+        w.pack("7d", *(float(v) for v in trans), *(float(v) for v in quat), align=8)
     return w.bytes()
 
 
-def decode_tf(data: bytes, what: str = "TFMessage") -> list[tuple[float, str, str, np.ndarray]]:
+def decode_tf3d(data: bytes, what: str = "TFMessage"
+                ) -> list[tuple[float, str, str, np.ndarray, np.ndarray]]:
+    """(stamp, parent, child, translation (3,), quaternion (x, y, z, w)) per transform."""
     r = _Reader(data, what)
     (n,) = r.unpack("I")
     out = []
     for _ in range(n):
         stamp, parent = r.header()
         child = r.string()
-        x, y, _z, qx, qy, qz, qw = r.unpack("7d", align=8)
+        vals = r.unpack("7d", align=8)
+        out.append((stamp, parent, child, np.array(vals[:3]), np.array(vals[3:])))
+    return out
+
+
+def decode_tf(data: bytes, what: str = "TFMessage") -> list[tuple[float, str, str, np.ndarray]]:
+    """Transforms as planar poses (stamp, parent, child, (x, y, yaw)); roll, pitch and z
+    dropped."""
+    out = []
+    for stamp, parent, child, (x, y, _z), (qx, qy, qz, qw) in decode_tf3d(data, what):
         yaw = np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
         out.append((stamp, parent, child, np.array([x, y, yaw])))
     return out

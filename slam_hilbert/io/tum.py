@@ -20,6 +20,17 @@ def write_tum(path: str | Path, times: np.ndarray, poses: np.ndarray) -> None:
                      f"{qq[0]:.9f} {qq[1]:.9f} {qq[2]:.9f} {qq[3]:.9f}\n")
 
 
+def write_tum3d(path: str | Path, times: np.ndarray, transforms: np.ndarray) -> None:
+    """Write stamps (s) and 3D poses as 4×4 transforms ``(N, 4, 4)``."""
+    from ..geometry3d import matrix_to_quaternion
+
+    with atomic_open(path, "w") as fh:
+        for t, T in zip(times, transforms, strict=True):
+            q = matrix_to_quaternion(T[:3, :3])
+            fh.write(f"{t:.6f} {T[0, 3]:.6f} {T[1, 3]:.6f} {T[2, 3]:.6f} "
+                     f"{q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n")
+
+
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """Stamps ``(N,)`` and planar poses ``(N, 3)`` of a TUM file."""
     times, poses = [], []

@@ -29,4 +29,4 @@ def test_foxglove_map_mcap_validates(tmp_path):
                 cells = np.frombuffer(base64.b64decode(body["data"]), "<f4")
                 assert len(cells) % body["column_count"] == 0
                 assert ((cells >= 0) & (cells <= 1)).all()
-    assert seen == set(schemas)
+    assert seen == set(schemas) - {"foxglove.PointCloud"}  # 3D maps: test_cloud_logs

@@ -1,0 +1,246 @@
+"""3D logs: ``sensor_msgs/PointCloud2`` clouds placed by the log's own transforms.
+
+The sensor pose at a cloud's stamp comes from the transform tree of ``/tf`` and
+``/tf_static`` (full 3D: e.g. map → odom → base_link → lidar), with a
+``nav_msgs/Odometry`` track added as its frame → child edge when ``/tf`` does not carry
+that edge. The fixed frame is the root of the sensor frame's tree (``map`` if the log
+has one above ``odom``). Clouds the tree cannot place at their stamp are skipped and
+counted; so are undecodable clouds and clouds without a finite point.
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..cloud import CloudRecord
+from ..errors import LogFormatError, SlamHilbertError, TopicError
+from ..geometry3d import interpolate_transform, invert
+from ..telemetry import Skip
+from .mcap_index import GROUND_TRUTH_TOPIC, _attachments, _listing, pick_topic
+from .mcap_records import ReadStats, iter_messages, list_channels
+from .pointcloud2 import decode_point_cloud2
+from .ros2_msgs import (
+    LASER_SCAN,
+    ODOMETRY,
+    POINT_CLOUD2,
+    TF_MESSAGE,
+    decode_odometry3d,
+    decode_tf3d,
+)
+
+log = logging.getLogger(__name__)
+
+WORLD3D_ATTACHMENT = "world3d.json"
+BASE_FRAME = "base_link"
+
+
+@dataclass
+class _Track:
+    parent: str
+    times: list = field(default_factory=list)
+    translations: list = field(default_factory=list)
+    quaternions: list = field(default_factory=list)
+
+
+class TransformTree:
+    """Frames joined by timed transforms (each child has one parent, as in tf2).
+
+    ``add`` records ``T_parent_child`` at a stamp (static transforms hold at all times);
+    ``lookup(target, source, t)`` is ``T_target_source`` at ``t``, dynamic edges
+    interpolated (linear translation, slerp rotation), None where an edge does not cover
+    ``t`` or the frames are not connected."""
+
+    def __init__(self) -> None:
+        self._tracks: dict[str, _Track] = {}
+        self._static: set[str] = set()
+        self._arrays: dict[str, tuple[np.ndarray, ...]] = {}
+
+    def add(self, stamp: float, parent: str, child: str, translation: np.ndarray,
+            quaternion: np.ndarray, static: bool = False) -> None:
+        if not (np.isfinite(translation).all() and np.isfinite(quaternion).all()
+                and np.linalg.norm(quaternion) > 1e-9):
+            raise LogFormatError(f"transform {parent} -> {child} is not finite")
+        track = self._tracks.get(child)
+        if track is None or (static and child not in self._static):
+            track = self._tracks[child] = _Track(parent)
+        elif track.parent != parent:
+            raise LogFormatError(f"frame {child} has two parents ({track.parent}, {parent})")
+        if static:
+            self._static.add(child)
+            track.times, track.translations, track.quaternions = [0.0], [translation], [
+                quaternion]
+        elif child not in self._static:
+            track.times.append(stamp)
+            track.translations.append(translation)
+            track.quaternions.append(quaternion)
+        self._arrays.pop(child, None)
+
+    def has_edge(self, parent: str, child: str) -> bool:
+        return child in self._tracks and self._tracks[child].parent == parent
+
+    def parent(self, frame: str) -> str | None:
+        track = self._tracks.get(frame)
+        return track.parent if track else None
+
+    def root(self, frame: str) -> str:
+        seen = {frame}
+        while (p := self.parent(frame)) is not None:
+            if p in seen:
+                raise LogFormatError(f"the transform tree has a cycle through {p}")
+            seen.add(p)
+            frame = p
+        return frame
+
+    def _edge(self, child: str, t: float) -> np.ndarray | None:
+        if child not in self._arrays:
+            tr = self._tracks[child]
+            order = np.argsort(np.asarray(tr.times, float), kind="stable")
+            times = np.asarray(tr.times, float)[order]
+            keep = np.concatenate([[True], np.diff(times) > 0])  # repeated stamps: first
+            self._arrays[child] = (times[keep], np.asarray(tr.translations, float)[order][keep],
+                                   np.asarray(tr.quaternions, float)[order][keep])
+        return interpolate_transform(t, *self._arrays[child])
+
+    def _to_root(self, frame: str, t: float) -> tuple[str, np.ndarray] | None:
+        T = np.eye(4)
+        while (p := self.parent(frame)) is not None:
+            edge = self._edge(frame, t)
+            if edge is None:
+                return None
+            T = edge @ T
+            frame = p
+        return frame, T
+
+    def lookup(self, target: str, source: str, t: float) -> np.ndarray | None:
+        a, b = self._to_root(source, t), self._to_root(target, t)
+        if a is None or b is None or a[0] != b[0]:
+            return None
+        return invert(b[1]) @ a[1]
+
+
+@dataclass
+class CloudLogIndex:
+    """Topics of a 3D log, its transform tree and fixed frame, and ground truth."""
+
+    path: Path
+    cloud_topic: str
+    pose_source: str
+    tree: TransformTree
+    ground_truth_times: np.ndarray
+    ground_truth_poses: np.ndarray  # (K, 7): x y z qx qy qz qw of base_link
+    attachments: dict[str, bytes]
+
+
+def is_cloud_log(path: str | Path) -> bool:
+    """Whether a log carries PointCloud2 and no LaserScan (so it is mapped in 3D)."""
+    try:
+        schemas = set(list_channels(Path(path)).values())
+    except (SlamHilbertError, OSError):  # unreadable: the 2D reader reports it
+        return False
+    return POINT_CLOUD2 in schemas and LASER_SCAN not in schemas
+
+
+def index_cloud_log(path: str | Path, cloud_topic: str | None = None,
+                    odom_topic: str | None = None, stats: ReadStats | None = None
+                    ) -> CloudLogIndex:
+    """First pass: choose the cloud topic, build the transform tree, load ground truth."""
+    path = Path(path)
+    stats = stats if stats is not None else ReadStats()
+    channels = list_channels(path)
+    topic = pick_topic(channels, POINT_CLOUD2, "/points", cloud_topic, path)
+    if topic is None:
+        raise TopicError(f"{path}: no {POINT_CLOUD2} channel; topics: {_listing(channels)}")
+    odom_t = pick_topic(channels, ODOMETRY, "/odom", odom_topic, path,
+                        exclude=(GROUND_TRUTH_TOPIC,))
+    tf_topics = {t for t in ("/tf", "/tf_static") if channels.get(t) == TF_MESSAGE}
+    tree = TransformTree()
+    odom, gt = [], []
+    for t_name, data in iter_messages(path, tf_topics | {t for t in (odom_t, GROUND_TRUTH_TOPIC)
+                                                          if t}, stats):
+        try:
+            if t_name in tf_topics:
+                for stamp, parent, child, trans, quat in decode_tf3d(data, f"{path} {t_name}"):
+                    tree.add(stamp, parent, child, trans, quat, static=t_name == "/tf_static")
+            else:
+                stamp, frame, child, pose, _v = decode_odometry3d(data, f"{path} {t_name}")
+                (odom if t_name == odom_t else gt).append((stamp, frame, child, pose))
+        except LogFormatError as exc:
+            stats.skipped[Skip.UNDECODABLE_ODOMETRY] += 1
+            log.debug("%s", exc)
+    source = "tf"
+    if odom and not tree.has_edge(odom[0][1], odom[0][2]):
+        for stamp, frame, child, pose in odom:
+            if np.isfinite(pose).all():
+                tree.add(stamp, frame, child, np.array(pose[:3]), np.array(pose[3:]))
+        source = f"odometry {odom_t}"
+    gtrack = np.array([(s, *p) for s, _f, _c, p in gt], float).reshape(-1, 8)
+    gtrack = gtrack[np.isfinite(gtrack).all(axis=1)]
+    gtrack = gtrack[np.argsort(gtrack[:, 0], kind="stable")]
+    return CloudLogIndex(path, topic, source, tree, gtrack[:, 0], gtrack[:, 1:],
+                         _attachments(path))
+
+
+def read_clouds(path: str | Path, index: CloudLogIndex, stats: ReadStats | None = None,
+                reorder_window: int = 64, max_points: int = 2_000_000
+                ) -> Iterator[CloudRecord]:
+    """The clouds of a 3D log in stamp order, each placed in the fixed frame; skips
+    counted in ``stats.skipped`` (reasons ``telemetry.Skip``)."""
+    path = Path(path)
+    stats = stats if stats is not None else ReadStats()
+    heap: list = []
+    last = -np.inf
+    tree = index.tree
+
+    def emit(msg) -> Iterator[CloudRecord]:
+        nonlocal last
+        if msg.stamp <= last:
+            stats.skipped[Skip.OUT_OF_ORDER if msg.stamp < last else Skip.DUPLICATE_SCAN] += 1
+            return
+        last = msg.stamp
+        if msg.non_finite:
+            stats.skipped[Skip.NONFINITE_POINTS] += msg.non_finite
+        if len(msg.points) == 0:
+            stats.skipped[Skip.EMPTY_SCAN] += 1
+            return
+        frame = msg.frame_id or "lidar"
+        fixed = tree.root(frame)
+        sensor = tree.lookup(fixed, frame, msg.stamp)
+        if sensor is None or fixed == frame:
+            stats.skipped[Skip.NO_TRANSFORM] += 1
+            return
+        base = tree.lookup(fixed, BASE_FRAME, msg.stamp)
+        stats.scans += 1
+        yield CloudRecord(msg.stamp, msg.points, frame, sensor,
+                          base if base is not None else sensor)
+
+    counter = 0
+    for _topic, data in iter_messages(path, {index.cloud_topic}, stats):
+        try:
+            msg = decode_point_cloud2(data, f"{path} {index.cloud_topic}")
+        except LogFormatError as exc:
+            stats.skipped[Skip.UNDECODABLE_SCAN] += 1
+            log.debug("%s", exc)
+            continue
+        if len(msg.points) > max_points:
+            stats.skipped[Skip.TOO_MANY_BEAMS] += 1
+            continue
+        heapq.heappush(heap, (msg.stamp, counter, msg))
+        counter += 1
+        if len(heap) > reorder_window:
+            yield from emit(heapq.heappop(heap)[2])
+    while heap:
+        yield from emit(heapq.heappop(heap)[2])
+
+
+def ground_truth_transform(index: CloudLogIndex, t: float) -> np.ndarray | None:
+    """base_link's true pose (4×4) at ``t`` from ``/ground_truth``, if the log has it."""
+    if not len(index.ground_truth_times):
+        return None
+    p = index.ground_truth_poses
+    return interpolate_transform(t, index.ground_truth_times, p[:, :3], p[:, 3:])

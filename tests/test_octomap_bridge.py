@@ -1,0 +1,55 @@
+"""OctoMap side by side: the baseline fed rays, and Hilbert maps written as ``.bt`` that
+the OctoMap library reads back (skipped without octomap-python)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from slam_hilbert import HilbertMap, SparseFeatures
+from slam_hilbert.cli import main
+from slam_hilbert.cloud import ray_samples
+from slam_hilbert.errors import InputError
+
+octomap = pytest.importorskip("octomap")
+
+from slam_hilbert.octomap_bridge import OctoMapBaseline, export_bt, read_bt  # noqa: E402
+
+
+def wall_scan(n: int = 4000, seed: int = 0) -> np.ndarray:
+    """Returns of a sensor at the origin from a wall x = 3 m (|y|, |z| < 2 m)."""
+    rng = np.random.default_rng(seed)
+    return np.column_stack([np.full(n, 3.0), rng.uniform(-2, 2, n), rng.uniform(-2, 2, n)])
+
+
+def test_octomap_baseline_sees_the_wall_and_the_free_space_before_it():
+    om = OctoMapBaseline(0.1)
+    om.insert(wall_scan(), np.zeros(3))
+    p = om.occupancy(np.array([[3.02, 0.1, 0.1], [1.5, 0.0, 0.0], [-5.0, 0.0, 0.0]]))
+    assert p[0] > 0.6 and p[1] < 0.5 and p[2] == 0.5  # one miss: OctoMap's 0.4
+
+
+def test_exported_bt_reads_back_with_the_maps_occupied_and_free_space(tmp_path):
+    X, y, _ = ray_samples(wall_scan(), np.eye(4), rng=np.random.default_rng(1))
+    hm = HilbertMap(SparseFeatures(radius=0.3)).fit(X, y, epochs=2)
+    bounds = (-0.5, 4.0, -2.5, 2.5, -2.5, 2.5)
+    hm.save(tmp_path / "m.npz", extra={"bounds": bounds})
+    assert main(["export", str(tmp_path / "m.npz"), "--bt", str(tmp_path / "m.bt"),
+                 "--resolution", "0.1"]) == 0
+    tree = read_bt(tmp_path / "m.bt")
+    assert tree.getResolution() == pytest.approx(0.1)
+    probe = np.array([[3.0, 0.0, 0.0], [1.0, 0.5, -0.5], [2.0, -1.0, 1.0]])
+    expect = hm.occupancy(probe) > 0.5
+    assert expect.tolist() == [True, False, False]  # the map itself (independent truth)
+    got = [tree.isNodeOccupied(tree.search(p)) for p in probe]
+    assert got == expect.tolist()
+    # space the map never saw stays unknown in the tree
+    with pytest.raises(octomap.NullPointerException):
+        tree.search(np.array([-0.4, 2.4, 2.4])).getOccupancy()
+
+
+def test_export_refuses_2d_maps(tmp_path):
+    X = np.random.default_rng(0).uniform(-1, 1, (200, 2))
+    hm = HilbertMap(SparseFeatures()).fit(X, (X[:, 0] > 0).astype(float), epochs=1)
+    with pytest.raises(InputError, match="only 3D"):
+        export_bt(hm, tmp_path / "x.bt", 0.1, (0, 1, 0, 1, 0, 1))
