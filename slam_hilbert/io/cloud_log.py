@@ -10,7 +10,6 @@ counted; so are undecodable clouds and clouds without a finite point.
 
 from __future__ import annotations
 
-import heapq
 import logging
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -23,7 +22,7 @@ from ..errors import LogFormatError, SlamHilbertError, TopicError
 from ..geometry3d import interpolate_transform, invert
 from ..telemetry import Skip
 from .mcap_index import GROUND_TRUTH_TOPIC, _attachments, _listing, pick_topic
-from .mcap_records import ReadStats, iter_messages, list_channels
+from .mcap_records import ReadStats, in_stamp_order, iter_messages, list_channels
 from .pointcloud2 import decode_point_cloud2
 from .ros2_msgs import (
     LASER_SCAN,
@@ -193,7 +192,6 @@ def read_clouds(path: str | Path, index: CloudLogIndex, stats: ReadStats | None 
     counted in ``stats.skipped`` (reasons ``telemetry.Skip``)."""
     path = Path(path)
     stats = stats if stats is not None else ReadStats()
-    heap: list = []
     last = -np.inf
     tree = index.tree
 
@@ -219,23 +217,21 @@ def read_clouds(path: str | Path, index: CloudLogIndex, stats: ReadStats | None 
         yield CloudRecord(msg.stamp, msg.points, frame, sensor,
                           base if base is not None else sensor)
 
-    counter = 0
-    for _topic, data in iter_messages(path, {index.cloud_topic}, stats):
-        try:
-            msg = decode_point_cloud2(data, f"{path} {index.cloud_topic}")
-        except LogFormatError as exc:
-            stats.skipped[Skip.UNDECODABLE_SCAN] += 1
-            log.debug("%s", exc)
-            continue
-        if len(msg.points) > max_points:
-            stats.skipped[Skip.TOO_MANY_BEAMS] += 1
-            continue
-        heapq.heappush(heap, (msg.stamp, counter, msg))
-        counter += 1
-        if len(heap) > reorder_window:
-            yield from emit(heapq.heappop(heap)[2])
-    while heap:
-        yield from emit(heapq.heappop(heap)[2])
+    def decoded() -> Iterator:
+        for _topic, data in iter_messages(path, {index.cloud_topic}, stats):
+            try:
+                msg = decode_point_cloud2(data, f"{path} {index.cloud_topic}")
+            except LogFormatError as exc:
+                stats.skipped[Skip.UNDECODABLE_SCAN] += 1
+                log.debug("%s", exc)
+                continue
+            if len(msg.points) > max_points:
+                stats.skipped[Skip.TOO_MANY_BEAMS] += 1
+                continue
+            yield msg
+
+    for msg in in_stamp_order(decoded(), reorder_window):
+        yield from emit(msg)
 
 
 def ground_truth_transform(index: CloudLogIndex, t: float) -> np.ndarray | None:

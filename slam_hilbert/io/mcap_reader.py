@@ -7,7 +7,6 @@ odometry does not cover are skipped and counted by reason (``telemetry.Skip``).
 
 from __future__ import annotations
 
-import heapq
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -18,7 +17,7 @@ from ..geometry import interpolate_pose
 from ..scan import LaserScan, ScanRecord
 from ..telemetry import Skip
 from .mcap_index import LogIndex, index_log
-from .mcap_records import ReadStats, iter_messages
+from .mcap_records import ReadStats, in_stamp_order, iter_messages
 from .ros2_msgs import decode_laser_scan
 
 
@@ -41,10 +40,8 @@ def read_log(path: str | Path, scan_topic: str | None = None, odom_topic: str | 
     path = Path(path)
     stats = stats if stats is not None else ReadStats()
     idx = index or index_log(path, scan_topic, odom_topic, stats)
-    heap: list[tuple[float, int, object]] = []
     last = -np.inf
     last_used = np.nan
-    counter = 0
 
     def emit(msg) -> Iterator[ScanRecord]:
         nonlocal last, last_used
@@ -64,18 +61,15 @@ def read_log(path: str | Path, scan_topic: str | None = None, odom_topic: str | 
             stats.scans += 1
             yield rec
 
-    for _topic, data in iter_messages(path, {idx.scan_topic}, stats):
-        try:
-            msg = decode_laser_scan(data, f"{path} {idx.scan_topic}")
-        except LogFormatError:
-            stats.skipped[Skip.UNDECODABLE_SCAN] += 1
-            continue
-        heapq.heappush(heap, (msg.stamp, counter, msg))
-        counter += 1
-        if len(heap) > reorder_window:
-            yield from emit(heapq.heappop(heap)[2])
-    while heap:
-        yield from emit(heapq.heappop(heap)[2])
+    def decoded() -> Iterator:
+        for _topic, data in iter_messages(path, {idx.scan_topic}, stats):
+            try:
+                yield decode_laser_scan(data, f"{path} {idx.scan_topic}")
+            except LogFormatError:
+                stats.skipped[Skip.UNDECODABLE_SCAN] += 1
+
+    for msg in in_stamp_order(decoded(), reorder_window):
+        yield from emit(msg)
 
 
 def _to_record(msg, idx: LogIndex, stats: ReadStats, max_gap: float,

@@ -8,9 +8,10 @@ message a reader skips is counted by reason in ``ReadStats.skipped``
 
 from __future__ import annotations
 
+import heapq
 import logging
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -96,6 +97,19 @@ def iter_messages(path: Path, topics: set[str], stats: ReadStats | None,
             topic = ch_topic.get(rec.channel_id)
             if topic in topics:
                 yield (topic, rec.data, rec.log_time * 1e-9) if with_time else (topic, rec.data)
+
+
+def in_stamp_order(messages: Iterable, window: int) -> Iterator:
+    """Decoded messages (with ``.stamp``) through a reorder buffer of ``window`` messages:
+    out of file order by up to that many, they come out in stamp order (ties in file
+    order); older stragglers come out late, for the caller to count and skip."""
+    heap: list = []
+    for counter, msg in enumerate(messages):
+        heapq.heappush(heap, (msg.stamp, counter, msg))
+        if len(heap) > window:
+            yield heapq.heappop(heap)[2]
+    while heap:
+        yield heapq.heappop(heap)[2]
 
 
 def list_channels(path: str | Path, use_summary: bool = True) -> dict[str, str]:
