@@ -76,6 +76,7 @@ class CloudReplayPipeline(ReplayPipeline):
         self.point_counts: Counter = Counter()
         self.n_samples = 0
         pending: list[tuple[np.ndarray, np.ndarray]] = []
+        n_pending = 0
         try:
             for i, rec in enumerate(read_clouds(self.log_path, self.index, self.stats,
                                                 self.cfg.input.reorder_window)):
@@ -87,8 +88,10 @@ class CloudReplayPipeline(ReplayPipeline):
                 if i % 5 == 0:
                     self.test_clouds.append(rec)
                 pending.append((X, y))
-                if sum(len(p[1]) for p in pending) >= TRAIN_BATCH:
+                n_pending += len(y)
+                if n_pending >= TRAIN_BATCH:
                     self._train(pending)
+                    n_pending = 0
                 if self.progress:
                     self.progress(i + 1, self.stats.scans)
                 if self.stopped_by:

@@ -18,8 +18,13 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .geometry3d import euler_to_quaternion, make_transform, matrix_to_quaternion, planar_transform
-from .geometry3d import invert as invert3d
+from .geometry3d import (
+    euler_to_quaternion,
+    invert,
+    make_transform,
+    matrix_to_quaternion,
+    planar_transform,
+)
 from .sim import World, drifting_odometry, route_poses
 
 
@@ -222,12 +227,10 @@ def simulate_3d(out: str | Path, cfg: LidarSimConfig | None = None) -> dict:
         for k, t in enumerate(t_odom):
             T_odom = planar_transform(odom[k])
             T_true = planar_transform(truth[k])
-            correction = T_true @ invert3d(T_odom)
-            w.write_odometry(t0 + t, _pose7(T_odom))
-            w.write_tf3d(t0 + t, "odom", "base_link", T_odom[:3, 3],
-                         matrix_to_quaternion(T_odom[:3, :3]))
-            w.write_tf3d(t0 + t, "map", "odom", correction[:3, 3],
-                         matrix_to_quaternion(correction[:3, :3]))
+            odom7, correction7 = _pose7(T_odom), _pose7(T_true @ invert(T_odom))
+            w.write_odometry(t0 + t, odom7)
+            w.write_tf3d(t0 + t, "odom", "base_link", odom7[:3], odom7[3:])
+            w.write_tf3d(t0 + t, "map", "odom", correction7[:3], correction7[3:])
             if k % per == 0:
                 w.write_odometry(t0 + t, _pose7(T_true), topic="/ground_truth", frame_id="map")
                 pts = lidar_points(world, T_true @ mount, dirs, cfg, rng)

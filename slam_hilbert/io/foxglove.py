@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from ..geometry import yaw_to_quaternion
+from ..geometry3d import matrix_to_quaternion
 from ..render import Raster
 from .files import McapFile
 
@@ -78,8 +79,6 @@ def _time(t: float) -> dict:
 
 
 def _pose3d(T: np.ndarray) -> dict:
-    from ..geometry3d import matrix_to_quaternion
-
     q = matrix_to_quaternion(T[:3, :3])
     return {"position": dict(zip("xyz", (float(v) for v in T[:3, 3]), strict=True)),
             "orientation": dict(zip("xyzw", (float(v) for v in q), strict=True))}

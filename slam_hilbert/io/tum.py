@@ -8,6 +8,7 @@ import numpy as np
 
 from ..errors import LogFormatError
 from ..geometry import quaternion_to_yaw, yaw_to_quaternion
+from ..geometry3d import matrix_to_quaternion
 from .files import atomic_open
 
 
@@ -22,8 +23,6 @@ def write_tum(path: str | Path, times: np.ndarray, poses: np.ndarray) -> None:
 
 def write_tum3d(path: str | Path, times: np.ndarray, transforms: np.ndarray) -> None:
     """Write stamps (s) and 3D poses as 4×4 transforms ``(N, 4, 4)``."""
-    from ..geometry3d import matrix_to_quaternion
-
     with atomic_open(path, "w") as fh:
         for t, T in zip(times, transforms, strict=True):
             q = matrix_to_quaternion(T[:3, :3])
