@@ -56,7 +56,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="sparse and grids only, one seed")
     args = ap.parse_args()
     posed = load_carmen_posed(require("intel/intel.gfs.log"))
-    kinds = ["sparse"] if args.quick else ["sparse", "fourier", "nystroem"]
+    kinds = ["sparse"] if args.quick else ["sparse", "nystroem_tiled", "fourier", "nystroem"]
     seeds = args.seeds[:1] if args.quick else args.seeds
     all_rows = []
     for seed in seeds:

@@ -1,11 +1,11 @@
 """Features vs data removed (paper Fig. 2–3) on the Intel GMapping-corrected log.
 
 Remove 10–90% of the beams of every scan and score AUC on the removed beams' samples
-(0%: 10% of the scans held out in 40-scan blocks instead). Methods: sparse, Fourier and
-Nyström Hilbert maps (defaults, one pass), count grids at 0.1 / 0.2 m (counting samples,
-and ray casting the kept beams), and a GP occupancy map on a 2,000-sample subsample
-(scikit-learn, ``gpom`` extra; skipped when absent). Also draws the maps after 10, 30, 60
-and 100% of the scans (0% removed), as the paper's Fig. 2.
+(0%: 10% of the scans held out in 40-scan blocks instead). Methods: sparse, tiled
+Nyström, Fourier and Nyström Hilbert maps (defaults, one pass), count grids at
+0.1 / 0.2 m (counting samples, and ray casting the kept beams), and a GP occupancy map on
+a 2,000-sample subsample (scikit-learn, ``gpom`` extra; skipped when absent). Also draws
+the maps after 10, 30, 60 and 100% of the scans (0% removed), as the paper's Fig. 2.
 
     python experiments/removed_beams.py [--quick] [--workers N] [--seed 0]
 """
@@ -38,7 +38,7 @@ from slam_hilbert.render import rasterize
 
 LEVELS = (0.0, 0.1, 0.3, 0.5, 0.7, 0.9)
 QUICK_LEVELS = (0.0, 0.5, 0.9)
-FEATURES = ("sparse", "nystroem", "fourier")
+FEATURES = ("sparse", "nystroem_tiled", "nystroem", "fourier")
 SNAPSHOTS = (0.1, 0.3, 0.6, 1.0)
 # anchors measured with the public code and plain count grids (issue #6), and the paper's
 # qualitative reading of its Fig. 3
@@ -74,7 +74,8 @@ def job(level: float, method: str, seed: int, quick: bool, snapshots: bool) -> d
     if method in FEATURES:
         X = np.vstack([x for x, _ in split.train]) if method == "nystroem" else None
         m = HilbertMap(make_features(method, X, **({"random_state": seed}
-                                                     if method != "sparse" else {})))
+                                                     if method in ("nystroem", "fourier")
+                                                     else {})))
         marks = {max(1, round(f * len(split.train))) for f in SNAPSHOTS} if snapshots else set()
         bounds = _bounds(split) if snapshots else None
         train_s = time.perf_counter() - t
@@ -101,7 +102,8 @@ def job(level: float, method: str, seed: int, quick: bool, snapshots: bool) -> d
     else:
         raise ValueError(method)
     auc, query_s = timed_auc(occupancy, split)
-    row.update(auc=auc, train_s=train_s, query_s=query_s)
+    row.update(auc=auc, train_s=train_s, query_s=query_s,
+               samples_per_s=split.n_train / max(train_s, 1e-9))
     if shots:
         row["snapshots"] = shots
         row["bounds"] = bounds
@@ -132,7 +134,8 @@ def main() -> None:
         a = ANCHORS.get(r["removed"], {})
         r["anchor"] = next((v for k, v in a.items() if r["method"].startswith(k + " samp")), "")
     rows.sort(key=lambda r: (r["removed"], -r["auc"]))
-    print(table(rows, ["removed", "method", "auc", "train_s", "query_s", "anchor"]))
+    print(table(rows, ["removed", "method", "auc", "train_s", "samples_per_s", "query_s",
+                       "anchor"]))
     print(f"total {wall:.0f} s with {args.workers} workers")
     paths = result_paths("removed_beams", args.quick)
     save_result(paths.name, {"seed": args.seed, "levels": list(levels), "workers": args.workers,

@@ -17,6 +17,7 @@ _EXPORTS = {
     "RunConfig": "config", "load_config": "config",
     "FourierFeatures": "features", "NystroemFeatures": "features",
     "SparseCentresFeatures": "features", "SparseFeatures": "features",
+    "TiledNystroemFeatures": "features",
     "OccupancyGrid": "grid_map", "HilbertMap": "hilbert_map", "load_map": "hilbert_map",
     "mean_nll": "metrics", "roc_auc": "metrics",
     "LaserScan": "scan", "SamplingConfig": "scan", "sample_beams": "scan",

@@ -83,13 +83,15 @@ class InputConfig:
 
 @dataclass
 class FeatureConfig:
-    """Feature map of the Hilbert map (kind: sparse | fourier | nystroem)."""
+    """Feature map of the Hilbert map (kind: sparse | fourier | nystroem | nystroem_tiled)."""
 
     kind: str = _f("sparse", _kind)
     radius: float = _f(0.5, _positive, "sparse: support radius (m)")
     spacing_ratio: float = _f(0.5, _positive, "sparse: lattice spacing / radius")
     n_components: int | None = _f(None, _at_least(1), "fourier (10000) / nystroem (1000)")
-    gamma: float | None = _f(None, _positive, "fourier (4) / nystroem (2): exp(-γ|x-x'|²)")
+    gamma: float | None = _f(None, _positive,
+                             "fourier (4) / nystroem (2) / nystroem_tiled (25): exp(-γ|x-x'|²)")
+    tile: int = _f(4, _at_least(1), "nystroem_tiled: centres per tile and axis")
 
 
 @dataclass

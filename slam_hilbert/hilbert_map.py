@@ -302,32 +302,36 @@ class HilbertMap(ParamsMixin):
             )
 
     def _calibrate_t0(self, phi, y, sw) -> None:
-        """Pick η₀ from a grid by one pass on a small sample (Bottou 2012); t₀ = 1/(α η₀)."""
+        """Pick η₀ from a grid (Bottou 2012; t₀ = 1/(α η₀)) on a small random sample of the
+        first batch: one pass over half of it per trial, scored by the mean logistic loss
+        on the other half. Scoring on held-out samples matters: scored on the samples it
+        was trained on, the largest step always looks best, which on sparse outdoor data
+        (or with an intercept) costs up to 0.02 AUC."""
         if isinstance(phi, FeatureRows):
             phi = phi.to_csr()
         n = phi.shape[0]
         k = min(n, self.calibration_samples)
-        idx = np.sort(self._rng.choice(n, k, replace=False))
-        sub, ys, ws = phi[idx], y[idx], sw[idx]
+        idx = self._rng.permutation(np.sort(self._rng.choice(n, k, replace=False)))
+        half = k // 2 if k >= 2 else k
+        train, held = idx[:half], (idx[half:] if k >= 2 else idx)
+        sub = phi[train]
         rows = FeatureRows.of_csr(sub) if sp.issparse(sub) else sub  # as SGD reads them
+        held_phi, held_y = phi[held], 2.0 * y[held] - 1.0
         best = (np.inf, _ETA0_GRID[0])
         for eta0 in _ETA0_GRID:
             trial = self.sgd_.copy()
             t0 = 1.0 / (self.effective_alpha * eta0)
-            self._run(rows, ys, ws, np.arange(k, dtype=np.int64), trial, t0)
+            self._run(rows, y[train], sw[train], np.arange(half, dtype=np.int64), trial, t0)
             wq = trial.average if self.average else trial.weights
-            f = np.asarray(sub @ wq).ravel() + trial.counters[1]
-            touch = (
-                np.bincount(sub.indices, minlength=sub.shape[1]) / k
-                if sp.issparse(sub)
-                else np.ones(sub.shape[1])
-            )
-            obj = logistic_objective(f, ys, wq[: sub.shape[1]], self.effective_alpha,
-                                     self.l1_ratio, touch)
-            if obj < best[0]:
-                best = (obj, eta0)
+            f = np.asarray(held_phi @ wq[: held_phi.shape[1]]).ravel() + trial.counters[1]
+            losses = np.logaddexp(0.0, -held_y * f)
+            weights = sw[held]
+            loss = float(losses @ weights / weights.sum() if weights.sum() > 0 else losses.mean())
+            if loss < best[0]:
+                best = (loss, eta0)
         self._t0_calibrated = 1.0 / (self.effective_alpha * best[1])
-        log.debug("calibrated eta0=%g (t0=%g) on %d samples", best[1], self._t0_calibrated, k)
+        log.debug("calibrated eta0=%g (t0=%g) on %d + %d samples", best[1],
+                  self._t0_calibrated, half, len(held))
 
     def fit(
         self,

@@ -13,6 +13,7 @@ from slam_hilbert import (
     NotFittedError,
     NystroemFeatures,
     SparseFeatures,
+    TiledNystroemFeatures,
     load_map,
     roc_auc,
 )
@@ -23,6 +24,7 @@ MAKERS = {
     "fourier": lambda: FourierFeatures(n_components=500, gamma=1.0, random_state=0,
                                        dtype="float64"),
     "nystroem": lambda: NystroemFeatures(n_components=200, gamma=1.0, random_state=0),
+    "nystroem_tiled": lambda: TiledNystroemFeatures(gamma=4.0),
 }
 
 
@@ -45,7 +47,7 @@ def test_multi_pass_fit_lowers_the_objective():
 
 def test_unexplored_space_answers_one_half():
     X, y = disc_world(2000, seed=4)
-    for kind in ("sparse", "nystroem"):
+    for kind in ("sparse", "nystroem", "nystroem_tiled"):
         m = HilbertMap(MAKERS[kind]()).fit(X, y, epochs=1)
         far = np.array([[200.0, 200.0], [-150.0, 80.0]])
         np.testing.assert_allclose(m.occupancy(far), 0.5, atol=1e-9)

@@ -7,7 +7,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slam_hilbert import FourierFeatures, HilbertMap, NystroemFeatures, SparseFeatures, load_map
+from slam_hilbert import (
+    FourierFeatures,
+    HilbertMap,
+    NystroemFeatures,
+    SparseFeatures,
+    TiledNystroemFeatures,
+    load_map,
+)
 from slam_hilbert.hilbert_map import default_alpha
 from slam_hilbert.metrics import roc_auc
 
@@ -16,6 +23,7 @@ MAKERS = {
     "fourier": lambda: FourierFeatures(n_components=300, gamma=1.0, random_state=0,
                                        dtype="float64"),
     "nystroem": lambda: NystroemFeatures(n_components=80, gamma=1.0, random_state=0),
+    "nystroem_tiled": lambda: TiledNystroemFeatures(gamma=2.0, tile=3),
 }
 
 

@@ -5,6 +5,8 @@ features (``transform_gaussian``):
 
 * ``FourierFeatures``  random Fourier features of the RBF kernel (eq. 7), ``dense``;
 * ``NystroemFeatures`` Nyström features on k-means++ inducing points (eq. 8), ``dense``;
+* ``TiledNystroemFeatures`` Nyström features whitened per tile of lattice centres, for
+  as many centres as the mapped area needs, ``nystroem_tiled``;
 * ``SparseFeatures``   the Melkumyan–Ramos kernel (eqs. 10–11) on a lazily allocated
   lattice; ``SparseCentresFeatures`` the same kernel on given centres, ``sparse``.
 
@@ -28,14 +30,16 @@ from .base import (
 from .dense import FourierFeatures, NystroemFeatures, RBFFeatures, rbf
 from .kernels import sparse_kernel, sparse_kernel_dr_over_r
 from .sparse import SparseCentresFeatures, SparseFeatures
+from .tiled import TiledNystroemFeatures
 
 FEATURE_CLASSES: dict[str, type[Features]] = {
     cls.kind: cls
-    for cls in (FourierFeatures, NystroemFeatures, SparseFeatures, SparseCentresFeatures)
+    for cls in (FourierFeatures, NystroemFeatures, SparseFeatures, SparseCentresFeatures,
+                TiledNystroemFeatures)
 }
 
 #: kinds a run configuration can name (given centres need arrays, not TOML)
-CONFIGURABLE_KINDS = ("sparse", "fourier", "nystroem")
+CONFIGURABLE_KINDS = ("sparse", "fourier", "nystroem", "nystroem_tiled")
 
 
 def make_features(kind: str, random_state: int | None = 0, **params: Any) -> Features:
@@ -45,7 +49,7 @@ def make_features(kind: str, random_state: int | None = 0, **params: Any) -> Fea
         raise ConfigError(f"features kind must be one of {', '.join(CONFIGURABLE_KINDS)}, "
                           f"not {kind!r}")
     kw = {k: v for k, v in params.items() if v is not None}
-    if kind != "sparse":
+    if kind in ("fourier", "nystroem"):
         kw["random_state"] = random_state
     return FEATURE_CLASSES[kind](**kw)
 
@@ -61,6 +65,7 @@ __all__ = [
     "RBFFeatures",
     "SparseCentresFeatures",
     "SparseFeatures",
+    "TiledNystroemFeatures",
     "covariance_factors",
     "gauss_hermite_rule",
     "make_features",

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from slam_hilbert import FourierFeatures, NystroemFeatures, SparseFeatures
+from slam_hilbert import FourierFeatures, NystroemFeatures, SparseFeatures, TiledNystroemFeatures
 from slam_hilbert.errors import InputError, NotFittedError
 from slam_hilbert.features import SparseCentresFeatures, covariance_factors, rbf, sparse_kernel
 
@@ -110,8 +110,9 @@ def _mc_expected(features, mean, cov, n=400_000, seed=0):
         lambda: FourierFeatures(n_components=300, gamma=1.0, random_state=0, dtype="float64"),
         lambda: NystroemFeatures(n_components=80, gamma=1.0, random_state=0),
         lambda: SparseFeatures(radius=0.8, spacing=0.4),
+        lambda: TiledNystroemFeatures(gamma=2.0, tile=3),
     ],
-    ids=["fourier", "nystroem", "sparse"],
+    ids=["fourier", "nystroem", "sparse", "nystroem_tiled"],
 )
 def test_gaussian_features_match_brute_force_monte_carlo(make):
     rng = np.random.default_rng(6)
@@ -216,3 +217,23 @@ def test_compiled_lattice_rows_and_dot_match_the_vectorised_path(dim, omega, mon
     w = rng.normal(size=fast.n_features_ - 7)  # the last 7 features have no weight yet
     product = fast.transform(X)[:, : len(w)] @ w
     np.testing.assert_array_equal(fast.dot(X, w), product)
+
+
+def test_tiled_nystroem_is_exact_on_a_tiles_centres_and_local():
+    f = TiledNystroemFeatures(gamma=8.0, tile=4).fit(np.zeros((1, 2)))
+    r = f.rank_
+    tile = f.tiles_.lookup(np.zeros((1, 2), np.int64))  # the tile whose corner is the origin
+    cols = slice(int(tile[0]) * r, int(tile[0]) * r + r)
+    centres = f.center_positions(tile)[0]
+    phi = _dense(f.transform(centres))
+    block = phi[:, cols]  # that tile's whitened kernel vectors
+    np.testing.assert_allclose(block @ block.T, rbf(centres, centres, 8.0), atol=1e-8)
+    # a point reaches only the tiles whose box lies within reach × length scale
+    far = np.array([[f.side_ + f.reach * f.length_scale + 0.01, 0.5 * f.side_]])
+    f.transform_fit(far)
+    assert np.abs(_dense(f.transform(far))[0, cols]).max() == 0.0
+    near = np.array([[f.side_ + 0.5 * f.reach * f.length_scale, 0.5 * f.side_]])
+    assert np.abs(_dense(f.transform(near))[0, cols]).max() > 0.0
+    # tiles are allocated where data lands, nowhere else
+    assert f.tiles_.n_cells == f.tiles_.n_blocks * f.block**2
+    assert np.all(np.isfinite(phi))
