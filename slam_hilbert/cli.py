@@ -192,7 +192,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     from .render import render_map_file
 
     check_output_file(args.out)
-    render_map_file(args.map, args.out, args.resolution)
+    render_map_file(args.map, args.out, args.resolution, args.position_sigma)
     print(f"wrote {args.out}")
     return 0
 
@@ -204,6 +204,16 @@ def _positive_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
     if not value > 0:
         raise argparse.ArgumentTypeError(f"{text} must be > 0")
+    return value
+
+
+def _non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not value >= 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"{text} must be a finite number >= 0")
     return value
 
 
@@ -272,6 +282,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("map")
     p.add_argument("--out", required=True)
     p.add_argument("--resolution", type=_positive_float, default=0.05)
+    p.add_argument("--position-sigma", type=_non_negative_float, default=0.0, metavar="M",
+                   help="render the predictive occupancy of positions known to N(x, M² I)")
     p.set_defaults(func=cmd_render)
 
     p = sub.add_parser("export", help="write a 3D map as an OctoMap binary tree (.bt)")

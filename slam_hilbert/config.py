@@ -127,7 +127,11 @@ class AdaptationConfig:
 
     mode: str = _f("passes", _one_of("passes", "none"))
     passes: int = _f(1, _at_least(1))
-    distribution: bool = _f(True, doc="Gaussian inputs from the pose marginals")
+    distribution: bool | str = _f(
+        "auto", lambda v: None if isinstance(v, bool) or v == "auto"
+        else 'must be true, false or "auto"',
+        "Gaussian inputs from the pose marginals; auto = where the features have a closed "
+        "form (Fourier, Nyström, tiled Nyström), points for sparse features")
     min_shift: float = _f(0.05, _non_negative, "m (or rad): keyframes that moved less stay")
     rewarm_clock: float = _f(20.0, _non_negative, "touched weights restart their clock here")
     max_sigma: float = _f(0.3, _positive, "m: wider Gaussian inputs are presented as points")

@@ -256,7 +256,7 @@ def simulated_split(seed: int = 0):
 
 
 REGRESSION_FEATURES = {"sparse": {}, "fourier": {"n_components": 2000},
-                       "nystroem": {"n_components": 300}}
+                       "nystroem": {"n_components": 300}, "nystroem_tiled": {}}
 
 
 def hilbert_auc(train, Xt: np.ndarray, yt: np.ndarray, kind: str,
@@ -286,6 +286,50 @@ def grid_auc(train, Xt: np.ndarray, yt: np.ndarray, resolution: float = 0.1) -> 
     for x, y in train:
         g.add_points(x, y)
     return roc_auc(yt, g.occupancy(Xt))
+
+
+def noisy_input_aucs(sigma: float = 0.4, seed: int = 0) -> dict[str, float]:
+    """The regime where distribution inputs pay (experiments/uncertainty.py): the demo
+    world's training samples moved by N(0, σ² I), tiled Nyström trained one scan per
+    call on the noisy points, and on the same points as Gaussians N(x, σ² I) (closed
+    form); AUC against the simulator's geometry: ``{"points": …, "gaussian": …}``."""
+    from .features import TiledNystroemFeatures
+    from .hilbert_map import HilbertMap
+    from .metrics import roc_auc
+
+    train, Xt, yt = simulated_split(seed)
+    rng = np.random.default_rng(seed + 100)
+    noisy = [(x + rng.normal(0.0, sigma, x.shape), y) for x, y in train]
+    out = {}
+    for name in ("points", "gaussian"):
+        m = HilbertMap(TiledNystroemFeatures())
+        for x, y in noisy:
+            cov = np.eye(2) * sigma**2 if name == "gaussian" else None
+            m.partial_fit(x, y, covariances=cov)
+        out[name] = roc_auc(yt, m.occupancy(Xt))
+    return out
+
+
+def campus_quick_aucs(removed: float = 0.75) -> dict[str, float] | None:
+    """Freiburg campus corrected log, every fourth scan, ``removed`` of every scan's beams
+    held out (paper Table 2), seed 0: AUC of the sparse map with a learnt intercept (the
+    sparse outdoor setting) and of sample-count grids at 0.3 / 0.5 / 0.7 / 1.0 m (None
+    without data)."""
+    from .features import SparseFeatures
+    from .hilbert_map import HilbertMap
+    from .metrics import roc_auc
+
+    path = data_root() / "fr-campus" / "freiburg-campus-corrected.log.gz"
+    if not path.exists():
+        return None
+    split = paper_split(load_carmen_posed(path)[::4], seed=0, removed_beams=removed)
+    m = HilbertMap(SparseFeatures(), fit_intercept=True)
+    for x, y in split.train:
+        m.partial_fit(x, y)
+    out = {"sparse_intercept": roc_auc(split.test_y, m.occupancy(split.test_X))}
+    for res in (0.3, 0.5, 0.7, 1.0):
+        out[f"count_grid_{res}m"] = grid_auc(split.train, split.test_X, split.test_y, res)
+    return out
 
 
 def intel_quick_auc() -> float | None:

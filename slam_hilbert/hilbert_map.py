@@ -355,14 +355,30 @@ class HilbertMap(ParamsMixin):
         return self.partial_fit_features(phi, y, sw, passes=epochs)
 
     # ---- queries -------------------------------------------------------------------------
-    def log_odds(self, X: np.ndarray) -> np.ndarray:
-        """wᵀΦ(x) + b for each query point: ``(N,)``. Zero (p = 0.5) far from any data."""
+    def log_odds(self, X: np.ndarray, covariances: np.ndarray | None = None,
+                 gaussian_method: str = "exact") -> np.ndarray:
+        """wᵀΦ(x) + b for each query point: ``(N,)``. Zero (p = 0.5) far from any data.
+
+        With ``covariances`` ``(N, D, D)`` (or one ``(D, D)`` for all) each query is a
+        Gaussian N(x, Σ) and the answer is wᵀE[Φ(x)] + b, the expected log-odds (closed
+        form for Fourier / Nyström / tiled Nyström, quadrature for the sparse lattice):
+        the map as seen from an uncertain position, blurred by the same kernel mean map
+        that distribution inputs train with.
+        """
         w = self.coef_
         X = as_points(X, self.features.dim_)
+        if covariances is not None:
+            covariances = as_covariances(covariances, len(X), X.shape[1])
         out = np.empty(len(X))
         step = self._batch_rows()
         for s in range(0, len(X), step):
-            out[s : s + step] = self.features.dot(X[s : s + step], w)
+            if covariances is None:
+                out[s : s + step] = self.features.dot(X[s : s + step], w)
+                continue
+            phi = self.features.transform_gaussian(X[s : s + step], covariances[s : s + step],
+                                                   method=gaussian_method,
+                                                   random_state=self._feature_rng())
+            out[s : s + step] = np.asarray(phi[:, : len(w)] @ w[: phi.shape[1]]).ravel()
         return out + self.intercept_
 
     def _batch_rows(self) -> int:
@@ -373,9 +389,11 @@ class HilbertMap(ParamsMixin):
 
     decision_function = log_odds
 
-    def occupancy(self, X: np.ndarray) -> np.ndarray:
-        """Probability that each point is occupied: ``(N,)``."""
-        return _sigmoid(self.log_odds(X))
+    def occupancy(self, X: np.ndarray, covariances: np.ndarray | None = None,
+                  gaussian_method: str = "exact") -> np.ndarray:
+        """Probability that each point is occupied: ``(N,)``; with ``covariances``, the
+        predictive occupancy σ(wᵀE[Φ(x)] + b) of Gaussian queries (see ``log_odds``)."""
+        return _sigmoid(self.log_odds(X, covariances, gaussian_method))
 
     def predict_proba(self, X: np.ndarray) -> np.ndarray:
         """Columns (free, occupied), as scikit-learn classifiers: ``(N, 2)``."""

@@ -168,10 +168,11 @@ class MapUpdater:
             self.adapt(self.cfg.passes)
 
     def adapt(self, passes: int = 1, min_shift: float | None = None,
-              distribution: bool | None = None, budget: float | None = None) -> int:
+              distribution: bool | str | None = None, budget: float | None = None) -> int:
         """Re-present stored keyframes whose pose moved by more than ``min_shift`` since
         they last trained the map, at their current poses, as Gaussian inputs (pose
-        marginal + sensor noise) when ``distribution``, for ``passes`` SGD passes (warm
+        marginal + sensor noise) when ``distribution`` (``"auto"``: for features with
+        closed-form expected features, not for the sparse lattice), for ``passes`` SGD passes (warm
         start; the touched weights' learning-rate clocks are re-warmed). With a
         ``budget`` > 0 a pass re-presents at most ``budget`` × the samples mapped since the
         last pass, the keyframes that moved most first; the others wait for the next pass
@@ -180,6 +181,8 @@ class MapUpdater:
         c = self.cfg
         min_shift = c.min_shift if min_shift is None else min_shift
         distribution = c.distribution if distribution is None else distribution
+        if distribution == "auto":  # where they pay: closed-form expected features
+            distribution = self._hmap.features._has_exact_gaussian()
         budget = c.budget if budget is None else budget
         if not self.keyframes or not self._fitted:
             return 0

@@ -141,10 +141,13 @@ def save_png(raster: Raster, path: str | Path, title: str = "",
         plt.close(fig)
 
 
-def render_map_file(map_path: str | Path, out: str | Path, resolution: float) -> Raster:
+def render_map_file(map_path: str | Path, out: str | Path, resolution: float,
+                    position_sigma: float = 0.0) -> Raster:
     """Render a saved map (``map.npz``) over its stored bounds (or, for maps saved without
     them, the extent of its nonzero sparse features) into a picture at ``resolution`` m
-    per pixel."""
+    per pixel. With ``position_sigma`` > 0 (m) every pixel is the predictive occupancy of
+    a position known to N(x, σ² I): the map as a robot with that much position
+    uncertainty should read it."""
     from .errors import SlamHilbertError
     from .hilbert_map import load_map
 
@@ -158,6 +161,12 @@ def render_map_file(map_path: str | Path, out: str | Path, resolution: float) ->
         b = (pos[:, 0].min(), pos[:, 0].max(), pos[:, 1].min(), pos[:, 1].max())
     b = tuple(float(v) for v in b)
     check_image_size(b, resolution)
-    raster = rasterize(hmap.occupancy, b, resolution)
-    save_png(raster, out, f"Hilbert map at {resolution} m")
+    if position_sigma > 0:
+        cov = np.eye(2) * position_sigma**2
+        raster = rasterize(lambda X: hmap.occupancy(X, covariances=cov), b, resolution)
+        title = f"Hilbert map at {resolution} m, position σ {position_sigma} m"
+    else:
+        raster = rasterize(hmap.occupancy, b, resolution)
+        title = f"Hilbert map at {resolution} m"
+    save_png(raster, out, title)
     return raster

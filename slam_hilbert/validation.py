@@ -55,6 +55,7 @@ def as_covariances(covs: object, n: int, dim: int) -> np.ndarray:
     if not np.isfinite(arr).all():
         raise InputError("covariances contain NaN or inf")
     diag = np.diagonal(arr, axis1=1, axis2=2)
-    if (diag < 0).any():
+    # rotated rank-deficient covariances (R S Rᵀ) carry rounding of ~1e-21 below zero
+    if (diag < -1e-12 * max(float(np.abs(diag).max(initial=0.0)), 1.0)).any():
         raise InputError("covariances have negative variances")
     return np.ascontiguousarray(arr)

@@ -281,6 +281,26 @@ def test_render_resolution_is_the_pixel_size(tmp_path, small_log, capsys):
     assert "suffix" in _error_line(capsys)
 
 
+def test_render_with_position_uncertainty_blurs_the_map(tmp_path, small_log, capsys):
+    from slam_hilbert.render import render_map_file
+
+    out = tmp_path / "run"
+    run_replay(small_log, out, RunConfig())
+    sharp = render_map_file(out / "map.npz", tmp_path / "a.png", 0.1).prob
+    assert main(["render", str(out / "map.npz"), "--out", str(tmp_path / "b.png"),
+                 "--resolution", "0.1", "--position-sigma", "0.3"]) == 0
+    blurred = render_map_file(out / "map.npz", tmp_path / "c.png", 0.1, 0.3).prob
+    assert blurred.shape == sharp.shape
+    # walls spread: fewer confidently occupied pixels, more uncertain ones
+    assert (blurred > 0.9).sum() < 0.8 * (sharp > 0.9).sum()
+    assert (np.abs(blurred - 0.5) < 0.2).sum() > (np.abs(sharp - 0.5) < 0.2).sum()
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        main(["render", str(out / "map.npz"), "--out", str(tmp_path / "d.png"),
+              "--position-sigma", "-1"])
+    assert "must be a finite number >= 0" in capsys.readouterr().err
+
+
 def test_a_map_too_large_for_the_render_resolution_is_drawn_coarser(tmp_path, small_log,
                                                                     monkeypatch):
     """An outdoor log at the default 0.05 m can exceed the picture limits (Freiburg campus:

@@ -187,3 +187,38 @@ def test_parameters_follow_the_scikit_learn_protocol():
     bad = HilbertMap(SparseFeatures()).set_params(l1_ratio=3.0)
     with pytest.raises(InputError, match="l1_ratio"):
         bad.fit(X, y)  # parameters are checked at fit, whenever they were set
+
+
+def test_gaussian_training_inputs_reach_new_tiles_and_lattice_cells():
+    """Training on Gaussian inputs allocates the features they reach (closed form for
+    tiled Nyström, quadrature for the sparse lattice), so a map learnt only from
+    distributions answers like one learnt from points."""
+    X, y = disc_world(20000, seed=11)
+    order = np.argsort(X[:, 0])  # batches sweep across the world, as a robot's scans do
+    X, y = X[order], y[order]
+    covs = np.broadcast_to(np.eye(2) * 0.05**2, (len(X), 2, 2))
+    Xt, yt = disc_world(5000, seed=12)
+    for kind in ("sparse", "nystroem_tiled"):
+        m = HilbertMap(MAKERS[kind]())
+        for s in range(0, len(X), 500):
+            m.partial_fit(X[s : s + 500], y[s : s + 500], covariances=covs[s : s + 500])
+        assert roc_auc(yt, m.occupancy(Xt)) > 0.97, kind
+
+
+@pytest.mark.parametrize("kind", ["sparse", "nystroem", "nystroem_tiled"])
+def test_predictive_occupancy_is_the_expected_log_odds_of_gaussian_queries(kind):
+    """occupancy(X, covariances) = σ(E[wᵀΦ(x)] + b) for x ~ N(μ, Σ), checked against a
+    Monte Carlo average of point queries; zero covariance gives the point answer."""
+    X, y = disc_world(8000, seed=13)
+    m = HilbertMap(MAKERS[kind](), fit_intercept=True).fit(X, y, epochs=1)
+    mu = np.array([[1.0, 0.2], [-0.4, 0.9], [2.5, -1.0]])
+    cov = np.array([[0.04, 0.01], [0.01, 0.02]])
+    draws = np.random.default_rng(3).multivariate_normal(np.zeros(2), cov, 100_000)
+    mc = np.array([m.log_odds(p + draws).mean() for p in mu])
+    got = m.log_odds(mu, covariances=cov)
+    np.testing.assert_allclose(got, mc, atol=0.02 * max(1.0, np.abs(mc).max()))
+    assert np.abs(got - m.log_odds(mu)).max() > 0.01  # the blur changes the answer
+    np.testing.assert_allclose(m.occupancy(mu, covariances=np.zeros((3, 2, 2))),
+                               m.occupancy(mu), atol=1e-9)
+    with pytest.raises(InputError):
+        m.occupancy(mu, covariances=np.ones((2, 2, 2)))

@@ -114,3 +114,29 @@ def test_adaptation_budget_presents_the_most_moved_keyframes_first():
     assert updater.adapt(budget=1100 / 2100) == 1
     assert np.allclose(updater._trained_at[order[len(fits)]], poses[order[len(fits)]])
     assert updater.adapt(budget=0) == 1  # no limit: the last one
+
+
+@pytest.mark.parametrize("kind, gaussian", [("sparse", False), ("nystroem_tiled", True)])
+def test_auto_distribution_uses_gaussian_inputs_only_with_closed_form_features(
+        kind, gaussian, monkeypatch):
+    """``[adaptation] distribution = "auto"`` (the default) presents Gaussian inputs where
+    the features have closed-form expected features (they paid there, at ≤ 2× the cost,
+    experiments/uncertainty.py) and points for the sparse lattice (they never paid)."""
+    from slam_hilbert.hilbert_map import HilbertMap
+
+    cfg = RunConfig()
+    cfg.features.kind = kind
+    cfg.adaptation.mode = "none"
+    assert cfg.adaptation.distribution == "auto"
+    backend = SlamSystem(cfg, make_map(cfg))
+    for i, rec in enumerate(read_log(DEMO)):
+        if i == 150:
+            break
+        backend.step(rec)
+    seen = []
+    featurize = HilbertMap.featurize
+    monkeypatch.setattr(HilbertMap, "featurize", lambda self, X, covariances=None, *a, **k: (
+        seen.append(covariances is not None), featurize(self, X, covariances, *a, **k))[1])
+    assert backend.mapper.adapt(passes=1, min_shift=-1.0) > 0
+    backend.mapper.sync()
+    assert any(seen) is gaussian

@@ -12,7 +12,14 @@ from pathlib import Path
 
 import pytest
 
-from slam_hilbert.evaluation import grid_auc, hilbert_auc, intel_quick_auc, simulated_split
+from slam_hilbert.evaluation import (
+    campus_quick_aucs,
+    grid_auc,
+    hilbert_auc,
+    intel_quick_auc,
+    noisy_input_aucs,
+    simulated_split,
+)
 
 BASELINES = json.loads((Path(__file__).parent / "auc_baselines.json").read_text())["cases"]
 
@@ -27,7 +34,7 @@ def sim():
     return simulated_split(seed=0)
 
 
-@pytest.mark.parametrize("kind", ["sparse", "fourier", "nystroem"])
+@pytest.mark.parametrize("kind", ["sparse", "fourier", "nystroem", "nystroem_tiled"])
 def test_hilbert_maps_on_the_simulated_world(sim, kind):
     auc = hilbert_auc(*sim, kind)
     assert passes(f"sim_{kind}", auc), f"{kind}: AUC {auc:.4f} below its baseline"
@@ -47,3 +54,22 @@ def test_a_broken_model_fails_the_guard(sim):
 def test_intel_quick(shared_data):
     auc = intel_quick_auc()
     assert auc is not None and passes("intel_quick_sparse", auc), auc
+
+
+@pytest.mark.realdata
+def test_campus_sparse_outdoor_setting_beats_every_count_grid(shared_data):
+    """75% of every scan removed: the learnt intercept (prior occupancy) keeps the map
+    ahead of the best sample-count grid by at least 0.01 AUC on the held-out beams."""
+    aucs = campus_quick_aucs()
+    assert aucs is not None
+    hilbert = aucs.pop("sparse_intercept")
+    assert passes("campus_quick_sparse_intercept", hilbert), hilbert
+    assert hilbert >= max(aucs.values()) + 0.01, (hilbert, aucs)
+
+
+def test_gaussian_inputs_pay_under_large_position_noise():
+    """σ = 0.4 m position noise, tiled Nyström: Gaussian inputs N(x, σ² I) beat the same
+    noisy points (the winning configuration of experiments/uncertainty.py)."""
+    aucs = noisy_input_aucs(sigma=0.4, seed=0)
+    assert passes("sim_noisy_0.4_nystroem_tiled_gaussian", aucs["gaussian"]), aucs
+    assert aucs["gaussian"] >= aucs["points"] + 0.005, aucs

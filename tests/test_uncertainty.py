@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
+import pytest
 
 from slam_hilbert.geometry import transform_points
 from slam_hilbert.scan import BeamSamples
@@ -41,3 +42,18 @@ def test_sensor_noise_is_radial_and_tangential():
     _, cov = sample_covariances(np.zeros(3), np.zeros((3, 3)), np.zeros(3), samples,
                                 range_sigma=0.02, bearing_sigma=0.01)
     np.testing.assert_allclose(cov[0], np.diag([0.02**2, (5 * 0.01) ** 2]), atol=1e-12)
+
+
+def test_rotated_rank_deficient_covariances_are_accepted_but_negative_ones_are_not():
+    """A zero pose covariance leaves only the radial range noise, R S Rᵀ of rank one,
+    whose zero variance rounds to ~-1e-21: a valid input. A real negative variance is not."""
+    from slam_hilbert.errors import InputError
+    from slam_hilbert.validation import as_covariances
+
+    a = 0.7
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    S = np.diag([1e-4, 0.0])
+    tiny = np.array([R @ S @ R.T, [[1e-4, 0.0], [0.0, -1e-21]]])
+    assert as_covariances(tiny, 2, 2).shape == (2, 2, 2)
+    with pytest.raises(InputError, match="negative variances"):
+        as_covariances(np.array([[[1e-4, 0.0], [0.0, -1e-6]]]), 1, 2)

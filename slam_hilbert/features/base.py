@@ -189,7 +189,7 @@ class Features(ParamsMixin, ABC):
                      for s in range(0, len(means), batch)]
             return stack_rows(parts, self.n_features_)
         if method == "exact" and self._has_exact_gaussian():
-            return self._transform_gaussian_exact(means, covs)
+            return self._transform_gaussian_exact(means, covs, allocate)
         factors = covariance_factors(covs)  # columns: principal axes scaled by their σ
         if method == "monte_carlo":
             rng = np.random.default_rng(random_state)
@@ -246,7 +246,9 @@ class Features(ParamsMixin, ABC):
     def _has_exact_gaussian(self) -> bool:
         return False
 
-    def _transform_gaussian_exact(self, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
+    def _transform_gaussian_exact(self, means: np.ndarray, covs: np.ndarray,
+                                  allocate: bool = False) -> np.ndarray:
+        """Closed-form expected features; ``allocate`` lets lazily allocated ones grow."""
         raise NotImplementedError
 
     # ---- persistence -------------------------------------------------------------------

@@ -84,7 +84,8 @@ class FourierFeatures(RBFFeatures):
         out *= np.float32(self.scale_)
         return out.astype(np.float64)
 
-    def _transform_gaussian_exact(self, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
+    def _transform_gaussian_exact(self, means: np.ndarray, covs: np.ndarray,
+                                  allocate: bool = False) -> np.ndarray:
         s = self.frequencies_
         damp = np.exp(-0.5 * np.einsum("im,nij,jm->nm", s, covs, s))
         return self.scale_ * damp * np.cos(means @ s + self.phases_)
@@ -167,7 +168,8 @@ class NystroemFeatures(RBFFeatures):
     def _from_linear_basis(self, B: np.ndarray) -> np.ndarray:
         return B @ self.projection_.T
 
-    def _transform_gaussian_exact(self, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
+    def _transform_gaussian_exact(self, means: np.ndarray, covs: np.ndarray,
+                                  allocate: bool = False) -> np.ndarray:
         d = self.dim_
         a = np.eye(d) + 2.0 * self.gamma * covs  # (N, D, D)
         ainv = np.linalg.inv(a)

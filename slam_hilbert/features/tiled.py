@@ -156,16 +156,20 @@ class TiledNystroemFeatures(Features):
         kvec = np.exp(-self.gamma * np.einsum("qmd,qmd->qm", diff, diff))
         return self._rows(rows, idx, kvec, len(X))
 
-    def _transform_gaussian_exact(self, means: np.ndarray, covs: np.ndarray) -> sp.csr_matrix:
-        return self._chunked(self._gaussian_chunk, len(means), means, covs)
+    def _transform_gaussian_exact(self, means: np.ndarray, covs: np.ndarray,
+                                  allocate: bool = False) -> sp.csr_matrix:
+        self._setup(means.shape[1])
+        return self._chunked(lambda m, c: self._gaussian_chunk(m, c, allocate), len(means),
+                             means, covs)
 
-    def _gaussian_chunk(self, means: np.ndarray, covs: np.ndarray) -> sp.csr_matrix:
+    def _gaussian_chunk(self, means: np.ndarray, covs: np.ndarray, allocate: bool
+                        ) -> sp.csr_matrix:
         # E[k(x, c)] for x ~ N(μ, Σ): |I + 2γΣ|^{-1/2} exp(−γ (μ − c)ᵀ (I + 2γΣ)⁻¹ (μ − c))
         a = np.eye(self.dim_) + 2.0 * self.gamma * covs
         ainv = np.linalg.inv(a)
         norm = 1.0 / np.sqrt(np.linalg.det(a))
         spread = 3.0 * np.sqrt(np.clip(np.linalg.eigvalsh(covs).max(axis=1), 0.0, None))
-        rows, idx, corner = self._pairs(means, allocate=False, widen=spread)
+        rows, idx, corner = self._pairs(means, allocate, widen=spread)
         diff = means[rows][:, None, :] - corner[:, None, :] - self.offsets_[None]
         quad = np.einsum("qmi,qij,qmj->qm", diff, ainv[rows], diff)
         kvec = norm[rows][:, None] * np.exp(-self.gamma * quad)
