@@ -1,6 +1,7 @@
 """Core benchmark on the Intel GMapping-corrected log (poses as given).
 
-Prints, in one run on the same data: one-pass training throughput per feature, query
+Prints, in one run on the same data: one-pass training throughput per feature (tiled
+Nyström over the whole log, beside the sparse map; dense kinds on a subset), query
 throughput, the sparse map's build time against the ray-cast count grid's (a ratio
 measured in this process), peak memory of the full sparse training, the online training
 rate of the SLAM path (keyframe-sized batches into a warm map, beside one call), the
@@ -56,6 +57,24 @@ def main() -> None:
                  "train_samples_per_s": n / t_sparse, "query_1000x1000_s": t_query,
                  "features": hm.features.n_features_})
 
+    # tiled Nyström: the whole log, one pass, as the sparse map (its rows are local too)
+    tiled = HilbertMap(make_features("nystroem_tiled"))
+    t_tiled = train_online(tiled, split)
+    t = time.perf_counter()
+    tiled.occupancy(grid_pts[::10])
+    t_q = time.perf_counter() - t
+    rows.append({"feature": "nystroem_tiled", "samples": n, "train_s": t_tiled,
+                 "train_samples_per_s": n / t_tiled, "query_1000x1000_s": t_q * 10,
+                 "features": tiled.features.n_features_})
+    # the smallest batches of removed_beams.py (90% of every scan removed): per-call cost
+    split90 = paper_split(posed, seed=0, removed_beams=0.9)
+    t_tiled90 = train_online(HilbertMap(make_features("nystroem_tiled")), split90)
+    t_sparse90 = train_online(HilbertMap(make_features("sparse")), split90)
+    rows.append({"feature": "nystroem_tiled, 90% removed", "samples": split90.n_train,
+                 "train_s": t_tiled90, "train_samples_per_s": split90.n_train / t_tiled90})
+    rows.append({"feature": "sparse, 90% removed", "samples": split90.n_train,
+                 "train_s": t_sparse90, "train_samples_per_s": split90.n_train / t_sparse90})
+
     _, t_grid = grid_counts(split, 0.1, raycast=True)
     _, t_grid_pts = grid_counts(split, 0.1, raycast=False)
 
@@ -89,6 +108,10 @@ def main() -> None:
     print(f"sparse training {n / t_sparse:,.0f} samples/s (target >= 1,000,000); "
           f"1000x1000 query {t_query:.2f} s (target <= 1 s)")
     print(f"peak RSS after the full sparse training: {rss_mb:.0f} MiB (target < 1024)")
+    print(f"tiled Nyström training {n / t_tiled:,.0f} samples/s (target >= 100,000), "
+          f"{t_tiled / t_sparse:.1f}x the sparse map's time; 90% of the beams removed "
+          f"({split90.n_train / len(split90.train):.0f} samples per call): "
+          f"{split90.n_train / t_tiled90:,.0f} samples/s")
     save_result("bench_core", {"rows": rows, "grid_raycast_s": t_grid,
                                "grid_samples_s": t_grid_pts, "sparse_over_grid": ratio,
                                "peak_rss_mib": rss_mb, "slam_path": slam_path,

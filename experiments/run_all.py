@@ -18,7 +18,7 @@ from common import result_paths, save_result, table
 
 HERE = Path(__file__).resolve().parent
 POOLED = {"removed_beams.py", "sgd_convergence.py", "gpom_synthetic.py", "sensitivity.py",
-          "noisy_inputs.py", "twin_rooms.py"}  # take --workers / --scheduler
+          "noisy_inputs.py", "twin_rooms.py", "uncertainty.py"}  # take --workers / --scheduler
 # (script, takes --quick); the order puts the benchmarks first, then the paper's sections
 SCRIPTS = [
     ("bench_core.py", False), ("bench_io.py", False), ("bench_replay.py", False),
@@ -27,7 +27,7 @@ SCRIPTS = [
     ("sgd_convergence.py", True), ("gpom_synthetic.py", True), ("sensitivity.py", True),
     ("noisy_inputs.py", True), ("table4_adaptation.py", True), ("compression.py", True),
     ("twin_rooms.py", True), ("odom_lag.py", False), ("bag_formats.py", False),
-    ("table5_3d.py", True),
+    ("table5_3d.py", True), ("uncertainty.py", True),
 ]
 
 

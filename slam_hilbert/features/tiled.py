@@ -24,7 +24,7 @@ import scipy.sparse as sp
 
 from ..errors import InputError
 from ..lattice import LatticeIndex
-from .base import Features, stack_rows
+from .base import FeatureRows, Features, stack_rows
 from .dense import rbf
 
 _CHUNK = 8192  # points per vectorised batch (bounds the (pairs, centres, D) temporaries)
@@ -89,8 +89,12 @@ class TiledNystroemFeatures(Features):
         return self._transform(as_points(X, self.dim_), allocate=True)
 
     def training_rows(self, X: np.ndarray):
+        """Rows of one scan as SGD reads them, without a SciPy matrix per call."""
         self._setup(X.shape[1])
-        return super().training_rows(X)
+        if len(X) > _CHUNK:
+            return super().training_rows(X)
+        indptr, cols, vals = self._csr_parts(*self._point_kernels(X, allocate=True), len(X))
+        return FeatureRows(indptr, cols, vals, self.n_features_)
 
     @property
     def n_features_(self) -> int:
@@ -125,16 +129,21 @@ class TiledNystroemFeatures(Features):
         keep = idx >= 0
         return rows[keep], idx[keep], (tiles[keep] * self.side_).astype(np.float64)
 
-    def _rows(self, rows: np.ndarray, idx: np.ndarray, kvec: np.ndarray, n: int
-              ) -> sp.csr_matrix:
-        """CSR rows from per-pair kernel vectors ``kvec`` ``(Q, m)``: each tile's block is
-        its whitened vector, at columns tile × r … tile × r + r − 1."""
+    def _csr_parts(self, rows: np.ndarray, idx: np.ndarray, kvec: np.ndarray, n: int
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(indptr, columns, values) from per-pair kernel vectors ``kvec`` ``(Q, m)``: each
+        tile's block is its whitened vector, at columns tile × r … tile × r + r − 1."""
         r = self.rank_
         vals = kvec @ self.projection_.T  # (Q, r)
         cols = (idx[:, None] * r + np.arange(r)).ravel()
         indptr = np.zeros(n + 1, np.int64)
         np.cumsum(np.bincount(rows, minlength=n) * r, out=indptr[1:])
-        return sp.csr_matrix((vals.ravel(), cols, indptr), shape=(n, self.n_features_))
+        return indptr, cols, vals.ravel()
+
+    def _rows(self, rows: np.ndarray, idx: np.ndarray, kvec: np.ndarray, n: int
+              ) -> sp.csr_matrix:
+        indptr, cols, vals = self._csr_parts(rows, idx, kvec, n)
+        return sp.csr_matrix((vals, cols, indptr), shape=(n, self.n_features_))
 
     def _chunked(self, fn, n: int, *arrays) -> sp.csr_matrix:
         parts = [fn(*(a[s : s + _CHUNK] for a in arrays)) for s in range(0, max(n, 1), _CHUNK)]
@@ -150,11 +159,14 @@ class TiledNystroemFeatures(Features):
         self._setup(X.shape[1])
         return self._chunked(lambda x: self._transform_chunk(x, allocate), len(X), X)
 
-    def _transform_chunk(self, X: np.ndarray, allocate: bool) -> sp.csr_matrix:
+    def _point_kernels(self, X: np.ndarray, allocate: bool):
+        """(row, tile index, kernel vector ``(Q, m)``) of every point–tile pair in reach."""
         rows, idx, corner = self._pairs(X, allocate)
         diff = X[rows][:, None, :] - corner[:, None, :] - self.offsets_[None]  # (Q, m, D)
-        kvec = np.exp(-self.gamma * np.einsum("qmd,qmd->qm", diff, diff))
-        return self._rows(rows, idx, kvec, len(X))
+        return rows, idx, np.exp(-self.gamma * np.einsum("qmd,qmd->qm", diff, diff))
+
+    def _transform_chunk(self, X: np.ndarray, allocate: bool) -> sp.csr_matrix:
+        return self._rows(*self._point_kernels(X, allocate), len(X))
 
     def _transform_gaussian_exact(self, means: np.ndarray, covs: np.ndarray,
                                   allocate: bool = False) -> sp.csr_matrix:
@@ -175,13 +187,28 @@ class TiledNystroemFeatures(Features):
         kvec = norm[rows][:, None] * np.exp(-self.gamma * quad)
         return self._rows(rows, idx, kvec, len(means))
 
-    def gradient_dot(self, X: np.ndarray, w: np.ndarray) -> np.ndarray:
-        X = self._check(X)
-        rows, idx, corner = self._pairs(X, allocate=False)
+    def _centre_weights(self, w: np.ndarray) -> np.ndarray:
+        """Weights on each tile's kernel functions ``(tiles, m)``: Φ(x)ᵀw = Σ_t k_t(x)ᵀu_t
+        with u_t = Pᵀ w_t, so queries skip the per-point projection."""
         r = self.rank_
         wt = np.zeros(self.tiles_.n_cells * r)
         wt[: min(len(w), len(wt))] = w[: len(wt)]
-        u = wt.reshape(-1, r)[idx] @ self.projection_  # weights on each pair's centres (Q, m)
+        return wt.reshape(-1, r) @ self.projection_
+
+    def dot(self, X: np.ndarray, w: np.ndarray) -> np.ndarray:
+        self._setup(X.shape[1])
+        u = self._centre_weights(w)
+        out = np.empty(len(X))
+        for s in range(0, len(X), _CHUNK):
+            rows, idx, kvec = self._point_kernels(X[s : s + _CHUNK], allocate=False)
+            out[s : s + _CHUNK] = np.bincount(rows, np.einsum("qm,qm->q", kvec, u[idx]),
+                                              minlength=len(X[s : s + _CHUNK]))
+        return out
+
+    def gradient_dot(self, X: np.ndarray, w: np.ndarray) -> np.ndarray:
+        X = self._check(X)
+        rows, idx, corner = self._pairs(X, allocate=False)
+        u = self._centre_weights(w)[idx]  # weights on each pair's centres (Q, m)
         diff = X[rows][:, None, :] - corner[:, None, :] - self.offsets_[None]
         ku = np.exp(-self.gamma * np.einsum("qmd,qmd->qm", diff, diff)) * u
         terms = -2.0 * self.gamma * np.einsum("qm,qmd->qd", ku, diff)

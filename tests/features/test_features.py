@@ -234,6 +234,10 @@ def test_tiled_nystroem_is_exact_on_a_tiles_centres_and_local():
     assert np.abs(_dense(f.transform(far))[0, cols]).max() == 0.0
     near = np.array([[f.side_ + 0.5 * f.reach * f.length_scale, 0.5 * f.side_]])
     assert np.abs(_dense(f.transform(near))[0, cols]).max() > 0.0
+    # queries through the centre weights equal the feature rows times the weights
+    w = np.random.default_rng(0).normal(size=f.n_features_)
+    q = np.random.default_rng(1).uniform(-1.0, 3.0, (300, 2))
+    np.testing.assert_allclose(f.dot(q, w), f.transform(q) @ w, atol=1e-10)
     # tiles are allocated where data lands, nowhere else
     assert f.tiles_.n_cells == f.tiles_.n_blocks * f.block**2
     assert np.all(np.isfinite(phi))
