@@ -120,12 +120,12 @@ def _plot_maps(split, maps: dict, aucs: dict, path) -> None:
     y = np.concatenate([y for _, y in split.train])
     cx, cy = np.median(X[y == 1], axis=0)
     bounds = (cx - 40.0, cx + 40.0, cy - 25.0, cy + 25.0)
-    with figure(path, 1, len(maps), figsize=(5.2 * len(maps), 3.6), dpi=100) as (_f, axes):
+    with figure(path, 1, len(maps), figsize=(5.2 * len(maps), 4.0), dpi=100) as (_f, axes):
         for ax, (label, occupancy) in zip(axes, maps.items(), strict=True):
             prob = rasterize(occupancy, bounds, 0.1).prob
             ax.imshow(prob, origin="lower", extent=bounds, cmap="RdBu_r", vmin=0, vmax=1,
                       interpolation="nearest")
-            ax.set_title(f"{label}\nAUC {aucs[label]:.4f}", fontsize=9)
+            ax.set_title(f"{label}: AUC {aucs[label]:.4f}", fontsize=9)
             ax.set_xticks([])
             ax.set_yticks([])
 

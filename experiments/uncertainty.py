@@ -6,7 +6,8 @@ Four regimes, each scored against independent truth:
   closure: samples at the drifted poses; Gaussian inputs from the odometry marginals
   propagated along the lap (J Σ Jᵀ + range noise); AUC against the true world.
 * ``noisy``   the paper's section 5.5: office world at true poses, every sample moved by
-  N(0, σ² I), σ = 0.2 m (``noisy_0.4``: 0.4 m); Gaussian inputs N(x, σ² I); also
+  N(0, σ² I), σ = 0.2 m (``noisy_0.4``: 0.4 m; ``noisy_0.4_sparse``: 0.4 m and a scan
+  every 2 s instead of 0.5 s, a sparse survey); Gaussian inputs N(x, σ² I); also
   predictive queries with the same σ.
 * ``thin``    a hall of 0.1 m posts, table legs and door frames; every scan's pose
   perturbed by a known N(0, Σ_pose); AUC on test points within 0.6 m of a thin structure.
@@ -21,13 +22,14 @@ wider than ``--max-sigma`` are presented as points, as adaptation does. Per regi
 mean and spread over seeds, training seconds (features + SGD), the paired difference to
 point inputs with its 95% t-interval, and the cost ratio.
 
-    python experiments/uncertainty.py [--seeds 5] [--regimes drift noisy thin outdoor]
+    python experiments/uncertainty.py [--seeds 5] [--regimes drift noisy ...] [--update]
                                       [--quick] [--workers N]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
 
 import numpy as np
@@ -45,7 +47,7 @@ from slam_hilbert.sim import SimConfig, World, campus_world, laser_ranges, offic
 from slam_hilbert.sim import _box as box
 from slam_hilbert.uncertainty import sample_covariances
 
-REGIMES = ("drift", "noisy", "noisy_0.4", "thin", "outdoor")
+REGIMES = ("drift", "noisy", "noisy_0.4", "noisy_0.4_sparse", "thin", "outdoor")
 KINDS = {"nystroem_tiled": lambda: TiledNystroemFeatures(), "sparse": lambda: SparseFeatures()}
 MOUNT = np.array([0.1, 0.0, 0.0])
 
@@ -131,11 +133,11 @@ def drift_data(seed: int, quick: bool):
     return parts, test, (0.0, 60.0, 0.0, 40.0)
 
 
-def noisy_data(seed: int, quick: bool, sigma: float = 0.2):
+def noisy_data(seed: int, quick: bool, sigma: float = 0.2, every: float = 0.5):
     rng = np.random.default_rng(seed)
     world = office_world()
     cfg = SimConfig()
-    times = np.arange(0.0, 180.0, 1.0 if quick else 0.5)
+    times = np.arange(0.0, 180.0, 2.0 * every if quick else every)
     truth = route_poses(world, cfg, times)
     parts = []
     for p in truth:
@@ -187,6 +189,7 @@ def outdoor_data(seed: int, quick: bool, bearing_sigma: float = 0.005):
 
 DATA = {"drift": drift_data, "noisy": noisy_data,
         "noisy_0.4": lambda seed, quick: noisy_data(seed, quick, sigma=0.4),
+        "noisy_0.4_sparse": lambda seed, quick: noisy_data(seed, quick, sigma=0.4, every=2.0),
         "thin": thin_data, "outdoor": outdoor_data}
 
 
@@ -278,6 +281,8 @@ def main() -> None:
     add_pool_args(ap)
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--regimes", nargs="+", default=list(REGIMES), choices=REGIMES)
+    ap.add_argument("--update", action="store_true",
+                    help="keep the other regimes' rows of the saved results (rerun a few)")
     ap.add_argument("--max-sigma", type=float, default=0.5,
                     help="m: wider Gaussian inputs are presented as points")
     args = ap.parse_args()
@@ -289,17 +294,22 @@ def main() -> None:
     if not rows:
         raise SystemExit("no regime could run")
     drawn = [r for r in rows if "raster" in r]
+    paths = result_paths("uncertainty", args.quick)
+    if args.update and paths.json.exists():
+        kept = json.loads(paths.json.read_text())["rows"]
+        rows = [r for r in kept if r["regime"] not in args.regimes] + rows
     summary = summarise(rows)
     print(table(summary, ["regime", "kind", "method", "seeds", "auc_mean", "auc_sd",
                           "diff_mean", "diff_ci_low", "diff_ci_high", "train_s",
                           "cost_ratio"]))
     print(f"total {wall:.0f} s with {args.workers} workers")
-    paths = result_paths("uncertainty", args.quick)
-    save_result(paths.name, {"seeds": len(seeds), "max_sigma": args.max_sigma,
+    save_result(paths.name, {"seeds_this_run": len(seeds), "max_sigma": args.max_sigma,
                              "wall_s": wall, "summary": summary,
                              "rows": [{k: v for k, v in r.items() if k not in ("raster", "bounds")}
                                       for r in rows]})
-    gains = [s for s in summary if s["method"] != "points"]
+    drawn_keys = {(r["regime"], r["kind"]) for r in drawn}
+    gains = [s for s in summary if s["method"] != "points"
+             and (s["regime"], s["kind"]) in drawn_keys]
     if gains and drawn:
         top = max(gains, key=lambda s: s["diff_mean"])
         _plot(drawn, top, paths.png)
