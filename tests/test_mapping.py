@@ -63,6 +63,7 @@ def test_marginals_wider_than_max_sigma_are_presented_as_points(tmp_path):
     assert wide_inputs(np.stack([wide, narrow, np.diag([0.29**2, 0.0])]), 0.3).tolist() == [
         True, False, False]
     cfg = RunConfig()
+    cfg.adaptation.distribution = True  # Gaussian inputs asked for ("auto" = points here)
     cfg.adaptation.max_sigma = 1e-4  # every input is wider: all presented as points
     cfg.adaptation.min_shift = 0.002  # the demo's closures move keyframes by millimetres
     m = run_replay(DEMO, tmp_path / "run", cfg)
