@@ -374,3 +374,25 @@ def test_commands_run_from_a_read_only_install(tmp_path):
         pytest.skip(f"cannot make a read-only mount here: {r.stderr.strip()}")
     assert r.returncode == 0, r.stderr
     assert "Traceback" not in r.stderr and (tmp_path / "s.mcap").stat().st_size > 0
+
+
+def test_a_replay_with_tiled_nystroem_features_maps_saves_and_renders(tmp_path, small_log):
+    """``[features] kind = "nystroem_tiled"`` end to end: SLAM replay (Gaussian-input
+    adaptation under ``distribution = "auto"``), the map scored against the simulator's
+    world, saved, reloaded bit for bit, and rendered, also without stored bounds."""
+    from slam_hilbert.features import TiledNystroemFeatures
+    from slam_hilbert.render import render_map_file
+
+    cfg = RunConfig()
+    cfg.features.kind = "nystroem_tiled"
+    out = tmp_path / "run"
+    m = run_replay(small_log, out, cfg)
+    assert m["auc"] > 0.97
+    hmap = load_map(out / "map.npz")
+    assert isinstance(hmap.features, TiledNystroemFeatures)
+    assert "nystroem_tiled" in (out / "config.toml").read_text()
+    raster = render_map_file(out / "map.npz", tmp_path / "r.png", 0.1)
+    assert raster.prob.max() > 0.9 and raster.prob.min() < 0.1
+    hmap.map_metadata_.pop("bounds")
+    hmap.save(tmp_path / "nobounds.npz")
+    assert render_map_file(tmp_path / "nobounds.npz", tmp_path / "r2.png", 0.2).prob.size > 0

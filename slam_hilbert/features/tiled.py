@@ -217,9 +217,15 @@ class TiledNystroemFeatures(Features):
             out[:, d] = np.bincount(rows, weights=terms[:, d], minlength=len(X))
         return out
 
+    def tile_centres(self, tiles: np.ndarray) -> np.ndarray:
+        """Positions (metres) of the kernel centres of tiles ``tiles``: ``(K, m, D)``."""
+        return self.tiles_.cell_coords(tiles)[:, None, :] * self.side_ + self.offsets_[None]
+
     def center_positions(self, indices: np.ndarray) -> np.ndarray:
-        """Positions (metres) of the centres of tiles ``indices`` ``(K, m, D)``."""
-        return self.tiles_.cell_coords(indices)[:, None, :] * self.side_ + self.offsets_[None]
+        """Positions (metres) of features ``indices`` ``(K, D)``: the middle of each one's
+        tile (a whitened feature mixes all of its tile's centres)."""
+        tiles = np.asarray(indices, dtype=np.int64) // self.rank_
+        return (self.tiles_.cell_coords(tiles) + 0.5) * self.side_
 
     # ---- persistence -----------------------------------------------------------------------
     def state(self) -> dict[str, Any]:

@@ -224,7 +224,7 @@ def test_tiled_nystroem_is_exact_on_a_tiles_centres_and_local():
     r = f.rank_
     tile = f.tiles_.lookup(np.zeros((1, 2), np.int64))  # the tile whose corner is the origin
     cols = slice(int(tile[0]) * r, int(tile[0]) * r + r)
-    centres = f.center_positions(tile)[0]
+    centres = f.tile_centres(tile)[0]
     phi = _dense(f.transform(centres))
     block = phi[:, cols]  # that tile's whitened kernel vectors
     np.testing.assert_allclose(block @ block.T, rbf(centres, centres, 8.0), atol=1e-8)
@@ -238,6 +238,9 @@ def test_tiled_nystroem_is_exact_on_a_tiles_centres_and_local():
     w = np.random.default_rng(0).normal(size=f.n_features_)
     q = np.random.default_rng(1).uniform(-1.0, 3.0, (300, 2))
     np.testing.assert_allclose(f.dot(q, w), f.transform(q) @ w, atol=1e-10)
+    # a feature's position is the middle of its tile
+    np.testing.assert_allclose(f.center_positions(np.array([cols.start, cols.stop - 1])),
+                               np.full((2, 2), 0.5 * f.side_))
     # tiles are allocated where data lands, nowhere else
     assert f.tiles_.n_cells == f.tiles_.n_blocks * f.block**2
     assert np.all(np.isfinite(phi))
