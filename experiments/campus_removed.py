@@ -49,10 +49,7 @@ def beta_prior_occupancy(grid, prior: float, strength: float = 1.0):
     """Count-grid occupancy (h + s·p) / (h + m + s) with prior occupancy p: unseen cells
     answer p and cells with few observations lean towards it (ties among h = 0 broken)."""
     def occupancy(X: np.ndarray) -> np.ndarray:
-        idx = grid.lattice_.lookup(grid._cells(X))
-        seen = idx >= 0
-        h = np.where(seen, grid.hits_[np.maximum(idx, 0)], 0.0)
-        m = np.where(seen, grid.misses_[np.maximum(idx, 0)], 0.0)
+        h, m = grid.counts_at(X)
         return (h + strength * prior) / (h + m + strength)
     return occupancy
 

@@ -38,14 +38,14 @@ from scipy import stats
 
 from slam_hilbert import HilbertMap, SparseFeatures, TiledNystroemFeatures
 from slam_hilbert.evaluation import data_root, load_carmen_posed, paper_split
-from slam_hilbert.geometry import compose, transform_points
+from slam_hilbert.geometry import between, compose, inverse, transform_points
 from slam_hilbert.mapping import wide_inputs
 from slam_hilbert.metrics import roc_auc
 from slam_hilbert.render import rasterize
-from slam_hilbert.scan import LaserScan, SamplingConfig, sample_beams
+from slam_hilbert.scan import BeamSamples, LaserScan, SamplingConfig, sample_beams
 from slam_hilbert.sim import SimConfig, World, campus_world, laser_ranges, office_world, route_poses
 from slam_hilbert.sim import _box as box
-from slam_hilbert.uncertainty import sample_covariances
+from slam_hilbert.uncertainty import sample_covariances, sensor_covariances
 
 REGIMES = ("drift", "noisy", "noisy_0.4", "noisy_0.4_sparse", "thin", "outdoor")
 KINDS = {"nystroem_tiled": lambda: TiledNystroemFeatures(), "sparse": lambda: SparseFeatures()}
@@ -94,8 +94,7 @@ def _true_test_points(world: World, poses: np.ndarray, cfg: SimConfig, rng,
 
 def _adjoint_inverse(u: np.ndarray) -> np.ndarray:
     """SE(2) adjoint of u⁻¹ (body-frame perturbations carried through one increment u)."""
-    c, s = np.cos(u[2]), np.sin(u[2])
-    inv = np.array([-(c * u[0] + s * u[1]), s * u[0] - c * u[1], -u[2]])
+    inv = inverse(u)
     ci, si = np.cos(inv[2]), np.sin(inv[2])
     return np.array([[ci, -si, inv[1]], [si, ci, -inv[0]], [0.0, 0.0, 1.0]])
 
@@ -114,11 +113,7 @@ def drift_data(seed: int, quick: bool):
     parts = []
     for k in range(len(truth)):
         if k:
-            prev = truth[k - 1]
-            c, s = np.cos(prev[2]), np.sin(prev[2])
-            dx, dy = truth[k, :2] - prev[:2]
-            local = np.array([c * dx + s * dy, -s * dx + c * dy,
-                              np.angle(np.exp(1j * (truth[k, 2] - prev[2])))])
+            local = between(truth[k - 1], truth[k])
             dist = np.hypot(local[0], local[1])
             sd = np.array([trans * dist, 0.5 * trans * dist,
                            rot * abs(local[2]) + rot_per_m * dist])
@@ -175,13 +170,10 @@ def outdoor_data(seed: int, quick: bool, bearing_sigma: float = 0.005):
     split = paper_split(posed, seed=seed, removed_beams=0.75)
     parts = []
     for (X, y), p in zip(split.train, split.train_scans, strict=True):
-        d = X - p.sensor_pose[:2]
-        r = np.linalg.norm(d, axis=1)
-        u = d / np.maximum(r, 1e-9)[:, None]
-        v = np.column_stack([-u[:, 1], u[:, 0]])
-        covs = (0.02**2 * u[:, :, None] * u[:, None, :]
-                + ((r * bearing_sigma) ** 2)[:, None, None] * v[:, :, None] * v[:, None, :])
-        parts.append((X, covs, y))
+        d = X - p.sensor_pose[:2]  # range and map-frame bearing: covariances in the map frame
+        polar = BeamSamples(np.linalg.norm(d, axis=1), np.arctan2(d[:, 1], d[:, 0]), y,
+                            np.arange(len(y)))
+        parts.append((X, sensor_covariances(polar, 0.02, bearing_sigma), y))
     X = np.vstack([x for x, _ in split.train])
     cx, cy = np.median(X, axis=0)
     return parts, (split.test_X, split.test_y), (cx - 30.0, cx + 30.0, cy - 20.0, cy + 20.0)
@@ -194,9 +186,9 @@ DATA = {"drift": drift_data, "noisy": noisy_data,
 
 
 # ---- maps ------------------------------------------------------------------------------------
-def train(kind: str, parts, gaussian: bool, max_sigma: float, intercept: bool):
+def train(features, parts, gaussian: bool, max_sigma: float, intercept: bool):
     """One pass, one scan per call; returns the map and the seconds spent (features + SGD)."""
-    m = HilbertMap(KINDS[kind](), fit_intercept=intercept)
+    m = HilbertMap(features, fit_intercept=intercept)
     t = time.perf_counter()
     for X, C, y in parts:
         if not gaussian:
@@ -219,7 +211,7 @@ def job(regime: str, seed: int, quick: bool, max_sigma: float, draw: bool) -> li
     rows = []
     for kind in KINDS:
         for gaussian in (False, True):
-            m, t_train = train(kind, parts, gaussian, max_sigma, intercept)
+            m, t_train = train(KINDS[kind](), parts, gaussian, max_sigma, intercept)
             method = "gaussian" if gaussian else "points"
             row = {"regime": regime, "kind": kind, "method": method, "seed": seed,
                    "auc": roc_auc(yt, m.occupancy(Pt)), "train_s": t_train,
@@ -240,13 +232,10 @@ def job(regime: str, seed: int, quick: bool, max_sigma: float, draw: bool) -> li
             sigma2 = parts[0][1][0, 0, 0]
             gamma = TiledNystroemFeatures().gamma
             wide = TiledNystroemFeatures(gamma=gamma / (1.0 + 2.0 * gamma * sigma2))
-            m = HilbertMap(wide, fit_intercept=intercept)
-            t = time.perf_counter()
-            for X, _, y in parts:
-                m.partial_fit(X, y)
+            m, t_train = train(wide, parts, False, max_sigma, intercept)
             rows.append({"regime": regime, "kind": kind, "method": "points, matched kernel",
                          "seed": seed, "auc": roc_auc(yt, m.occupancy(Pt)),
-                         "train_s": time.perf_counter() - t})
+                         "train_s": t_train})
     return rows
 
 

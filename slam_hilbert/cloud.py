@@ -16,7 +16,7 @@ import numpy as np
 
 from .errors import InputError
 from .geometry3d import apply
-from .scan import free_along_rays
+from .scan import SamplingConfig, free_along_rays
 
 
 @dataclass
@@ -32,19 +32,17 @@ class CloudRecord:
 
 
 @dataclass(frozen=True)
-class CloudSamplingConfig:
-    """How samples are drawn from 3D rays (metres; ``voxel`` 0 keeps every return)."""
+class CloudSamplingConfig(SamplingConfig):
+    """How samples are drawn from 3D rays: the beam rules of ``SamplingConfig`` plus the
+    sensor's range limits and voxel down-sampling (metres; ``voxel`` 0 keeps every return)."""
 
-    free_per_metre: float = 1.0
-    hit_margin: float = 0.1
-    no_return_length: float = 2.0
     max_range: float = 100.0
     min_range: float = 0.05
     voxel: float = 0.0
 
     def __post_init__(self) -> None:
-        if min(self.free_per_metre, self.hit_margin, self.no_return_length, self.min_range,
-               self.voxel) < 0 or not self.max_range > self.min_range:
+        super().__post_init__()
+        if min(self.min_range, self.voxel) < 0 or not self.max_range > self.min_range:
             raise InputError("sampling lengths must be non-negative and max_range > min_range")
 
 

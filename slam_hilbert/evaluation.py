@@ -301,10 +301,9 @@ def noisy_input_aucs(sigma: float = 0.4, seed: int = 0) -> dict[str, float]:
     rng = np.random.default_rng(seed + 100)
     noisy = [(x + rng.normal(0.0, sigma, x.shape), y) for x, y in train]
     out = {}
-    for name in ("points", "gaussian"):
+    for name, cov in (("points", None), ("gaussian", np.eye(2) * sigma**2)):
         m = HilbertMap(TiledNystroemFeatures())
         for x, y in noisy:
-            cov = np.eye(2) * sigma**2 if name == "gaussian" else None
             m.partial_fit(x, y, covariances=cov)
         out[name] = roc_auc(yt, m.occupancy(Xt))
     return out

@@ -95,15 +95,18 @@ class OccupancyGrid:
         np.add.at(self.misses_, idx, 1.0 - y)
         return self
 
-    def occupancy(self, X: np.ndarray) -> np.ndarray:
-        """Probability of occupied for each query point ``(N,)``; 0.5 where unobserved."""
+    def counts_at(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(hits, misses) of the cell of each query point ``(N,)``; 0 where unobserved."""
         if self.lattice_.n_cells == 0:
             raise NotFittedError("OccupancyGrid has no data; integrate a scan first")
-        X = as_points(X, 2)
-        idx = self.lattice_.lookup(self._cells(X))
+        idx = self.lattice_.lookup(self._cells(as_points(X, 2)))
         seen = idx >= 0
-        h = np.where(seen, self.hits_[np.maximum(idx, 0)], 0.0)
-        m = np.where(seen, self.misses_[np.maximum(idx, 0)], 0.0)
+        return (np.where(seen, self.hits_[np.maximum(idx, 0)], 0.0),
+                np.where(seen, self.misses_[np.maximum(idx, 0)], 0.0))
+
+    def occupancy(self, X: np.ndarray) -> np.ndarray:
+        """Probability of occupied for each query point ``(N,)``; 0.5 where unobserved."""
+        h, m = self.counts_at(X)
         if self.model == "counts":
             tot = h + m
             return np.where(tot > 0, h / np.where(tot > 0, tot, 1.0), 0.5)

@@ -378,7 +378,8 @@ class HilbertMap(ParamsMixin):
             phi = self.features.transform_gaussian(X[s : s + step], covariances[s : s + step],
                                                    method=gaussian_method,
                                                    random_state=self._feature_rng())
-            out[s : s + step] = np.asarray(phi[:, : len(w)] @ w[: phi.shape[1]]).ravel()
+            n = min(phi.shape[1], len(w))  # weights past either end count as zero
+            out[s : s + step] = np.asarray(phi[:, :n] @ w[:n]).ravel()
         return out + self.intercept_
 
     def _batch_rows(self) -> int:

@@ -182,7 +182,7 @@ class MapUpdater:
         min_shift = c.min_shift if min_shift is None else min_shift
         distribution = c.distribution if distribution is None else distribution
         if distribution == "auto":  # where they pay: closed-form expected features
-            distribution = self._hmap.features._has_exact_gaussian()
+            distribution = self._hmap.features.has_exact_gaussian()
         budget = c.budget if budget is None else budget
         if not self.keyframes or not self._fitted:
             return 0

@@ -161,12 +161,8 @@ def render_map_file(map_path: str | Path, out: str | Path, resolution: float,
         b = (pos[:, 0].min(), pos[:, 0].max(), pos[:, 1].min(), pos[:, 1].max())
     b = tuple(float(v) for v in b)
     check_image_size(b, resolution)
-    if position_sigma > 0:
-        cov = np.eye(2) * position_sigma**2
-        raster = rasterize(lambda X: hmap.occupancy(X, covariances=cov), b, resolution)
-        title = f"Hilbert map at {resolution} m, position σ {position_sigma} m"
-    else:
-        raster = rasterize(hmap.occupancy, b, resolution)
-        title = f"Hilbert map at {resolution} m"
-    save_png(raster, out, title)
+    cov = np.eye(2) * position_sigma**2 if position_sigma > 0 else None
+    raster = rasterize(lambda X: hmap.occupancy(X, covariances=cov), b, resolution)
+    save_png(raster, out, f"Hilbert map at {resolution} m" + (
+        f", position σ {position_sigma} m" if cov is not None else ""))
     return raster

@@ -188,7 +188,7 @@ class Features(ParamsMixin, ABC):
                                              allocate)
                      for s in range(0, len(means), batch)]
             return stack_rows(parts, self.n_features_)
-        if method == "exact" and self._has_exact_gaussian():
+        if method == "exact" and self.has_exact_gaussian():
             return self._transform_gaussian_exact(means, covs, allocate)
         factors = covariance_factors(covs)  # columns: principal axes scaled by their σ
         if method == "monte_carlo":
@@ -243,7 +243,8 @@ class Features(ParamsMixin, ABC):
     def _from_linear_basis(self, B: np.ndarray) -> np.ndarray:
         return B
 
-    def _has_exact_gaussian(self) -> bool:
+    def has_exact_gaussian(self) -> bool:
+        """Whether expected features of Gaussian inputs have a closed form here."""
         return False
 
     def _transform_gaussian_exact(self, means: np.ndarray, covs: np.ndarray,

@@ -31,7 +31,7 @@ class RBFFeatures(Features):
         self.gamma = float(gamma)
         self.random_state = random_state
 
-    def _has_exact_gaussian(self) -> bool:
+    def has_exact_gaussian(self) -> bool:
         return True
 
     def _kernel_scale(self) -> float:

@@ -24,6 +24,7 @@ import scipy.sparse as sp
 
 from ..errors import InputError
 from ..lattice import LatticeIndex
+from ..validation import as_points
 from .base import FeatureRows, Features, stack_rows
 from .dense import rbf
 
@@ -82,8 +83,6 @@ class TiledNystroemFeatures(Features):
             self.tiles_ = LatticeIndex(dim, self.block)
 
     def transform_fit(self, X: np.ndarray) -> sp.csr_matrix:
-        from ..validation import as_points
-
         X = as_points(X)
         self._setup(X.shape[1])
         return self._transform(as_points(X, self.dim_), allocate=True)
@@ -110,7 +109,7 @@ class TiledNystroemFeatures(Features):
     def _kernel_scale(self) -> float:
         return float(np.sqrt(2.0 * self.gamma))
 
-    def _has_exact_gaussian(self) -> bool:
+    def has_exact_gaussian(self) -> bool:
         return True
 
     # ---- neighbour tiles -------------------------------------------------------------------
@@ -147,12 +146,8 @@ class TiledNystroemFeatures(Features):
 
     def _chunked(self, fn, n: int, *arrays) -> sp.csr_matrix:
         parts = [fn(*(a[s : s + _CHUNK] for a in arrays)) for s in range(0, max(n, 1), _CHUNK)]
-        if len(parts) == 1:
-            return parts[0]
-        width = self.n_features_  # may have grown while later chunks allocated tiles
-        return stack_rows([p if p.shape[1] == width else
-                           sp.csr_matrix((p.data, p.indices, p.indptr), shape=(p.shape[0], width))
-                           for p in parts], width)
+        # later chunks may have allocated tiles: stack at the final width
+        return parts[0] if len(parts) == 1 else stack_rows(parts, self.n_features_)
 
     # ---- features --------------------------------------------------------------------------
     def _transform(self, X: np.ndarray, allocate: bool) -> sp.csr_matrix:
