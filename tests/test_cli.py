@@ -88,14 +88,20 @@ def test_demo_runs_from_a_plain_install_in_any_folder(tmp_path):
     """``pip install .`` (not editable) into a fresh environment, then ``slam-hilbert
     demo`` from an unrelated folder: the demo log comes from the installed package."""
     import os
+    import site
     from pathlib import Path
 
     root = Path(__file__).resolve().parent.parent
     venv = tmp_path / "venv"
-    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)],
-                   check=True)
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
     py = venv / "bin" / "python"
-    # the dependencies come from the outer environment; the package is built and installed
+    # The dependencies come from the environment running the tests (a venv or not): a
+    # .pth file puts its site-packages after the new environment's own, so the package
+    # built below is the one imported.
+    inner = subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()"
+                            "['purelib'])"], capture_output=True, text=True, check=True)
+    outer = [p for p in site.getsitepackages() if Path(p).is_dir()]
+    (Path(inner.stdout.strip()) / "outer_environment.pth").write_text("\n".join(outer) + "\n")
     r = subprocess.run([str(py), "-m", "pip", "install", "--quiet", "--no-deps", str(root)],
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr

@@ -47,8 +47,24 @@ def test_odometry_drifts_from_the_ground_truth():
     assert np.all(np.diff(idx.ground_truth_times) > 0)
 
 
-def test_demo_log_is_regenerated_bit_for_bit_from_its_seed(tmp_path):
+def test_demo_log_is_regenerated_from_its_seed(tmp_path):
+    """The seed fixes every random draw; the arithmetic after it (numpy's sin, cos and exp)
+    may differ in the last digit between CPUs, so the values are compared within 1e-9,
+    and the structure (topics, stamps, counts, the world) exactly."""
     out = tmp_path / "demo.mcap"
     simulate(out, SimConfig(seed=0))
-    assert out.read_bytes() == DEMO.read_bytes()
     assert DEMO.stat().st_size < 2 * 1024 * 1024
+    a, b = index_log(out), index_log(DEMO)
+    assert read_world(a) == read_world(b)
+    for name in ("odom_times", "ground_truth_times"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    for name in ("odom_poses", "ground_truth_poses", "mount"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=0, atol=1e-9)
+    scans_a, scans_b = list(read_log(out, index=a)), list(read_log(DEMO, index=b))
+    assert len(scans_a) == len(scans_b) == 1800
+    for ra, rb in zip(scans_a, scans_b, strict=True):
+        assert ra.scan.stamp == rb.scan.stamp
+        np.testing.assert_array_equal(np.isfinite(ra.scan.ranges), np.isfinite(rb.scan.ranges))
+        ok = np.isfinite(ra.scan.ranges)
+        np.testing.assert_allclose(ra.scan.ranges[ok], rb.scan.ranges[ok], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(ra.odom_pose, rb.odom_pose, rtol=0, atol=1e-9)
