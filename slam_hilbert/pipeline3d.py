@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from .cloud import CloudRecord, CloudSamplingConfig, ray_samples
-from .errors import SlamHilbertError
+from .errors import InputError, SlamHilbertError
 from .io.cloud_log import (
     BASE_FRAME,
     WORLD3D_ATTACHMENT,
@@ -97,10 +97,6 @@ class CloudReplayPipeline(ReplayPipeline):
                 if self.stopped_by:
                     break
             self._train(pending)
-            if self.stats.scans == 0:
-                counts = ", ".join(f"{n} {why}" for why, n in sorted(self.stats.skipped.items()))
-                self.failure = SlamHilbertError(f"{self.log_path}: no usable cloud (skipped: "
-                                                f"{counts or 'none'})")
         except SlamHilbertError as exc:
             log.error("replay stopped early: %s; writing what was computed", exc)
             self.stats.skipped[Skip.STOPPED_EARLY] += 1
@@ -109,6 +105,15 @@ class CloudReplayPipeline(ReplayPipeline):
             self.stats.skipped[Skip.STOPPED_EARLY] += 1
         if self.point_counts["too_close"]:
             self.stats.skipped[Skip.CLOSE_POINTS] += self.point_counts["too_close"]
+        if self.failure is None and not self.stopped_by and self.n_samples == 0:
+            self.failure = self._nothing_to_map()
+
+    def _nothing_to_map(self) -> InputError:
+        """The error for a log none of whose clouds gave a training sample."""
+        counts = ", ".join(f"{n} {why}" for why, n in sorted(self.stats.skipped.items()))
+        what = "cloud" if self.stats.scans == 0 else "point (every point was dropped)"
+        return InputError(f"{self.log_path}: no usable {what} in {self.stats.scans} clouds "
+                          f"placed (skipped: {counts or 'none'})")
 
     def _train(self, pending: list[tuple[np.ndarray, np.ndarray]]) -> None:
         if not pending:

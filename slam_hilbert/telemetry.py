@@ -78,6 +78,7 @@ class Skip:
     REVERSING_ODOMETRY = "odometry_forward_while_reversing"  # a repair, not a skip
     NONFINITE_POINTS = "nonfinite_cloud_points"  # points of clouds, not whole clouds
     NO_TRANSFORM = "no_transform_to_fixed_frame_at_stamp"
+    TRANSFORM_CYCLE = "transform_tree_cycle_through_sensor_frame"
     CLOSE_POINTS = "cloud_points_closer_than_min_range"  # points, not clouds
 
 

@@ -212,3 +212,68 @@ def test_a_3d_log_without_transforms_is_a_clear_error(tmp_path, capsys):
     assert main(["replay", str(path), "--out", str(tmp_path / "r")]) == 1
     err = capsys.readouterr().err
     assert "no usable cloud" in err and "no_transform_to_fixed_frame_at_stamp" in err
+
+
+def _cloud_log(path: Path, tfs: list[tuple[str, str]], points: np.ndarray,
+               frame: str = "lidar") -> Path:
+    """Two clouds in ``frame`` and static identity transforms ``(parent, child)``."""
+    with LogWriter(path) as w:
+        for parent, child in tfs:
+            w.write_tf3d(0.0, parent, child, np.zeros(3), np.array([0, 0, 0, 1.0]),
+                         topic="/tf_static")
+        for t in (1.0, 2.0):
+            w.write_cloud(t, points, frame_id=frame)
+    return path
+
+
+def _within(seconds: int):
+    """Fail (not hang) a call that loops: SIGALRM after ``seconds``."""
+    import signal
+
+    def expired(_sig, _frame):
+        raise TimeoutError(f"did not return within {seconds} s")
+
+    signal.signal(signal.SIGALRM, expired)
+    signal.alarm(seconds)
+
+
+def test_a_transform_cycle_away_from_the_sensor_does_not_hang(tmp_path):
+    """base_link <-> odom form a cycle while the lidar hangs from map: the clouds are
+    placed (base_link's pose falls back to the sensor's), nothing loops."""
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(-5, 5, (300, 3))
+    path = _cloud_log(tmp_path / "cyc.mcap", [("map", "lidar"), ("odom", "base_link"),
+                                              ("base_link", "odom")], pts)
+    _within(30)
+    try:
+        tree = index_cloud_log(path).tree
+        assert tree.lookup("map", "base_link", 1.0) is None
+        with pytest.raises(LogFormatError, match="cycle"):
+            tree.root("odom")
+        recs = list(read_clouds(path, index_cloud_log(path)))
+        assert len(recs) == 2
+        np.testing.assert_allclose(recs[0].sensor_pose, np.eye(4))
+        assert main(["replay", str(path), "--out", str(tmp_path / "r")]) == 0
+    finally:
+        import signal
+
+        signal.alarm(0)
+    assert (tmp_path / "r" / "map.npz").is_file()
+
+
+@pytest.mark.parametrize("case", ["cycle_through_sensor", "all_points_at_origin"])
+def test_a_3d_log_with_nothing_to_map_fails_with_the_reason(tmp_path, capsys, case):
+    rng = np.random.default_rng(2)
+    if case == "cycle_through_sensor":
+        tfs = [("odom", "base_link"), ("base_link", "lidar"), ("lidar", "odom")]
+        pts, reason = rng.uniform(-5, 5, (300, 3)), "transform_tree_cycle_through_sensor_frame"
+    else:
+        tfs = [("map", "base_link"), ("base_link", "lidar")]
+        pts, reason = np.zeros((300, 3)), "cloud_points_closer_than_min_range"
+    path = _cloud_log(tmp_path / f"{case}.mcap", tfs, pts)
+    out = tmp_path / "r"
+    assert main(["replay", str(path), "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no usable" in err and reason in err
+    assert json.loads((out / "manifest.json").read_text())["status"] == "failed"
+    assert not (out / "map.npz").exists()

@@ -19,12 +19,12 @@ import numpy as np
 
 from ..errors import InputError, LogFormatError
 from .files import read_magic
-from .ros2_msgs import LASER_SCAN, ODOMETRY, TF_MESSAGE
+from .ros2_msgs import LASER_SCAN, ODOMETRY, POINT_CLOUD2, TF_MESSAGE
 
 log = logging.getLogger(__name__)
 
 ROS1_MAGIC = b"#ROSBAG V2.0"
-SUPPORTED = (LASER_SCAN, ODOMETRY, TF_MESSAGE)
+SUPPORTED = (LASER_SCAN, POINT_CLOUD2, ODOMETRY, TF_MESSAGE)
 
 
 def is_bag(path: str | Path) -> bool:
@@ -84,6 +84,8 @@ def iter_bag_messages(path: str | Path, topics: set[str], stats: Any | None = No
     with _Bag(path) as bag:
         conns = [c for c in bag.reader.connections if c.topic in topics
                  and c.msgtype in SUPPORTED]
+        if not conns:  # rosbags reads every connection when given none
+            return
         try:
             for conn, t_ns, raw in bag.reader.messages(connections=conns):
                 data = bytes(raw) if bag.ros2 else _ros1_to_cdr(bag, conn.msgtype, raw)
@@ -114,8 +116,8 @@ def bag_to_mcap(src: str | Path, out: str | Path, progress=None) -> dict:
     from .mcap_writer import LogWriter
 
     channels = {t: m for t, m in bag_channels(src).items() if m in SUPPORTED}
-    if LASER_SCAN not in channels.values():
-        raise InputError(f"{src}: no {LASER_SCAN} topic; topics: "
+    if not {LASER_SCAN, POINT_CLOUD2} & set(channels.values()):
+        raise InputError(f"{src}: no {LASER_SCAN} or {POINT_CLOUD2} topic; topics: "
                          + (", ".join(f"{t} [{m}]" for t, m in sorted(bag_channels(src).items()))
                             or "(none)"))
     counts: dict[str, int] = {}
@@ -126,7 +128,7 @@ def bag_to_mcap(src: str | Path, out: str | Path, progress=None) -> dict:
             if progress:
                 progress(1)
     return {"messages": counts, "scans": sum(n for t, n in counts.items()
-                                             if channels[t] == LASER_SCAN)}
+                                             if channels[t] in (LASER_SCAN, POINT_CLOUD2))}
 
 
 # ---- writing (tests, benchmarks, and users who need a bag) --------------------------------

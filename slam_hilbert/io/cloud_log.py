@@ -87,14 +87,19 @@ class TransformTree:
         track = self._tracks.get(frame)
         return track.parent if track else None
 
+    def chain(self, frame: str) -> list[str]:
+        """``frame`` and its ancestors up to the root; a cycle (frames that are each
+        other's ancestors, which tf2 forbids) is a ``LogFormatError`` naming it."""
+        chain = [frame]
+        while (p := self.parent(chain[-1])) is not None:
+            if p in chain:
+                loop = " -> ".join([*chain[chain.index(p):], p])
+                raise LogFormatError(f"the transform tree has a cycle ({loop})")
+            chain.append(p)
+        return chain
+
     def root(self, frame: str) -> str:
-        seen = {frame}
-        while (p := self.parent(frame)) is not None:
-            if p in seen:
-                raise LogFormatError(f"the transform tree has a cycle through {p}")
-            seen.add(p)
-            frame = p
-        return frame
+        return self.chain(frame)[-1]
 
     def _edge(self, child: str, t: float) -> np.ndarray | None:
         if child not in self._arrays:
@@ -107,16 +112,23 @@ class TransformTree:
         return interpolate_transform(t, *self._arrays[child])
 
     def _to_root(self, frame: str, t: float) -> tuple[str, np.ndarray] | None:
+        """(root, T_root_frame) at ``t``; None where an edge does not cover ``t`` or the
+        chain runs into a cycle."""
+        try:
+            chain = self.chain(frame)
+        except LogFormatError:
+            return None
         T = np.eye(4)
-        while (p := self.parent(frame)) is not None:
-            edge = self._edge(frame, t)
+        for child in chain[:-1]:
+            edge = self._edge(child, t)
             if edge is None:
                 return None
             T = edge @ T
-            frame = p
-        return frame, T
+        return chain[-1], T
 
     def lookup(self, target: str, source: str, t: float) -> np.ndarray | None:
+        """``T_target_source`` at ``t``; None when not connected, not covered at ``t``,
+        or when either chain runs into a cycle."""
         a, b = self._to_root(source, t), self._to_root(target, t)
         if a is None or b is None or a[0] != b[0]:
             return None
@@ -194,6 +206,7 @@ def read_clouds(path: str | Path, index: CloudLogIndex, stats: ReadStats | None 
     stats = stats if stats is not None else ReadStats()
     last = -np.inf
     tree = index.tree
+    cycles: set[str] = set()
 
     def emit(msg) -> Iterator[CloudRecord]:
         nonlocal last
@@ -207,7 +220,14 @@ def read_clouds(path: str | Path, index: CloudLogIndex, stats: ReadStats | None 
             stats.skipped[Skip.EMPTY_SCAN] += 1
             return
         frame = msg.frame_id or "lidar"
-        fixed = tree.root(frame)
+        try:
+            fixed = tree.root(frame)
+        except LogFormatError as exc:
+            stats.skipped[Skip.TRANSFORM_CYCLE] += 1
+            if frame not in cycles:
+                cycles.add(frame)
+                log.warning("%s: clouds in frame %s cannot be placed: %s", path, frame, exc)
+            return
         sensor = tree.lookup(fixed, frame, msg.stamp)
         if sensor is None or fixed == frame:
             stats.skipped[Skip.NO_TRANSFORM] += 1

@@ -77,3 +77,21 @@ def test_a_bag_cut_part_way_is_a_named_error(sim, tmp_path, fmt):
     victim.write_bytes(victim.read_bytes()[: int(0.7 * victim.stat().st_size)])
     with pytest.raises(LogFormatError, match=r"long.*not a readable ROS bag"):
         run_replay(bag, tmp_path / "run", RunConfig())
+
+
+@pytest.mark.parametrize("fmt", ["ros2", "ros1"])
+def test_a_3d_bag_maps_like_its_mcap_with_nothing_skipped(tmp_path, fmt):
+    """PointCloud2 passes through the bag reader's topic filter: the 3D bag gives the
+    MCAP's clouds and samples, and no message is counted undecodable."""
+    from slam_hilbert.sim3d import LidarSimConfig, simulate_3d
+
+    log = tmp_path / "w.mcap"
+    simulate_3d(log, LidarSimConfig(duration=6.0, azimuths=90))
+    bag = tmp_path / FORMATS[fmt]
+    mcap_to_bag(log, bag, fmt)
+    ref = run_replay(log, tmp_path / "run_mcap", RunConfig())
+    m = run_replay(bag, tmp_path / "run_bag", RunConfig())
+    assert m["dimension"] == 3 and m["scans"] == ref["scans"] >= 10
+    assert m["samples"] == ref["samples"]
+    assert "undecodable_scan" not in m["skipped"]
+    assert m["skipped"] == ref["skipped"]
