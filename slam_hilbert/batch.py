@@ -6,6 +6,7 @@ stop the others."""
 from __future__ import annotations
 
 import csv
+import json
 import logging
 import os
 import time
@@ -19,7 +20,40 @@ from .errors import InputError, SlamHilbertError
 log = logging.getLogger(__name__)
 
 COLUMNS = ("log", "status", "scans", "keyframes", "loop_closures", "relations_m", "ate_rms_m",
-           "auc", "wall_time_s", "reason")
+           "auc", "truncated", "wall_time_s", "reason")
+PROGRESS_TOPIC = "slam_hilbert.progress"  # workers' progress events (Dask's log_event)
+PROGRESS_EVERY = 10.0  # seconds between a log's progress events
+SCHEDULER_TIMEOUT = 10.0  # seconds a scheduler has to answer
+
+
+class BatchInterrupted(SlamHilbertError):
+    """Ctrl-C / SIGTERM stopped a batch; ``rows`` (finished logs, the rest interrupted)
+    are in the summary written first."""
+
+    def __init__(self, rows: list[dict]) -> None:
+        done = sum(r.get("status") not in ("interrupted", None) for r in rows)
+        super().__init__(f"batch interrupted after {done} of {len(rows)} logs")
+        self.rows = rows
+
+
+def _progress_events(name: str) -> Callable[[int, int | None], None] | None:
+    """A replay progress callback that sends an event to the client every
+    ``PROGRESS_EVERY`` s, when running on a Dask worker."""
+    try:
+        from distributed import get_worker
+
+        worker = get_worker()
+    except (ImportError, ValueError):
+        return None
+    last = [time.perf_counter()]
+
+    def send(i: int, n: int | None) -> None:
+        now = time.perf_counter()
+        if now - last[0] >= PROGRESS_EVERY:
+            last[0] = now
+            worker.log_event(PROGRESS_TOPIC, {"log": name, "scans": i, "total": n})
+
+    return send
 
 
 def replay_job(log_path: str, out_dir: str, cfg: dict[str, Any], overwrite: bool) -> dict:
@@ -31,13 +65,18 @@ def replay_job(log_path: str, out_dir: str, cfg: dict[str, Any], overwrite: bool
     row: dict[str, Any] = {"log": log_path}
     t = time.perf_counter()
     try:
-        m = run_replay(log_path, out_dir, config_from_dict(cfg), overwrite=overwrite)
+        m = run_replay(log_path, out_dir, config_from_dict(cfg),
+                       _progress_events(Path(out_dir).name), overwrite=overwrite)
         row.update({k: m.get(k) for k in ("scans", "keyframes", "loop_closures", "ate_rms_m",
                                           "auc")})
         relations = Path(log_path).with_suffix(".relations")
         if relations.is_file():
             row["relations_m"] = evaluate_run(out_dir, relations)["trans_mean_m"]
         row["status"] = "ok"
+        if m.get("log_truncated"):
+            row.update(status="partial", truncated="yes",
+                       reason=f"the log ends early (truncated or damaged) after "
+                              f"{m.get('scans')} scans; mapped up to there")
     except ReplayInterrupted as exc:
         row.update(status="interrupted", reason=str(exc), scans=exc.metrics.get("scans"))
     except (SlamHilbertError, OSError) as exc:
@@ -61,7 +100,47 @@ def run_names(logs: Sequence[str | Path]) -> list[str]:
     return names
 
 
-def _client(scheduler: str | None, workers: int | None):
+def check_scheduler(address: str, timeout: float = SCHEDULER_TIMEOUT) -> dict:
+    """Ask ``address`` who it is, within ``timeout`` s: the scheduler's identity, or an
+    ``InputError`` saying what answered instead (nothing, a server that is not Dask's, a
+    Dask process that is not a scheduler, an address that is not one)."""
+    import asyncio
+
+    from distributed.core import rpc
+
+    async def ask() -> dict:
+        r = rpc(address, timeout=timeout)
+        try:
+            return await r.identity()
+        finally:
+            await r.close_rpc()
+
+    async def bounded() -> dict:
+        return await asyncio.wait_for(ask(), timeout)
+
+    try:
+        ident = asyncio.run(bounded())
+    except ValueError as exc:
+        if "address" in str(exc) or "scheme" in str(exc) or "port" in str(exc):
+            raise InputError(f"--scheduler {address}: not a scheduler address ({exc}); "
+                             "expected tcp://host:port") from None
+        raise InputError(f"--scheduler {address}: the server there is not a Dask "
+                         f"scheduler (its answer did not parse: {exc})") from None
+    except (TimeoutError, OSError) as exc:
+        raise InputError(f"--scheduler {address}: no Dask scheduler answered within "
+                         f"{timeout:g} s ({type(exc).__name__}: {exc or 'no reply'})"
+                         ) from None
+    except Exception as exc:  # garbage from another kind of server: any type, MemoryError
+        raise InputError(f"--scheduler {address}: the server there is not a Dask "
+                         f"scheduler ({type(exc).__name__})") from None
+    if not isinstance(ident, dict) or ident.get("type") != "Scheduler":
+        kind = ident.get("type") if isinstance(ident, dict) else type(ident).__name__
+        raise InputError(f"--scheduler {address}: a Dask {kind}, not a scheduler")
+    return ident
+
+
+def _client(scheduler: str | None, workers: int | None,
+            notify: Callable[[str], None] | None = None):
     try:
         from distributed import Client, LocalCluster
     except ImportError:
@@ -69,33 +148,62 @@ def _client(scheduler: str | None, workers: int | None):
                          ) from None
     if not log.isEnabledFor(logging.INFO):  # Dask's own chatter only with -v
         for name in ("distributed", "dask"):
-            logging.getLogger(name).setLevel(logging.WARNING)
+            logging.getLogger(name).setLevel(logging.ERROR)
+    if workers is not None and (not isinstance(workers, int) or workers < 1):
+        raise InputError(f"--workers must be a whole number >= 1, not {workers}")
     if scheduler:
-        return Client(scheduler, timeout="20s"), None
-    n = workers or os.cpu_count() or 1
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                           dashboard_address=None)
-    return Client(cluster), cluster
+        check_scheduler(scheduler)
+        client, cluster = Client(scheduler, timeout=f"{SCHEDULER_TIMEOUT:g}s"), None
+        where = f"scheduler {scheduler}"
+    else:
+        n = workers or os.cpu_count() or 1
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                               dashboard_address=None)
+        client, where = Client(cluster), "a local cluster"
+    if notify:
+        n_workers = len(client.scheduler_info().get("workers", {}))
+        link = client.dashboard_link if scheduler else None
+        notify(f"batch on {where}: {n_workers} worker{'s' * (n_workers != 1)}"
+               + (f", dashboard {link}" if link else ""))
+    return client, cluster
+
+
+def _mark_interrupted(run_dir: Path) -> None:
+    """A log cut off with its worker: its manifest says interrupted, not running."""
+    from .io.run_folder import MANIFEST, write_manifest
+
+    try:
+        status = json.loads((run_dir / MANIFEST).read_text()).get("status")
+    except (OSError, ValueError, AttributeError):
+        return
+    if status == "running":
+        write_manifest(run_dir, "interrupted", {"error": "the batch was interrupted"})
 
 
 def run_batch(logs: Sequence[str | Path], out: str | Path, cfg: RunConfig,
               scheduler: str | None = None, workers: int | None = None,
-              overwrite: bool = False, progress: Callable[[dict], None] | None = None
-              ) -> list[dict]:
+              overwrite: bool = False, progress: Callable[[dict], None] | None = None,
+              notify: Callable[[str], None] | None = None) -> list[dict]:
     """Replay every log into ``out/<name>/``; writes ``summary.csv`` and ``summary.md``
-    (one row per log, in the order given) and returns the rows."""
+    (one row per log, in the order given) and returns the rows. ``notify`` gets the
+    cluster's description and each log's progress lines. Ctrl-C cancels the jobs, marks
+    the unfinished logs interrupted, writes the summary, then raises
+    ``BatchInterrupted``."""
     from distributed import as_completed
 
     cfg.validate()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     names = run_names(logs)
-    client, cluster = _client(scheduler, workers)
+    client, cluster = _client(scheduler, workers, notify)
+    rows: list[dict | None] = [None] * len(logs)
+    interrupted = False
     try:
+        if notify:
+            client.subscribe_topic(PROGRESS_TOPIC, lambda ev: notify(_progress_line(ev[1])))
         futures = {client.submit(replay_job, str(Path(p).resolve()), str(out / name),
                                  cfg.to_dict(), overwrite, pure=False): i
                    for i, (p, name) in enumerate(zip(logs, names, strict=True))}
-        rows: list[dict | None] = [None] * len(futures)
         for fut in as_completed(futures):
             i = futures[fut]
             try:
@@ -105,12 +213,39 @@ def run_batch(logs: Sequence[str | Path], out: str | Path, cfg: RunConfig,
                            "reason": f"worker lost: {type(exc).__name__}: {exc}"}
             if progress:
                 progress(rows[i])
+    except KeyboardInterrupt:
+        interrupted = True
+        logging.getLogger("distributed").setLevel(logging.CRITICAL)  # cancellation noise
+        try:
+            client.cancel(list(futures))
+        except Exception:  # the cluster is going down with us; nothing more to cancel
+            pass
     finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
-    write_summary(out, [r for r in rows if r is not None])
-    return rows
+        try:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+        except Exception as exc:  # the summary matters more than a clean shutdown
+            log.debug("closing the cluster: %s", exc)
+    final = []
+    for i, row in enumerate(rows):
+        if row is None:
+            _mark_interrupted(out / names[i])
+            row = {"log": str(logs[i]), "status": "interrupted",
+                   "reason": "the batch was interrupted before this log finished"}
+        final.append(row)
+    write_summary(out, final)
+    if interrupted:
+        raise BatchInterrupted(final)
+    return final
+
+
+def _progress_line(event: Any) -> str:
+    if not isinstance(event, dict):
+        return str(event)
+    total = event.get("total")
+    of = f" of {total:,}" if total else ""
+    return f"  {event.get('log')}: {event.get('scans', 0):,}{of} scans"
 
 
 def _fmt(v: Any) -> str:

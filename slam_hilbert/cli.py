@@ -11,29 +11,20 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from collections.abc import Callable, Sequence
+from collections import Counter
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
-from .errors import SlamHilbertError
+from .errors import InputError, SlamHilbertError
 
 log = logging.getLogger("slam_hilbert.cli")
 
 
-def _progress(desc: str, unit: str = "scan", total: int | None = None
-              ) -> tuple[Callable[[int, int], None], Any]:
-    """A progress callback: a tqdm bar on a terminal, silent otherwise (CI, pipes)."""
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover
-        return (lambda i, n: None), None
-    bar = tqdm(desc=desc, unit=unit, total=total, disable=not sys.stderr.isatty())
+def _progress(desc: str, unit: str = "scan", total: int | None = None):
+    """Progress of a long command: a bar on a terminal, a line every 10 s elsewhere."""
+    from .progress import Progress
 
-    def update(i: int, _n: int) -> None:
-        if not bar.disable:
-            bar.update(1)
-
-    return update, bar
+    return Progress(desc, unit, total)
 
 
 def summary(metrics: dict, out: str | Path) -> str:
@@ -77,16 +68,17 @@ def _replay(log_path: Path, args: argparse.Namespace) -> int:
         cfg.input.odom_topic = args.odom_topic
     from .pipeline import EXIT_STATUS, ReplayInterrupted
 
-    update, bar = _progress("replay")
+    progress = _progress("replay")
     try:
-        metrics = run_replay(log_path, args.out, cfg, update, overwrite=args.overwrite)
+        metrics = run_replay(log_path, args.out, cfg, progress, overwrite=args.overwrite,
+                             notify=progress.note)
     except ReplayInterrupted as stop:
+        progress.close()
         print(summary(stop.metrics, args.out))
         print(f"slam-hilbert: {stop}; partial outputs in {args.out}/", file=sys.stderr)
         return EXIT_STATUS[stop.signal_name]
     finally:
-        if bar is not None:
-            bar.close()
+        progress.close()
     print(summary(metrics, args.out))
     return 0
 
@@ -125,28 +117,58 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def cmd_export(args: argparse.Namespace) -> int:
     from .hilbert_map import load_map
     from .io.files import check_output_file
-    from .octomap_bridge import export_bt
 
-    check_output_file(args.bt)
-    info = export_bt(load_map(args.map), args.bt, args.resolution)
-    print(f"wrote {args.bt}: {info['occupied_cells']:,} occupied and {info['free_cells']:,} "
-          f"free cells at {info['resolution']} m, {info['bytes']:,} bytes")
+    target = args.bt or args.pgm
+    suffix = ".bt" if args.bt else ".pgm"
+    if Path(target).suffix.lower() != suffix:
+        raise InputError(f"{target}: give the file the suffix {suffix}")
+    check_output_file(target)
+    hmap = load_map(args.map)
+    if args.bt:
+        from .octomap_bridge import export_bt
+
+        info = export_bt(hmap, args.bt, args.resolution or 0.1)
+        print(f"wrote {args.bt}: {info['occupied_cells']:,} occupied and "
+              f"{info['free_cells']:,} free cells at {info['resolution']} m, "
+              f"{info['bytes']:,} bytes")
+        return 0
+    from .io.nav_map import write_nav_map
+    from .render import map_bounds, rasterize
+
+    bounds = map_bounds(hmap, args.map)
+    if len(bounds) != 4:
+        raise InputError(f"{args.map}: a 3D map; --pgm writes 2D maps (use --bt)")
+    res = args.resolution or 0.05
+    raster = rasterize(hmap.occupancy, bounds, res)
+    yaml_path = write_nav_map(raster.prob, raster.origin, res, args.pgm)
+    h, w = raster.prob.shape
+    print(f"wrote {args.pgm} ({w} x {h} pixels at {res} m) and {yaml_path}")
     return 0
 
 
 def cmd_convert(args: argparse.Namespace) -> int:
     from .io.bags import bag_to_mcap, is_bag
     from .io.convert import carmen_to_mcap
-    from .io.files import check_output_file
+    from .io.files import MCAP_MAGIC, check_output_file, read_magic
 
     check_output_file(args.out)
+    if not Path(args.log).exists():
+        raise InputError(f"{args.log}: no such file or folder")
+    if Path(args.log).is_file() and read_magic(args.log, 8) == MCAP_MAGIC:
+        raise InputError(f"{args.log}: already an MCAP log; replay it directly "
+                         f"(slam-hilbert replay {args.log} --out DIR)")
     if is_bag(args.log):
-        update, bar = _progress("convert", unit="message")
+        progress = _progress("convert", unit="message")
+        count = [0]
+
+        def one_more(n: int) -> None:
+            count[0] += n
+            progress(count[0])
+
         try:
-            info = bag_to_mcap(args.log, args.out, lambda n: update(n, 0))
+            info = bag_to_mcap(args.log, args.out, one_more)
         finally:
-            if bar is not None:
-                bar.close()
+            progress.close()
         listed = ", ".join(f"{n} on {t}" for t, n in sorted(info["messages"].items()))
         print(f"wrote {args.out}: {info['scans']} scans ({listed})")
         return 0
@@ -159,22 +181,40 @@ def cmd_convert(args: argparse.Namespace) -> int:
 
 
 def cmd_batch(args: argparse.Namespace) -> int:
-    from .batch import markdown_table, run_batch
+    from .batch import BatchInterrupted, markdown_table, run_batch
     from .config import load_config
 
     cfg = load_config(args.config)
-    update, bar = _progress("batch", unit="log", total=len(args.logs))
+    progress = _progress("batch", unit="log", total=len(args.logs))
+    done = [0]
+
+    def finished(row: dict) -> None:
+        done[0] += 1
+        progress.note(f"  {Path(row['log']).name}: {row['status']}"
+                      + (f" ({row['reason']})" if row.get("reason") else ""))
+        progress(done[0], len(args.logs))
+
     try:
         rows = run_batch(args.logs, args.out, cfg, args.scheduler, args.workers,
-                         args.overwrite, lambda row: update(1, len(args.logs)))
+                         args.overwrite, finished, notify=progress.note)
+    except BatchInterrupted as stop:
+        progress.close()
+        print(markdown_table(stop.rows, _BATCH_COLUMNS))
+        print(f"slam-hilbert: {stop}; summary in {args.out}/summary.md", file=sys.stderr)
+        return 130
     finally:
-        if bar is not None:
-            bar.close()
-    print(markdown_table(rows, ("log", "status", "scans", "loop_closures", "relations_m",
-                                "ate_rms_m", "wall_time_s", "reason")))
-    failed = sum(r["status"] != "ok" for r in rows)
-    print(f"{len(rows) - failed} of {len(rows)} logs replayed; summary in {args.out}/summary.md")
-    return 1 if failed else 0
+        progress.close()
+    print(markdown_table(rows, _BATCH_COLUMNS))
+    bad = [r for r in rows if r["status"] != "ok"]
+    print(f"{len(rows) - len(bad)} of {len(rows)} logs replayed"
+          + (" (" + ", ".join(f"{n} {s}" for s, n in sorted(
+              Counter(r["status"] for r in bad).items())) + ")" if bad else "")
+          + f"; summary in {args.out}/summary.md")
+    return 1 if bad else 0
+
+
+_BATCH_COLUMNS = ("log", "status", "scans", "loop_closures", "relations_m", "ate_rms_m",
+                  "wall_time_s", "reason")
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -192,9 +232,16 @@ def cmd_render(args: argparse.Namespace) -> int:
     from .render import render_map_file
 
     check_output_file(args.out)
+    if args.position_sigma > MAX_POSITION_SIGMA:
+        raise InputError(f"--position-sigma {args.position_sigma:g}: at most "
+                         f"{MAX_POSITION_SIGMA:g} m (wider noise blurs the map to nothing and "
+                         "its quadrature grows with the square of the width)")
     render_map_file(args.map, args.out, args.resolution, args.position_sigma)
     print(f"wrote {args.out}")
     return 0
+
+
+MAX_POSITION_SIGMA = 5.0  # m: wider position noise blurs any indoor map to nothing
 
 
 def _number(text: str) -> float:
@@ -206,8 +253,8 @@ def _number(text: str) -> float:
 
 def _positive_float(text: str) -> float:
     value = _number(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"{text} must be > 0")
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"{text} must be a finite number > 0")
     return value
 
 
@@ -218,80 +265,155 @@ def _non_negative_float(text: str) -> float:
     return value
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text} must be >= 1")
+    return value
+
+
+class _Help(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Defaults shown after every option; examples kept as written."""
+
+
+EXAMPLES = """examples:
+  slam-hilbert demo                                   # the bundled log into runs/demo/
+  slam-hilbert simulate --out office.mcap --seed 3
+  slam-hilbert convert intel.clf.bz2 --out intel.mcap
+  slam-hilbert replay intel.mcap --out runs/intel
+  slam-hilbert evaluate runs/intel --relations intel.relations
+  slam-hilbert render runs/intel/map.npz --out map_2cm.png --resolution 0.02
+  slam-hilbert export runs/intel/map.npz --pgm map.pgm      # map_server / nav2
+  slam-hilbert batch logs/*.mcap --out runs/batch --workers 2
+
+slam-hilbert COMMAND --help describes each command's options."""
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
     parser = argparse.ArgumentParser(
-        prog="slam-hilbert", description="SLAM-integrated Hilbert maps: continuous occupancy "
-        "maps learned online on a GTSAM pose graph, from MCAP, ROS bag and CARMEN logs.")
+        prog="slam-hilbert", formatter_class=_Help, epilog=EXAMPLES,
+        description="SLAM-integrated Hilbert maps: continuous occupancy maps learned online "
+        "on a GTSAM pose graph, from MCAP, ROS bag and CARMEN logs.")
+    parser.add_argument("--version", action="version", version=f"slam-hilbert {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true",
                         help="log progress details; full tracebacks on errors")
-    sub = parser.add_subparsers(dest="cmd", required=True)
+    sub = parser.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+
+    def command(name: str, help: str, examples: str, func) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help, description=help, formatter_class=_Help,
+                           epilog="examples:\n" + examples)
+        p.set_defaults(func=func)
+        return p
 
     overwrite = {"action": "store_true",
                  "help": "write into a non-empty folder that is not a previous run"}
-    p = sub.add_parser("demo", help="replay the bundled demo log end to end")
-    p.add_argument("--out", default="runs/demo")
-    p.add_argument("--config", default=None)
-    p.add_argument("--overwrite", **overwrite)
-    p.set_defaults(func=cmd_demo)
+    config = {"default": None, "metavar": "FILE.toml",
+              "help": "configuration overriding the defaults (a run's config.toml "
+                      "reproduces it); default: the built-in defaults"}
 
-    p = sub.add_parser("simulate", help="write a simulated MCAP log")
-    p.add_argument("--out", required=True)
-    p.add_argument("--seed", type=int, default=0)
+    p = command("demo", "replay the bundled demo log (a simulated office) end to end",
+                "  slam-hilbert demo\n  slam-hilbert demo --out /tmp/demo --overwrite",
+                cmd_demo)
+    p.add_argument("--out", default="runs/demo", metavar="DIR", help="run folder to write")
+    p.add_argument("--config", **config)
+    p.add_argument("--overwrite", **overwrite)
+
+    p = command("simulate", "write a simulated MCAP log with its ground truth and world",
+                "  slam-hilbert simulate --out office.mcap --seed 3\n"
+                "  slam-hilbert simulate --out campus.mcap --world campus --duration 600\n"
+                "  slam-hilbert simulate --3d --out warehouse.mcap", cmd_simulate)
+    p.add_argument("--out", required=True, metavar="FILE.mcap", help="log file to write")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of every random draw (odometry noise, range noise, path)")
     p.add_argument("--world", default=None,
-                   help="office, campus, twin_rooms, distinct_rooms; with --3d: warehouse")
-    p.add_argument("--duration", type=_positive_float, default=None,
+                   help="office, campus, twin_rooms, distinct_rooms; with --3d: warehouse "
+                        "(default: office, or warehouse with --3d)")
+    p.add_argument("--duration", type=_positive_float, default=None, metavar="S",
                    help="seconds driven (default 180; 60 with --3d)")
     p.add_argument("--3d", dest="three_d", action="store_true",
                    help="a 3D world and a 16-ring lidar: PointCloud2 + TF + odometry")
-    p.set_defaults(func=cmd_simulate)
 
-    p = sub.add_parser("convert", help="convert a CARMEN log or a ROS bag to MCAP")
-    p.add_argument("log")
-    p.add_argument("--out", required=True)
-    p.add_argument("--pose-source", choices=["auto", "scan", "odom", "laser"], default="auto")
-    p.set_defaults(func=cmd_convert)
+    p = command("convert", "convert a CARMEN log or a ROS bag to the project's MCAP layout",
+                "  slam-hilbert convert intel.clf.bz2 --out intel.mcap\n"
+                "  slam-hilbert convert log.bag --out log.mcap", cmd_convert)
+    p.add_argument("log", help="CARMEN file (.clf, .log, .gfs.log, .gz/.bz2), ROS 1 .bag or "
+                               "ROS 2 bag folder")
+    p.add_argument("--out", required=True, metavar="FILE.mcap", help="MCAP file to write")
+    p.add_argument("--pose-source", choices=["auto", "scan", "odom", "laser"], default="auto",
+                   help="CARMEN: where the odometry comes from (auto: the laser lines' "
+                        "odometry, else ODOM lines)")
 
-    p = sub.add_parser("replay", help="SLAM and mapping of a log (MCAP, ROS 1 bag, ROS 2 bag)")
-    p.add_argument("log")
-    p.add_argument("--out", required=True)
-    p.add_argument("--config", default=None)
+    p = command("replay", "SLAM and mapping of a log (MCAP, ROS 1 bag, ROS 2 bag folder)",
+                "  slam-hilbert replay intel.mcap --out runs/intel\n"
+                "  slam-hilbert replay corrected.mcap --out runs/c --poses given\n"
+                "  slam-hilbert replay log.bag --out runs/b --scan-topic /front/scan",
+                cmd_replay)
+    p.add_argument("log", help="MCAP file, ROS 1 .bag, or ROS 2 bag folder")
+    p.add_argument("--out", required=True, metavar="DIR", help="run folder to write")
+    p.add_argument("--config", **config)
     p.add_argument("--poses", choices=["slam", "given"], default=None,
-                   help="slam (default) or the log's own poses")
-    p.add_argument("--scan-topic", default=None)
-    p.add_argument("--odom-topic", default=None)
+                   help="slam: estimate the trajectory; given: map with the log's own "
+                        "poses (default: [poses] of the configuration, slam)")
+    p.add_argument("--scan-topic", default=None, metavar="TOPIC",
+                   help="scan or cloud topic (default: /scan or /points, else the only one)")
+    p.add_argument("--odom-topic", default=None, metavar="TOPIC",
+                   help="odometry topic (default: /odom, else the only one, else /tf)")
     p.add_argument("--overwrite", **overwrite)
-    p.set_defaults(func=cmd_replay)
 
-    p = sub.add_parser("batch", help="replay many logs as jobs on Dask distributed; exit 1 "
-                                     "if any log failed")
-    p.add_argument("logs", nargs="+")
-    p.add_argument("--out", required=True)
-    p.add_argument("--config", default=None)
-    p.add_argument("--scheduler", default=None,
-                   help="address of a running Dask scheduler (default: a local cluster)")
-    p.add_argument("--workers", type=int, default=None,
-                   help="worker processes of the local cluster (default: all cores)")
+    p = command("batch", "replay many logs as jobs on Dask distributed; exit 1 if any log "
+                         "failed or was cut short",
+                "  slam-hilbert batch a.mcap b.bag c_ros2/ --out runs/batch\n"
+                "  slam-hilbert batch logs/*.mcap --out runs/b --scheduler tcp://head:8786",
+                cmd_batch)
+    p.add_argument("logs", nargs="+", metavar="LOG", help="logs to replay, any input format")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="folder for one run folder per log and summary.csv / summary.md")
+    p.add_argument("--config", **config)
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="a running Dask scheduler, tcp://host:port (default: a local "
+                        "cluster on this machine)")
+    p.add_argument("--workers", type=_positive_int, default=None, metavar="N",
+                   help="worker processes of the local cluster (default: one per core)")
     p.add_argument("--overwrite", **overwrite)
-    p.set_defaults(func=cmd_batch)
 
-    p = sub.add_parser("evaluate", help="relations metric of a run's trajectory")
-    p.add_argument("dir")
-    p.add_argument("--relations", required=True)
-    p.set_defaults(func=cmd_evaluate)
+    p = command("evaluate", "relations metric (Kümmerle et al. 2009) of a run's trajectory",
+                "  slam-hilbert evaluate runs/intel --relations intel.relations",
+                cmd_evaluate)
+    p.add_argument("dir", help="run folder holding trajectory.tum")
+    p.add_argument("--relations", required=True, metavar="FILE",
+                   help="relations file (id1 id2 x y z roll pitch yaw per line)")
 
-    p = sub.add_parser("render", help="render a trained map at any resolution")
-    p.add_argument("map")
-    p.add_argument("--out", required=True)
-    p.add_argument("--resolution", type=_positive_float, default=0.05)
+    p = command("render", "draw a trained map as a picture at any resolution",
+                "  slam-hilbert render runs/intel/map.npz --out map.png\n"
+                "  slam-hilbert render map.npz --out fine.png --resolution 0.02\n"
+                "  slam-hilbert render map.npz --out blur.png --position-sigma 0.2",
+                cmd_render)
+    p.add_argument("map", help="a run's map.npz (2D or 3D)")
+    p.add_argument("--out", required=True, metavar="FILE",
+                   help="picture to write: .png, .pdf, .svg, .jpg")
+    p.add_argument("--resolution", type=_positive_float, default=0.05, metavar="M",
+                   help="metres per pixel")
     p.add_argument("--position-sigma", type=_non_negative_float, default=0.0, metavar="M",
-                   help="render the predictive occupancy of positions known to N(x, M² I)")
-    p.set_defaults(func=cmd_render)
+                   help="render the predictive occupancy of positions known to N(x, M² I) "
+                        f"(at most {MAX_POSITION_SIGMA:g} m)")
 
-    p = sub.add_parser("export", help="write a 3D map as an OctoMap binary tree (.bt)")
-    p.add_argument("map")
-    p.add_argument("--bt", required=True, help="output .bt file")
-    p.add_argument("--resolution", type=_positive_float, default=0.1)
-    p.set_defaults(func=cmd_export)
+    p = command("export", "write a map for other tools: an OctoMap tree (.bt, 3D) or a "
+                          "ROS map_server / nav2 map (.pgm + .yaml, 2D)",
+                "  slam-hilbert export runs/w/map.npz --bt w.bt --resolution 0.1\n"
+                "  slam-hilbert export runs/intel/map.npz --pgm intel.pgm", cmd_export)
+    p.add_argument("map", help="a run's map.npz")
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--bt", default=None, metavar="FILE.bt",
+                      help="OctoMap binary tree of a 3D map")
+    what.add_argument("--pgm", default=None, metavar="FILE.pgm",
+                      help="occupancy image of a 2D map, with FILE.yaml beside it")
+    p.add_argument("--resolution", type=_positive_float, default=None, metavar="M",
+                   help="cell size in metres (default: 0.1 for .bt, 0.05 for .pgm)")
     return parser
 
 

@@ -465,9 +465,16 @@ class HilbertMap(ParamsMixin):
 def load_map(path: str | Path) -> HilbertMap:
     """Read a map written by ``HilbertMap.save``; queries answer bit-identically."""
     try:
+        with open(path, "rb") as fh:
+            magic = fh.read(4)
+        if magic != b"PK\x03\x04":  # np.load would try a pickle or a bare .npy array
+            raise SlamHilbertError(f"{path}: not a slam_hilbert map file (not an .npz "
+                                   "archive; a run writes its map as map.npz)")
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
         meta = json.loads(str(data["meta"]))
+    except SlamHilbertError:
+        raise
     except OSError as exc:
         raise SlamHilbertError(f"{path}: cannot read ({exc.strerror or exc})") from exc
     except Exception as exc:  # a damaged zip surfaces as many types (BadZipFile, EOF, …)

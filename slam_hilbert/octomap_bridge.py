@@ -66,6 +66,31 @@ class OctoMapBaseline:
         return Path(path).stat().st_size
 
 
+MAX_EXPORT_CELLS = 50_000_000  # cells evaluated for one .bt (minutes, several GiB in OctoMap)
+
+
+def export_extent(bounds: tuple[float, ...], resolution: float,
+                  max_cells: int = MAX_EXPORT_CELLS) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) corners of OctoMap's grid (keys centred on multiples of the resolution)
+    covering ``bounds``; a resolution that gives more than ``max_cells`` cells, or that is
+    coarser than the map itself, is refused before any work."""
+    if not (np.isfinite(resolution) and resolution > 0):
+        raise InputError(f"resolution must be a finite number > 0, not {resolution}")
+    size = np.array(bounds[1::2], float) - np.array(bounds[0::2], float)
+    if resolution > size.max():
+        raise InputError(f"a resolution of {resolution:g} m is coarser than the whole map "
+                         f"({' x '.join(f'{v:.1f}' for v in size)} m)")
+    lo = np.floor(np.array(bounds[0::2]) / resolution) * resolution
+    hi = np.ceil(np.array(bounds[1::2]) / resolution) * resolution
+    cells = float(np.prod(np.maximum(1.0, np.round((hi - lo) / resolution))))
+    if cells > max_cells:
+        finest = float(np.cbrt(np.prod(size) / max_cells))
+        raise InputError(f"{resolution:g} m cells over {' x '.join(f'{v:.1f}' for v in size)} "
+                         f"m are {cells:.3g} cells (at most {max_cells:,}); use a resolution "
+                         f"of at least {finest:.3g} m")
+    return lo, hi
+
+
 def export_bt(hmap, path: str | Path, resolution: float,
               bounds: tuple[float, ...] | None = None, unknown_band: float = 0.05,
               chunk: int = 1 << 20) -> dict:
@@ -81,10 +106,8 @@ def export_bt(hmap, path: str | Path, resolution: float,
         bounds = hmap.map_metadata_.get("bounds") if hasattr(hmap, "map_metadata_") else None
     if bounds is None or len(bounds) != 6:
         raise InputError("the map has no stored 3D bounds; pass bounds")
+    lo, hi = export_extent(bounds, resolution)
     tree = _octomap().OcTree(float(resolution))
-    # cell centres of OctoMap's own grid (keys are centred on multiples of the resolution)
-    lo = np.floor(np.array(bounds[0::2]) / resolution) * resolution
-    hi = np.ceil(np.array(bounds[1::2]) / resolution) * resolution
     C = voxel_centres(tuple(v for pair in zip(lo, hi, strict=True) for v in pair), resolution)
     n_occ = n_free = 0
     for s in range(0, len(C), chunk):
@@ -97,6 +120,9 @@ def export_bt(hmap, path: str | Path, resolution: float,
             tree.updateNodes(free, False, lazy_eval=True)
         n_occ += len(occ)
         n_free += len(free)
+    if n_occ + n_free == 0:
+        raise InputError(f"no cell of the map is known at {resolution} m (every cell's "
+                         f"log-odds is within ±{unknown_band}); nothing written")
     tree.updateInnerOccupancy()
     tree.writeBinary(str(path).encode())
     return {"occupied_cells": n_occ, "free_cells": n_free, "resolution": float(resolution),

@@ -25,10 +25,11 @@ from .evaluation import ate_rms, world_auc
 from .io.files import write_text_atomic
 from .io.mcap_index import LogIndex, index_log, read_world
 from .io.mcap_reader import read_log
-from .io.mcap_records import ReadStats
+from .io.mcap_records import ReadStats, message_count
 from .io.run_folder import prepare_run_folder, write_manifest
 from .io.run_outputs import write_json, write_map_files, write_trajectories
 from .mapping import make_map
+from .progress import CompileWatch
 from .sim import World
 from .slam.system import SlamSystem
 from .telemetry import Skip, Stage, StageTimer
@@ -65,11 +66,15 @@ class ReplayPipeline:
     """
 
     def __init__(self, log_path: str | Path, out_dir: str | Path, cfg: RunConfig,
-                 progress: Progress | None = None, overwrite: bool = False) -> None:
+                 progress: Progress | None = None, overwrite: bool = False,
+                 notify: Callable[[str], None] | None = None) -> None:
         self.log_path = Path(log_path)
         self.out = Path(out_dir)
         self.cfg = cfg.validate()
         self.progress = progress
+        self.notify = notify  # one-line notes for a person (kernel compilation)
+        self.expected_scans: int | None = None  # from the file's summary, when it says
+        self.compile = CompileWatch()
         self.overwrite = overwrite
         self.stopped_by: str | None = None  # the signal that stopped the replay
         self.failure: BaseException | None = None
@@ -85,7 +90,10 @@ class ReplayPipeline:
         ``ReplayInterrupted`` (stop signal), ``ReplayFailed`` or the input error after
         writing the partial outputs when the replay could not finish."""
         self._started = time.perf_counter()
-        with self._stop_on_signals():
+        if not self.log_path.exists():  # before the run folder: nothing to leave behind
+            raise InputError(f"{self.log_path}: no such file or folder")
+        self.compile = CompileWatch(self.notify)
+        with self._stop_on_signals(), self.compile:
             with self.timer.stage(Stage.IO):  # what no inner stage claims: reading, writing
                 self.prepare_outputs()
                 try:
@@ -142,6 +150,7 @@ class ReplayPipeline:
                                repair_reversing=inp.odom_repair_reversing,
                                max_odom_speed=inp.max_odom_speed,
                                max_odom_turn_rate=inp.max_odom_turn_rate)
+        self.expected_scans = message_count(self.log_path, self.index.scan_topic)
 
     def estimate_odometry_offset(self) -> None:
         with self.timer.stage(Stage.ODOMETRY_OFFSET):
@@ -162,7 +171,7 @@ class ReplayPipeline:
             for i, rec in enumerate(records):
                 self.system.step(rec)
                 if self.progress:
-                    self.progress(i + 1, self.stats.scans)
+                    self.progress(i + 1, self.expected_scans)
                 if self.stopped_by:
                     break
             if not self.stopped_by:
@@ -217,6 +226,8 @@ class ReplayPipeline:
         self.metrics["map_thread"] = self.cfg.map.background
         self.metrics["map_train_s"] = round(self.timer.totals[Stage.MAPPING], 3)
         self.metrics["wall_time_s"] = round(time.perf_counter() - self._started, 3)
+        # inside the stages' times, on whichever thread first ran a kernel; 0 once cached
+        self.metrics["kernel_compilation_s"] = round(self.compile.seconds, 3)
         status = "complete"
         if self.stopped_by:
             self.metrics.update(interrupted=True, stopped_by=self.stopped_by)
@@ -262,7 +273,8 @@ class ReplayPipeline:
 def run_replay(log_path: str | Path, out_dir: str | Path, cfg: RunConfig,
                progress: Progress | None = None,
                on_finish: Callable[[SlamSystem], None] | None = None,
-               overwrite: bool = False) -> dict[str, Any]:
+               overwrite: bool = False, notify: Callable[[str], None] | None = None
+               ) -> dict[str, Any]:
     """Map a whole log and write map.npz, trajectory.tum, keyframes.tum, map.png,
     map.mcap, metrics.json, config.toml and manifest.json into ``out_dir``; returns the
     metrics. ``on_finish`` gets the SLAM system once the outputs are written. Logs of
@@ -274,9 +286,9 @@ def run_replay(log_path: str | Path, out_dir: str | Path, cfg: RunConfig,
         from .pipeline3d import CloudReplayPipeline
 
         pipeline: ReplayPipeline = CloudReplayPipeline(log_path, out_dir, cfg, progress,
-                                                       overwrite)
+                                                       overwrite, notify)
     else:
-        pipeline = ReplayPipeline(log_path, out_dir, cfg, progress, overwrite)
+        pipeline = ReplayPipeline(log_path, out_dir, cfg, progress, overwrite, notify)
     metrics = pipeline.run()
     if on_finish:
         on_finish(pipeline.system)

@@ -28,6 +28,7 @@ from .io.cloud_log import (
     read_clouds,
 )
 from .io.foxglove import FoxgloveWriter
+from .io.mcap_records import message_count
 from .io.tum import write_tum3d
 from .mapping import make_map
 from .metrics import roc_auc
@@ -57,6 +58,7 @@ class CloudReplayPipeline(ReplayPipeline):
         inp = self.cfg.input
         self.index = index_cloud_log(self.log_path, inp.scan_topic, inp.odom_topic,
                                      self.stats)
+        self.expected_scans = message_count(self.log_path, self.index.cloud_topic)
         if self.cfg.poses != "given":
             log.warning("%s: a 3D log is mapped with its own poses (3D SLAM is not part of "
                         "this release); poses from %s", self.log_path, self.index.pose_source)
@@ -93,7 +95,7 @@ class CloudReplayPipeline(ReplayPipeline):
                     self._train(pending)
                     n_pending = 0
                 if self.progress:
-                    self.progress(i + 1, self.stats.scans)
+                    self.progress(i + 1, self.expected_scans)
                 if self.stopped_by:
                     break
             self._train(pending)

@@ -113,9 +113,7 @@ def save_png(raster: Raster, path: str | Path, title: str = "",
     h, w = raster.prob.shape
     if max(h, w) > MAX_IMAGE_SIDE:
         raise InputError(f"{w} x {h} pixels is too large (at most {MAX_IMAGE_SIDE})")
-    fmt = Path(path).suffix.lstrip(".").lower()
-    if not fmt:
-        raise InputError(f"{path}: give the picture a suffix (.png)")
+    fmt = check_picture_suffix(path)
     left, right, bottom, top = _MARGINS
     W, H = w + left + right, h + bottom + top
     fig = plt.figure(figsize=(W / _DPI, H / _DPI), dpi=_DPI)
@@ -141,28 +139,93 @@ def save_png(raster: Raster, path: str | Path, title: str = "",
         plt.close(fig)
 
 
-def render_map_file(map_path: str | Path, out: str | Path, resolution: float,
-                    position_sigma: float = 0.0) -> Raster:
-    """Render a saved map (``map.npz``) over its stored bounds (or, for maps saved without
-    them, the extent of its nonzero sparse features) into a picture at ``resolution`` m
-    per pixel. With ``position_sigma`` > 0 (m) every pixel is the predictive occupancy of
-    a position known to N(x, σ² I): the map as a robot with that much position
-    uncertainty should read it."""
-    from .errors import SlamHilbertError
-    from .hilbert_map import load_map
+def check_picture_suffix(path: str | Path) -> str:
+    """The picture format of ``path`` from its suffix, refused before any work when
+    matplotlib cannot write it."""
+    fmt = Path(path).suffix.lstrip(".").lower()
+    if fmt not in PICTURE_FORMATS:
+        what = f".{fmt}" if fmt else "a file without a suffix"
+        raise InputError(f"{path}: cannot write a picture as {what}; use one of "
+                         + ", ".join("." + f for f in PICTURE_FORMATS))
+    return fmt
 
-    hmap = load_map(map_path)
+
+# what matplotlib's Agg, PDF, PS and SVG backends write
+PICTURE_FORMATS = ("png", "pdf", "svg", "jpg", "jpeg", "tif", "tiff", "webp", "eps", "ps")
+
+
+def map_bounds(hmap, map_path: str | Path) -> tuple[float, ...]:
+    """A saved map's bounds (stored, else the extent of its nonzero features): 4 numbers
+    in 2D, 6 in 3D."""
+    from .errors import SlamHilbertError
+
     b = hmap.map_metadata_.get("bounds")
     if b is None:
         pos = (hmap.features.center_positions(hmap.coef_.nonzero()[0])
                if hasattr(hmap.features, "center_positions") else None)
         if pos is None or not len(pos):
             raise SlamHilbertError(f"{map_path}: cannot infer the map's extent")
-        b = (pos[:, 0].min(), pos[:, 0].max(), pos[:, 1].min(), pos[:, 1].max())
-    b = tuple(float(v) for v in b)
+        b = tuple(v for d in range(pos.shape[1]) for v in (pos[:, d].min(), pos[:, d].max()))
+    return tuple(float(v) for v in b)
+
+
+def blurred_raster(hmap, bounds: tuple[float, float, float, float], resolution: float,
+                   sigma: float) -> Raster:
+    """Predictive occupancy σ(E[f(x + u)]), u ~ N(0, σ² I), of every pixel: the expected
+    log-odds is the log-odds field convolved with the Gaussian (f = wᵀΦ + b is linear in
+    the features), so the map's log-odds is rasterised with a 4σ margin and filtered.
+    Exact up to the raster's sampling of f (a pixel is far finer than the kernels), and
+    its cost does not grow with σ as the per-point quadrature does."""
+    from scipy.ndimage import gaussian_filter
+
+    k = int(np.ceil(4.0 * sigma / resolution))  # margin in pixels
+    pad = k * resolution
+    wide = (bounds[0] - pad, bounds[1] + pad, bounds[2] - pad, bounds[3] + pad)
+    try:
+        check_image_size(wide, resolution)
+    except InputError:
+        raise InputError(f"a position σ of {sigma:g} m at {resolution} m per pixel needs a "
+                         f"{pad:.0f} m margin around the map, beyond the picture limits; "
+                         "use a coarser resolution") from None
+    f = rasterize(hmap.log_odds, wide, resolution).prob
+    f = gaussian_filter(f, sigma / resolution, mode="nearest", truncate=4.0)
+    ny, nx = raster_shape(bounds, resolution)
+    return Raster(1.0 / (1.0 + np.exp(-f[k : k + ny, k : k + nx])),
+                  np.array([bounds[0], bounds[2]]), resolution)
+
+
+def render_map_file(map_path: str | Path, out: str | Path, resolution: float,
+                    position_sigma: float = 0.0) -> Raster | None:
+    """Render a saved map (``map.npz``) over its stored bounds (or, for maps saved without
+    them, the extent of its nonzero features) into a picture at ``resolution`` m per
+    pixel. With ``position_sigma`` > 0 (m) every pixel is the predictive occupancy of a
+    position known to N(x, σ² I): the map as a robot with that much position uncertainty
+    should read it. A 3D map is drawn as slices and a 3D overview (``render3d``); the
+    raster is returned for 2D maps."""
+    from .hilbert_map import load_map
+
+    check_picture_suffix(out)
+    hmap = load_map(map_path)
+    b = map_bounds(hmap, map_path)
+    dim = len(b) // 2
+    cov = np.eye(dim) * position_sigma**2 if position_sigma > 0 else None
+    suffix = f", position σ {position_sigma} m" if cov is not None else ""
+    if dim == 3:
+        from .render3d import save_slices_png, slice_heights
+
+        if cov is not None:
+            raise InputError("--position-sigma draws 2D maps; a 3D map is drawn without it")
+
+        pos = hmap.features.center_positions(np.flatnonzero(hmap.coef_ > 0)) if hasattr(
+            hmap.features, "center_positions") else np.zeros((0, 3))
+        save_slices_png(lambda X: hmap.occupancy(X, covariances=cov), b,
+                        slice_heights(pos[:, 2]), resolution, out,
+                        f"3D Hilbert map at {resolution} m{suffix}")
+        return None
     check_image_size(b, resolution)
-    cov = np.eye(2) * position_sigma**2 if position_sigma > 0 else None
-    raster = rasterize(lambda X: hmap.occupancy(X, covariances=cov), b, resolution)
-    save_png(raster, out, f"Hilbert map at {resolution} m" + (
-        f", position σ {position_sigma} m" if cov is not None else ""))
+    if position_sigma >= resolution:
+        raster = blurred_raster(hmap, b, resolution, position_sigma)
+    else:  # narrower than a pixel: the exact expectation is cheap and a filter too coarse
+        raster = rasterize(lambda X: hmap.occupancy(X, covariances=cov), b, resolution)
+    save_png(raster, out, f"Hilbert map at {resolution} m{suffix}")
     return raster

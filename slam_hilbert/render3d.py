@@ -89,24 +89,32 @@ def save_slices_png(occupancy: Callable[[np.ndarray], np.ndarray], bounds: Bound
     nx, ny = max(1, int(np.ceil((xmax - xmin) / res))), max(1, int(np.ceil((ymax - ymin) / res)))
     xs, ys = xmin + (np.arange(nx) + 0.5) * res, ymin + (np.arange(ny) + 0.5) * res
     gx, gy = np.meshgrid(xs, ys)
-    aspect = (ymax - ymin) / max(xmax - xmin, 1e-9)
+    aspect = min(max((ymax - ymin) / max(xmax - xmin, 1e-9), 0.4), 2.5)
     n = len(heights)
-    fig = plt.figure(figsize=(4.2 * (n + 1.3), 4.2 * min(max(aspect, 0.5), 2.0) + 0.8))
+    cols = 2 if n > 1 else 1  # slices in a grid of two columns, the 3D view beside them
+    rows = int(np.ceil(n / cols))
+    panel = 3.6  # inches per slice panel's width: ~1,300 x 900 pixels for four slices
+    fig = plt.figure(figsize=(panel * (cols + 1.6), panel * aspect * rows + 1.2),
+                     layout="constrained")
     try:
+        grid = fig.add_gridspec(rows, cols + 1, width_ratios=[1.0] * cols + [1.6])
         im = None
+        slice_axes = []
         for k, h in enumerate(heights):
-            ax = fig.add_subplot(1, n + 1, k + 1)
+            ax = fig.add_subplot(grid[k // cols, k % cols])
+            slice_axes.append(ax)
             P = occupancy(np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, h)]))
             im = ax.imshow(P.reshape(ny, nx), origin="lower", extent=(xmin, xmax, ymin, ymax),
                            cmap="RdBu_r", vmin=0, vmax=1, interpolation="nearest")
             if trajectory is not None and len(trajectory):
                 ax.plot(trajectory[:, 0], trajectory[:, 1], "-", color="gold", lw=0.8)
             ax.set_title(f"z = {h:.2f} m", fontsize=9)
-            ax.set_xlabel("x [m]")
-            if k == 0:
+            if k // cols == rows - 1:
+                ax.set_xlabel("x [m]")
+            if k % cols == 0:
                 ax.set_ylabel("y [m]")
-        fig.colorbar(im, ax=fig.axes, label="p(occupied)", fraction=0.02, pad=0.01)
-        ax3 = fig.add_subplot(1, n + 1, n + 1, projection="3d")
+        fig.colorbar(im, ax=slice_axes, label="p(occupied)", shrink=0.8)
+        ax3 = fig.add_subplot(grid[:, cols], projection="3d")
         vres = voxel_resolution(bounds, 2 * res, 400_000)
         pts, _p = occupied_voxels(occupancy, bounds, vres)
         top = max(heights)
@@ -114,7 +122,7 @@ def save_slices_png(occupancy: Callable[[np.ndarray], np.ndarray], bounds: Bound
         if len(pts) > 60_000:
             pts = pts[np.random.default_rng(0).choice(len(pts), 60_000, replace=False)]
         sc = ax3.scatter(pts[:, 0], pts[:, 1], pts[:, 2], c=pts[:, 2], s=0.5, cmap="viridis",
-                         vmin=zmin, vmax=zmax)
+                         vmin=zmin, vmax=min(zmax, top))  # the colours span what is drawn
         if trajectory is not None and len(trajectory):
             ax3.plot(trajectory[:, 0], trajectory[:, 1], trajectory[:, 2], color="red", lw=1)
         ax3.set_xlabel("x [m]")
@@ -122,7 +130,7 @@ def save_slices_png(occupancy: Callable[[np.ndarray], np.ndarray], bounds: Bound
         ax3.set_zlabel("z [m]")
         ax3.set_title(f"surface cells, p > {OCCUPIED} ({vres:.2g} m), z ≤ {top:.2f} m",
                       fontsize=9)
-        fig.colorbar(sc, ax=ax3, label="height z [m]", fraction=0.03, pad=0.08)
+        fig.colorbar(sc, ax=ax3, label="height z [m]", shrink=0.6, pad=0.1)
         if title:
             fig.suptitle(title, fontsize=10)
         fmt = Path(path).suffix.lstrip(".").lower() or "png"

@@ -396,3 +396,27 @@ def test_a_replay_with_tiled_nystroem_features_maps_saves_and_renders(tmp_path, 
     hmap.map_metadata_.pop("bounds")
     hmap.save(tmp_path / "nobounds.npz")
     assert render_map_file(tmp_path / "nobounds.npz", tmp_path / "r2.png", 0.2).prob.size > 0
+
+
+def test_the_blurred_render_is_the_exact_predictive_occupancy(tmp_path, small_log):
+    """The filtered log-odds raster equals the expectation E[f(x + u)] of each pixel —
+    a 20,000-sample Monte Carlo average — within 0.01 (the per-point quadrature is off by
+    ~0.013 there), and a wide σ renders in seconds, not minutes."""
+    from slam_hilbert.render import blurred_raster, map_bounds
+
+    out = tmp_path / "run"
+    run_replay(small_log, out, RunConfig())
+    hmap = load_map(out / "map.npz")
+    b = map_bounds(hmap, out / "map.npz")
+    raster = blurred_raster(hmap, b, 0.1, 0.3)
+    rng = np.random.default_rng(0)
+    rows = rng.integers(0, raster.prob.shape[0], 40)
+    cols = rng.integers(0, raster.prob.shape[1], 40)
+    X = np.column_stack([b[0] + (cols + 0.5) * 0.1, b[2] + (rows + 0.5) * 0.1])
+    U = rng.normal(0.0, 0.3, (20000, 2))
+    mc = 1.0 / (1.0 + np.exp(-np.array([hmap.log_odds(x + U).mean() for x in X])))
+    assert np.abs(raster.prob[rows, cols] - mc).max() < 0.01
+    assert np.ptp(mc) > 0.3  # the probes see walls and free space, not just 0.5
+    t = time.perf_counter()
+    wide = blurred_raster(hmap, b, 0.1, 5.0)
+    assert time.perf_counter() - t < 30 and np.abs(wide.prob - 0.5).max() < 0.45

@@ -77,6 +77,12 @@ def bag_channels(path: str | Path) -> dict[str, str]:
         return {c.topic: c.msgtype for c in bag.reader.connections}
 
 
+def bag_message_count(path: str | Path, topic: str) -> int:
+    """Messages on ``topic``, from the bag's own index."""
+    with _Bag(path) as bag:
+        return sum(c.msgcount for c in bag.reader.connections if c.topic == topic)
+
+
 def iter_bag_messages(path: str | Path, topics: set[str], stats: Any | None = None,
                       with_time: bool = False) -> Iterator[tuple]:
     """(topic, CDR payload[, log time s]) of the messages on ``topics`` in file order; a

@@ -15,6 +15,8 @@ from typing import IO
 
 from ..errors import InputError, LogFormatError
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
 
 def read_magic(path: str | Path, n: int) -> bytes:
     """The first ``n`` bytes of a file; a ``LogFormatError`` naming it if it cannot be read."""

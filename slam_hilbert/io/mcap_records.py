@@ -20,8 +20,8 @@ from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
 
 from ..errors import LogFormatError
-from .bags import bag_channels, is_bag, iter_bag_messages
-from .files import read_magic
+from .bags import bag_channels, bag_message_count, is_bag, iter_bag_messages
+from .files import MCAP_MAGIC, read_magic
 
 log = logging.getLogger(__name__)
 
@@ -112,13 +112,31 @@ def in_stamp_order(messages: Iterable, window: int) -> Iterator:
         yield heapq.heappop(heap)[2]
 
 
+def message_count(path: str | Path, topic: str) -> int | None:
+    """How many messages ``topic`` holds, from the MCAP summary's statistics or the bag's
+    index (for progress and time estimates); None when the file does not say."""
+    path = Path(path)
+    try:
+        if is_bag(path):
+            return bag_message_count(path, topic)
+        with open(path, "rb") as fh:
+            summary = make_reader(fh).get_summary()
+        if summary is None or summary.statistics is None:
+            return None
+        counts = summary.statistics.channel_message_counts
+        return sum(counts.get(cid, 0) for cid, c in summary.channels.items()
+                   if c.topic == topic) or None
+    except Exception:  # no usable summary: the count is unknown, nothing more
+        return None
+
+
 def list_channels(path: str | Path, use_summary: bool = True) -> dict[str, str]:
     """Topic → schema name for every channel in the file, from the summary section when
     it is readable (and ``use_summary``), else from the channel records themselves."""
     path = Path(path)
     if is_bag(path):
         return bag_channels(path)
-    if read_magic(path, 8) != b"\x89MCAP0\r\n":
+    if read_magic(path, 8) != MCAP_MAGIC:
         raise LogFormatError(f"{path}: not an MCAP file (bad magic)")
     try:
         if not use_summary:

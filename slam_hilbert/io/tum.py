@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +45,9 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
                 v = [float(x) for x in tok]
             except ValueError as exc:
                 raise LogFormatError(f"{path}:{lineno}: {exc}") from exc
+            if not all(math.isfinite(x) for x in v):
+                raise LogFormatError(f"{path}:{lineno}: a stamp or pose that is not a finite "
+                                     f"number ({line.strip()})")
             times.append(v[0])
             poses.append((v[1], v[2], quaternion_to_yaw(*v[4:8])))
     return np.asarray(times), np.asarray(poses).reshape(-1, 3)
