@@ -46,10 +46,14 @@ def summary(metrics: dict, out: str | Path) -> str:
     if metrics.get("odom_time_offset_s"):
         rows.append(("odometry offset", f"{metrics['odom_time_offset_s']:+.3f} s from the "
                                         "scan stamps ([input] odom_time_offset)"))
+    if metrics.get("log_truncated"):
+        rows.append(("log", "ends early (truncated or damaged): mapped up to the damage"))
     for what in ("skipped", "repaired"):
         if metrics.get(what):
             rows.append((what, ", ".join(f"{n} {why}" for why, n in
                                          sorted(metrics[what].items()))))
+    for warning in metrics.get("warnings", []):
+        rows.append(("warning", warning))
     rows.append(("outputs", f"{out}/"))
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
@@ -133,9 +137,9 @@ def cmd_export(args: argparse.Namespace) -> int:
               f"{info['bytes']:,} bytes")
         return 0
     from .io.nav_map import write_nav_map
-    from .render import map_bounds, rasterize
+    from .render import rasterize, saved_map_bounds
 
-    bounds = map_bounds(hmap, args.map)
+    bounds = saved_map_bounds(hmap, args.map)
     if len(bounds) != 4:
         raise InputError(f"{args.map}: a 3D map; --pgm writes 2D maps (use --bt)")
     res = args.resolution or 0.05

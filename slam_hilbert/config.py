@@ -41,6 +41,13 @@ def _at_least(n: int) -> Callable[[Any], str | None]:
     return lambda v: None if v >= n else f"must be >= {n}"
 
 
+def _between(lo: float, hi: float, why: str = "") -> Callable[[Any], str | None]:
+    """Within [lo, hi]: the range where the setting gives a map at all and a bounded
+    memory; ``why`` says what lies outside."""
+    note = f" ({why})" if why else ""
+    return lambda v: None if lo <= v <= hi else f"must be in [{lo:g}, {hi:g}]{note}"
+
+
 def _one_of(*choices: str) -> Callable[[Any], str | None]:
     return lambda v: None if v in choices else "must be one of " + ", ".join(choices)
 
@@ -71,14 +78,21 @@ class InputConfig:
 
     scan_topic: str | None = None
     odom_topic: str | None = None
-    reorder_window: int = _f(256, _at_least(1), "scans held to restore stamp order")
+    reorder_window: int = _f(256, _between(1, 100_000), "scans held to restore stamp order")
     max_odom_gap: float = _f(5.0, _positive, "s: scans inside a longer odometry gap skipped")
     odom_time_offset: float | str = _f("auto", _offset, "s added to scan stamps, or auto")
     odom_repair_reversing: bool = _f(True, doc="re-sign forward steps with negative speed")
     max_odom_speed: float = _f(10.0, _positive, "m/s: faster odometry steps are bridged")
     max_odom_turn_rate: float = _f(10.0, _positive, "rad/s: ... and so are faster turns")
-    max_range: float = _f(100.0, _positive, "m: farther returns are no-returns")
-    max_beams: int = _f(20000, _at_least(1), "scans with more beams are skipped")
+    max_range: float = _f(100.0, _between(0.1, 1000.0),
+                          "m: farther returns are no-returns; for clouds (which carry no "
+                          "range limit) set the scanner's saturation range here")
+    min_range: float = _f(0.05, _between(0.0, 100.0),
+                          "m: cloud points closer than this are dropped (the robot's own "
+                          "body, drivers' (0, 0, 0)); scans use their range_min")
+    max_beams: int = _f(20000, _between(1, 1_000_000), "scans with more beams are skipped")
+    max_points: int = _f(2_000_000, _between(1, 20_000_000),
+                         "clouds with more points are skipped")
 
 
 @dataclass
@@ -86,27 +100,35 @@ class FeatureConfig:
     """Feature map of the Hilbert map (kind: sparse | fourier | nystroem | nystroem_tiled)."""
 
     kind: str = _f("sparse", _kind)
-    radius: float = _f(0.5, _positive, "sparse: support radius (m)")
-    spacing_ratio: float = _f(0.5, _positive, "sparse: lattice spacing / radius")
-    n_components: int | None = _f(None, _at_least(1), "fourier (10000) / nystroem (1000)")
-    gamma: float | None = _f(None, _positive,
+    radius: float = _f(0.5, _between(0.02, 5.0, "finer kernels than 2 cm need more data than "
+                                     "a lidar gives; wider ones blur walls away"),
+                       "sparse: support radius (m)")
+    spacing_ratio: float = _f(0.5, _between(0.1, 2.0, "the kernels must overlap"),
+                              "sparse: lattice spacing / radius")
+    n_components: int | None = _f(None, _between(1, 100_000, "dense features: memory grows "
+                                                 "with the square (Nyström) or per sample"),
+                                  "fourier (10000) / nystroem (1000)")
+    gamma: float | None = _f(None, _between(1e-3, 1e4, "kernel length scales of 1 cm to 30 m"),
                              "fourier (4) / nystroem (2) / nystroem_tiled (25): exp(-γ|x-x'|²)")
-    tile: int = _f(4, _at_least(1), "nystroem_tiled: centres per tile and axis")
+    tile: int = _f(4, _between(1, 12, "a tile's kernel matrix has tile^(2·dim) entries"),
+                   "nystroem_tiled: centres per tile and axis")
 
 
 @dataclass
 class MapConfig:
     """The SGD estimator (``HilbertMap``'s parameters)."""
 
-    alpha: float | None = _f(None, _positive, "elastic-net strength (1e-3 sparse, 1e-4 dense)")
+    alpha: float | None = _f(None, _between(1e-9, 1.0, "stronger regularisation leaves no "
+                                            "weight"),
+                             "elastic-net strength (1e-3 sparse, 1e-4 dense)")
     l1_ratio: float = _f(0.15, _ratio)
     schedule: str = _f("auto", _one_of("auto", "local", "global"))
     average: bool = True
     average_start: float = _f(0.0, _non_negative)
     fit_intercept: bool = False
     t0: float | None = _f(None, _positive, "learning-rate offset; unset = calibrated")
-    calibration_samples: int = _f(2000, _at_least(1))
-    query_batch: int = _f(65536, _at_least(1), "query points per feature batch")
+    calibration_samples: int = _f(2000, _between(1, 1_000_000))
+    query_batch: int = _f(65536, _between(1, 4_194_304), "query points per feature batch")
     seed: int = _f(0, _non_negative, "seeds the map, the features and the sampling")
     background: bool = _f(True, doc="train on a second thread while SLAM runs (same map)")
 
@@ -115,10 +137,11 @@ class MapConfig:
 class SamplesConfig:
     """Training samples drawn from each keyframe's beams (metres)."""
 
-    free_per_metre: float = _f(1.0, _non_negative)
-    hit_margin: float = _f(0.1, _non_negative)
-    no_return_length: float = _f(2.0, _non_negative)
-    voxel: float = _f(0.0, _non_negative, "m: 3D clouds keep one return per voxel (0 = all)")
+    free_per_metre: float = _f(1.0, _between(0.0, 20.0, "samples every 5 cm at the most"))
+    hit_margin: float = _f(0.1, _between(0.0, 10.0))
+    no_return_length: float = _f(2.0, _between(0.0, 1000.0))
+    voxel: float = _f(0.0, _between(0.0, 100.0),
+                      "m: 3D clouds keep one return per voxel (0 = all)")
 
 
 @dataclass
@@ -226,10 +249,19 @@ class RunConfig:
         return dataclasses.asdict(self)
 
     def validate(self) -> RunConfig:
-        """Check every value (type, range, choice); raises ``ConfigError`` naming the first
-        bad one. Returns ``self``."""
+        """Check every value (type, range, choice) and what settings ask of memory together;
+        raises ``ConfigError`` naming the first bad one. Returns ``self``."""
         _validate(self, "")
+        f = self.features
+        limit = DENSE_COMPONENT_LIMITS.get(f.kind)
+        if limit is not None and f.n_components is not None and f.n_components > limit:
+            raise ConfigError(f"config [features] n_components = {f.n_components}: at most "
+                              f"{limit:,} for kind {f.kind} (memory)")
         return self
+
+
+# dense kinds: Nyström holds an m × m kernel matrix, Fourier a row of m per sample
+DENSE_COMPONENT_LIMITS = {"nystroem": 20_000, "fourier": 100_000}
 
 
 def _validate(obj: Any, where: str) -> None:

@@ -106,6 +106,29 @@ def world_auc(occupancy, world, scans, gt_times: np.ndarray, gt_poses: np.ndarra
     return roc_auc(y, occupancy(P))
 
 
+BLANK_MAP_AUC = 0.6  # a map that ranks its own training samples no better is nearly blank
+
+
+def fit_warning(occupancy, X: np.ndarray, y: np.ndarray, max_samples: int = 20000,
+                seed: int = 0) -> tuple[float | None, str | None]:
+    """AUC of a trained map on (a random subset of) its own training samples, and a
+    warning when it is near chance: settings that leave the map blank (kernels far wider
+    or narrower than the data, a crushing regularisation) show here even without ground
+    truth. (None, None) when the samples hold one class only."""
+    from .metrics import roc_auc
+
+    if len(y) == 0 or y.min() == y.max():
+        return None, None
+    if len(y) > max_samples:
+        keep = np.random.default_rng(seed).choice(len(y), max_samples, replace=False)
+        X, y = X[keep], y[keep]
+    auc = float(roc_auc(y, occupancy(X)))
+    if auc >= BLANK_MAP_AUC:
+        return auc, None
+    return auc, (f"the map separates its own training samples at AUC {auc:.2f} (0.5 is "
+                 "chance): the [features] / [map] settings leave it nearly blank")
+
+
 def false_closures(run_dir: str | Path, log_path: str | Path, max_trans: float = 0.2,
                    max_rot_deg: float = 3.0) -> int:
     """Loop closures of a replay (``run_dir``'s metrics.json and keyframes.tum) whose

@@ -21,13 +21,18 @@ import numpy as np
 from .conditioning import resolve_odom_time_offset
 from .config import RunConfig, to_toml
 from .errors import InputError, SlamHilbertError
-from .evaluation import ate_rms, world_auc
+from .evaluation import ate_rms, fit_warning, world_auc
 from .io.files import write_text_atomic
 from .io.mcap_index import LogIndex, index_log, read_world
 from .io.mcap_reader import read_log
 from .io.mcap_records import ReadStats, message_count
 from .io.run_folder import prepare_run_folder, write_manifest
-from .io.run_outputs import write_json, write_map_files, write_trajectories
+from .io.run_outputs import (
+    write_ground_truth,
+    write_json,
+    write_map_files,
+    write_trajectories,
+)
 from .mapping import make_map
 from .progress import CompileWatch
 from .sim import World
@@ -211,12 +216,37 @@ class ReplayPipeline:
         write_trajectories(self.out, times, poses,
                            np.array([kf.stamp for kf in system.keyframes]), key_poses)
         if system.hmap.is_fitted:
+            self.check_fit(system.hmap.occupancy, *self._training_sample(key_poses))
             self.metrics.update(self._truth_metrics(times, poses, keyscans))
             self.metrics["map_picture_resolution_m"] = write_map_files(
                 self.out, system.hmap, cfg.to_dict(),
                 f"Hilbert map ({cfg.features.kind}, poses: {cfg.poses})",
                 cfg.output.render_resolution, times, poses, key_poses, keyscans)
         self.metrics["odom_time_offset_s"] = self.offset
+
+    def _training_sample(self, key_poses: np.ndarray, target: int = 20000
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """Training samples of evenly spread keyframes at their final poses (map frame)."""
+        from .geometry import compose, transform_points
+
+        kfs = self.system.keyframes
+        total = sum(len(kf.samples) for kf in kfs)
+        step = max(1, total // target)  # keyframes apart, for ~target samples in all
+        X = [transform_points(compose(key_poses[i], kfs[i].mount), kfs[i].samples.points)
+             for i in range(0, len(kfs), step) if len(kfs[i].samples)]
+        y = [kfs[i].samples.labels for i in range(0, len(kfs), step) if len(kfs[i].samples)]
+        if not X:
+            return np.zeros((0, 2)), np.zeros(0)
+        return np.vstack(X), np.concatenate(y)
+
+    def check_fit(self, occupancy, X: np.ndarray, y: np.ndarray) -> None:
+        """The map's AUC on its own training samples (``training_auc``) and a warning in
+        ``metrics["warnings"]`` and the log when it is near chance."""
+        auc, warning = fit_warning(occupancy, X, y)
+        self.metrics["training_auc"] = auc
+        if warning:
+            self.metrics.setdefault("warnings", []).append(warning)
+            log.warning("%s: %s", self.log_path, warning)
 
     def write_metrics(self) -> None:
         """``metrics.json`` with the stage times (disjoint within a thread; see
@@ -264,6 +294,7 @@ class ReplayPipeline:
             log.warning("%s: the world attachment is malformed (%s); no ground-truth scores",
                         self.log_path, exc)
             return {}
+        write_ground_truth(self.out, times, idx.ground_truth_times, idx.ground_truth_poses)
         return {"auc": world_auc(self.system.hmap.occupancy, world, keyscans,
                                  idx.ground_truth_times, idx.ground_truth_poses),
                 "ate_rms_m": ate_rms(times, poses, idx.ground_truth_times,

@@ -46,7 +46,24 @@ def sampling_of(cfg) -> CloudSamplingConfig:
     """The 3D sampling rules of a run configuration."""
     s = cfg.sampling
     return CloudSamplingConfig(s.free_per_metre, s.hit_margin, s.no_return_length,
-                               cfg.input.max_range, voxel=s.voxel)
+                               cfg.input.max_range, cfg.input.min_range, voxel=s.voxel)
+
+
+MAX_CLOUD_SAMPLES = 4_000_000  # training samples one cloud may give (~100 MB); more: thinned
+
+
+def thin_points(points: np.ndarray, origin: np.ndarray, sampling: CloudSamplingConfig,
+                rng: np.random.Generator, budget: int | None = None) -> np.ndarray:
+    """The points of a cloud, a random subset when their rays would give more than
+    ``budget`` samples (a hit and ``free_per_metre`` free samples per metre of each ray),
+    so one dense cloud cannot exhaust memory; the subset keeps the points' order."""
+    budget = MAX_CLOUD_SAMPLES if budget is None else budget
+    reach = np.minimum(np.linalg.norm(points - origin, axis=1), sampling.max_range)
+    expected = len(points) + sampling.free_per_metre * float(reach.sum())
+    if expected <= budget:
+        return points
+    keep = max(1, int(len(points) * budget / expected))
+    return points[np.sort(rng.choice(len(points), keep, replace=False))]
 
 
 class CloudReplayPipeline(ReplayPipeline):
@@ -75,18 +92,28 @@ class CloudReplayPipeline(ReplayPipeline):
         self.base_poses: list[np.ndarray] = []
         self.hit_z: list[np.ndarray] = []
         self.test_clouds: list[CloudRecord] = []
+        self.fit_X: list[np.ndarray] = []
+        self.fit_y: list[np.ndarray] = []
         self.point_counts: Counter = Counter()
         self.n_samples = 0
         pending: list[tuple[np.ndarray, np.ndarray]] = []
         n_pending = 0
         try:
             for i, rec in enumerate(read_clouds(self.log_path, self.index, self.stats,
-                                                self.cfg.input.reorder_window)):
-                X, y, counts = ray_samples(rec.points, rec.sensor_pose, self.sampling, self.rng)
+                                                self.cfg.input.reorder_window,
+                                                self.cfg.input.max_points)):
+                points = thin_points(rec.points, rec.sensor_pose[:3, 3], self.sampling,
+                                     self.rng)
+                if len(points) < len(rec.points):
+                    self.stats.skipped[Skip.THINNED_POINTS] += len(rec.points) - len(points)
+                X, y, counts = ray_samples(points, rec.sensor_pose, self.sampling, self.rng)
                 self.point_counts.update(counts)
                 self.times.append(rec.stamp)
                 self.base_poses.append(rec.base_pose)
                 self.hit_z.append(X[y == 1, 2][::10])
+                if i % 5 == 0:  # a thin sample of the training data, for check_fit
+                    self.fit_X.append(X[::50])
+                    self.fit_y.append(y[::50])
                 if i % 5 == 0:
                     self.test_clouds.append(rec)
                 pending.append((X, y))
@@ -149,6 +176,7 @@ class CloudReplayPipeline(ReplayPipeline):
         write_tum3d(self.out / "trajectory.tum", times, poses)
         if not self.hmap.is_fitted:
             return
+        self.check_fit(self.hmap.occupancy, np.vstack(self.fit_X), np.concatenate(self.fit_y))
         self.metrics.update(self._truth_metrics())
         bounds = self.bounds()
         self.hmap.save(self.out / "map.npz", extra={"config": cfg.to_dict(), "bounds": bounds})

@@ -154,7 +154,7 @@ def check_picture_suffix(path: str | Path) -> str:
 PICTURE_FORMATS = ("png", "pdf", "svg", "jpg", "jpeg", "tif", "tiff", "webp", "eps", "ps")
 
 
-def map_bounds(hmap, map_path: str | Path) -> tuple[float, ...]:
+def saved_map_bounds(hmap, map_path: str | Path) -> tuple[float, ...]:
     """A saved map's bounds (stored, else the extent of its nonzero features): 4 numbers
     in 2D, 6 in 3D."""
     from .errors import SlamHilbertError
@@ -206,7 +206,7 @@ def render_map_file(map_path: str | Path, out: str | Path, resolution: float,
 
     check_picture_suffix(out)
     hmap = load_map(map_path)
-    b = map_bounds(hmap, map_path)
+    b = saved_map_bounds(hmap, map_path)
     dim = len(b) // 2
     cov = np.eye(dim) * position_sigma**2 if position_sigma > 0 else None
     suffix = f", position σ {position_sigma} m" if cov is not None else ""

@@ -70,7 +70,7 @@ class Skip:
     DUPLICATE_ODOMETRY_STAMPS = "duplicate_odometry_stamps"
     DUPLICATE_GROUND_TRUTH_STAMPS = "duplicate_ground_truth_stamps"
     DUPLICATE_SCAN = "duplicate_scan_stamp"
-    TOO_MANY_BEAMS = "too_many_beams"
+    TOO_MANY_BEAMS = "too_many_beams"  # scans over [input] max_beams, clouds over max_points
     NONFINITE_ODOMETRY = "nonfinite_odometry"
     IMPLAUSIBLE_ODOMETRY = "implausible_odometry_messages"
     ODOMETRY_JUMPS_BRIDGED = "odometry_jumps_bridged"  # a repair
@@ -80,6 +80,7 @@ class Skip:
     NO_TRANSFORM = "no_transform_to_fixed_frame_at_stamp"
     TRANSFORM_CYCLE = "transform_tree_cycle_through_sensor_frame"
     CLOSE_POINTS = "cloud_points_closer_than_min_range"  # points, not clouds
+    THINNED_POINTS = "cloud_points_thinned_to_the_sample_budget"  # points, not clouds
 
 
 class StageTimer:

@@ -277,3 +277,34 @@ def test_a_3d_log_with_nothing_to_map_fails_with_the_reason(tmp_path, capsys, ca
     assert err.count("\n") == 1 and "no usable" in err and reason in err
     assert json.loads((out / "manifest.json").read_text())["status"] == "failed"
     assert not (out / "map.npz").exists()
+
+
+def test_min_range_drops_the_robots_own_body_and_dense_clouds_are_thinned(tmp_path, capsys,
+                                                                          monkeypatch):
+    """``[input] min_range`` drops returns from the robot's body (a ring at 0.3 m); a
+    cloud whose rays would give more samples than the budget is thinned, counted, and
+    the replay stays within it."""
+    import slam_hilbert.pipeline3d as p3
+
+    rng = np.random.default_rng(3)
+    world = rng.uniform(-6, 6, (100_000, 3))
+    ang = rng.uniform(0, 2 * np.pi, 500)
+    body = np.column_stack([0.3 * np.cos(ang), 0.3 * np.sin(ang), np.zeros(500)])
+    path = _cloud_log(tmp_path / "body.mcap", [("map", "base_link"), ("base_link", "lidar")],
+                      np.vstack([world, body]))
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[input]\nmin_range = 0.5\n")
+    monkeypatch.setattr(p3, "MAX_CLOUD_SAMPLES", 150_000)
+    assert main(["replay", str(path), "--out", str(tmp_path / "r"), "--config", str(cfg)]) == 0
+    m = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    thinned = m["skipped"]["cloud_points_thinned_to_the_sample_budget"]
+    assert 2 * 60_000 < thinned < 2 * 100_500  # most points of both clouds
+    assert m["samples"] <= 2 * 150_000 * 1.05
+    # the body ring and the few world points within 0.5 m are dropped; with the default
+    # 5 cm only world points that close would be
+    close = m["skipped"]["cloud_points_closer_than_min_range"]
+    kept = 1 - thinned / (2 * 100_500)
+    assert close >= 0.8 * 2 * 500 * kept
+    pts = rng.uniform(-1, 1, (50, 3))
+    sampling = CloudSamplingConfig(1.0, 0.1, 2.0, 30.0)
+    assert len(p3.thin_points(pts, np.zeros(3), sampling, rng, budget=10_000)) == 50

@@ -402,12 +402,12 @@ def test_the_blurred_render_is_the_exact_predictive_occupancy(tmp_path, small_lo
     """The filtered log-odds raster equals the expectation E[f(x + u)] of each pixel —
     a 20,000-sample Monte Carlo average — within 0.01 (the per-point quadrature is off by
     ~0.013 there), and a wide σ renders in seconds, not minutes."""
-    from slam_hilbert.render import blurred_raster, map_bounds
+    from slam_hilbert.render import blurred_raster, saved_map_bounds
 
     out = tmp_path / "run"
     run_replay(small_log, out, RunConfig())
     hmap = load_map(out / "map.npz")
-    b = map_bounds(hmap, out / "map.npz")
+    b = saved_map_bounds(hmap, out / "map.npz")
     raster = blurred_raster(hmap, b, 0.1, 0.3)
     rng = np.random.default_rng(0)
     rows = rng.integers(0, raster.prob.shape[0], 40)

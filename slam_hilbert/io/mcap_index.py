@@ -15,7 +15,13 @@ from ..conditioning import condition_odometry, sorted_track
 from ..errors import LogFormatError, TopicError
 from ..telemetry import Skip
 from .bags import is_bag
-from .mcap_records import ReadStats, iter_messages, iter_records, list_channels
+from .mcap_records import (
+    ReadStats,
+    file_ends_early,
+    iter_messages,
+    iter_records,
+    list_channels,
+)
 from .ros2_msgs import LASER_SCAN, ODOMETRY, decode_odometry, decode_tf
 
 log = logging.getLogger(__name__)
@@ -79,6 +85,9 @@ def index_log(path: str | Path, scan_topic: str | None = None,
         channels = {**channels, **list_channels(path, use_summary=False)}
     scan_t = pick_topic(channels, LASER_SCAN, "/scan", scan_topic, path)
     if scan_t is None:
+        if file_ends_early(path):
+            raise LogFormatError(f"{path}: the file ends early (truncated or damaged) before "
+                                 f"any {LASER_SCAN} channel; topics read: {_listing(channels)}")
         raise TopicError(f"{path}: no {LASER_SCAN} channel; topics: {_listing(channels)}")
     odom_t = pick_topic(channels, ODOMETRY, "/odom", odom_topic, path,
                         exclude=(GROUND_TRUTH_TOPIC,))

@@ -44,8 +44,23 @@ class ReadStats:
         return ", ".join(parts)
 
 
-def iter_records(path: Path, stats: ReadStats | None) -> Iterator:
-    """All records of an MCAP file in file order; a damaged tail ends the stream."""
+_WARNED: set[tuple[str, int]] = set()  # (file, size): a damaged file is reported once
+
+
+def _damage(path: Path, fh, exc: BaseException) -> str:
+    """Where and how a file stopped reading: byte offset, size, the error's name."""
+    try:
+        where, size = fh.tell(), path.stat().st_size
+        at = f"near byte {where:,} of {size:,}"
+    except (OSError, ValueError):
+        at = "part-way"
+    detail = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+    return f"{at} ({detail})"
+
+
+def iter_records(path: Path, stats: ReadStats | None, quiet: bool = False) -> Iterator:
+    """All records of an MCAP file in file order; a damaged tail ends the stream (logged
+    once per file and process unless ``quiet``)."""
     try:
         fh = open(path, "rb")
     except OSError as exc:
@@ -54,13 +69,27 @@ def iter_records(path: Path, stats: ReadStats | None) -> Iterator:
         try:
             yield from StreamReader(fh).records
         except Exception as exc:  # damaged bytes surface as many types (struct, zstd, …)
-            if stats is not None:
-                if not stats.truncated:
-                    log.warning("%s: stopped reading at a damaged or truncated record (%s)",
-                                path, exc)
-                stats.truncated = True
-            else:
-                raise LogFormatError(f"{path}: not a readable MCAP file ({exc})") from exc
+            if stats is None:
+                raise LogFormatError(f"{path}: not a readable MCAP file "
+                                     f"({_damage(path, fh, exc)})") from exc
+            key = (str(Path(path).resolve()), path.stat().st_size)
+            if not stats.truncated and not quiet and key not in _WARNED:
+                _WARNED.add(key)
+                log.warning("%s: the file ends early (truncated or damaged) %s; what comes "
+                            "before is used", path, _damage(path, fh, exc))
+            stats.truncated = True
+
+
+def file_ends_early(path: str | Path) -> bool:
+    """Whether an MCAP file stops at damage or a cut before its end (read record by
+    record; bags answer False, their reader reports damage itself)."""
+    path = Path(path)
+    if is_bag(path):
+        return False
+    stats = ReadStats()
+    for _ in iter_records(path, stats, quiet=True):
+        pass
+    return stats.truncated
 
 
 def iter_messages(path: Path, topics: set[str], stats: ReadStats | None,
@@ -150,7 +179,7 @@ def list_channels(path: str | Path, use_summary: bool = True) -> dict[str, str]:
         pass
     schemas: dict[int, str] = {}
     topics: dict[str, str] = {}
-    for rec in iter_records(path, ReadStats()):
+    for rec in iter_records(path, ReadStats(), quiet=True):
         if isinstance(rec, Schema):
             schemas[rec.id] = rec.name
         elif isinstance(rec, Channel):

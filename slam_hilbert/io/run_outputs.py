@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from ..geometry import compose, transform_points
+from ..geometry import compose, interpolate_poses, transform_points
 from ..hilbert_map import HilbertMap
 from ..render import rasterize, replay_picture_resolution, save_png
 from ..scan import ScanRecord
@@ -27,6 +27,17 @@ def write_trajectories(out: Path, times: np.ndarray, poses: np.ndarray,
     if len(times):
         write_tum(out / "trajectory.tum", times, poses)
         write_tum(out / "keyframes.tum", key_times, key_poses)
+
+
+def write_ground_truth(out: Path, times: np.ndarray, gt_times: np.ndarray,
+                       gt_poses: np.ndarray) -> None:
+    """``ground_truth.tum``: a simulated log's true poses at the trajectory's stamps (those
+    inside the ground truth's span), so ``evo_ape tum ground_truth.tum trajectory.tum
+    --align`` reproduces ``ate_rms_m``."""
+    inside = times[(times >= gt_times[0]) & (times <= gt_times[-1])]
+    if len(inside):
+        write_tum(out / "ground_truth.tum", inside, interpolate_poses(inside, gt_times,
+                                                                      gt_poses))
 
 
 def map_bounds(poses: np.ndarray, keyscans: list[ScanRecord], margin: float = 1.0
