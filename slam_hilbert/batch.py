@@ -36,9 +36,9 @@ class BatchInterrupted(SlamHilbertError):
         self.rows = rows
 
 
-def _progress_events(name: str) -> Callable[[int, int | None], None] | None:
-    """A replay progress callback that sends an event to the client every
-    ``PROGRESS_EVERY`` s, when running on a Dask worker."""
+def _progress_events(name: str, every: float) -> Callable[[int, int | None], None] | None:
+    """A replay progress callback that sends an event to the client every ``every`` s,
+    when running on a Dask worker."""
     try:
         from distributed import get_worker
 
@@ -49,14 +49,15 @@ def _progress_events(name: str) -> Callable[[int, int | None], None] | None:
 
     def send(i: int, n: int | None) -> None:
         now = time.perf_counter()
-        if now - last[0] >= PROGRESS_EVERY:
+        if now - last[0] >= every:
             last[0] = now
             worker.log_event(PROGRESS_TOPIC, {"log": name, "scans": i, "total": n})
 
     return send
 
 
-def replay_job(log_path: str, out_dir: str, cfg: dict[str, Any], overwrite: bool) -> dict:
+def replay_job(log_path: str, out_dir: str, cfg: dict[str, Any], overwrite: bool,
+               progress_every: float = PROGRESS_EVERY) -> dict:
     """One log's replay on a worker: its summary row, ``status`` ok or failed (with the
     one-line reason); relations are scored when ``<log>.relations`` lies beside it."""
     from .evaluation import evaluate_run
@@ -66,7 +67,8 @@ def replay_job(log_path: str, out_dir: str, cfg: dict[str, Any], overwrite: bool
     t = time.perf_counter()
     try:
         m = run_replay(log_path, out_dir, config_from_dict(cfg),
-                       _progress_events(Path(out_dir).name), overwrite=overwrite)
+                       _progress_events(Path(out_dir).name, progress_every),
+                       overwrite=overwrite)
         row.update({k: m.get(k) for k in ("scans", "keyframes", "loop_closures", "ate_rms_m",
                                           "auc")})
         relations = Path(log_path).with_suffix(".relations")
@@ -157,8 +159,13 @@ def _client(scheduler: str | None, workers: int | None,
         where = f"scheduler {scheduler}"
     else:
         n = workers or os.cpu_count() or 1
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                               dashboard_address=None)
+        quiet = logging.WARNING if log.isEnabledFor(logging.INFO) else logging.CRITICAL
+        try:
+            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                   dashboard_address=None, silence_logs=quiet)
+        except Exception as exc:  # worker processes that cannot start (any type)
+            raise InputError(f"could not start a local Dask cluster of {n} workers "
+                             f"({type(exc).__name__}: {exc})") from None
         client, where = Client(cluster), "a local cluster"
     if notify:
         n_workers = len(client.scheduler_info().get("workers", {}))
@@ -183,7 +190,8 @@ def _mark_interrupted(run_dir: Path) -> None:
 def run_batch(logs: Sequence[str | Path], out: str | Path, cfg: RunConfig,
               scheduler: str | None = None, workers: int | None = None,
               overwrite: bool = False, progress: Callable[[dict], None] | None = None,
-              notify: Callable[[str], None] | None = None) -> list[dict]:
+              notify: Callable[[str], None] | None = None,
+              progress_every: float = PROGRESS_EVERY) -> list[dict]:
     """Replay every log into ``out/<name>/``; writes ``summary.csv`` and ``summary.md``
     (one row per log, in the order given) and returns the rows. ``notify`` gets the
     cluster's description and each log's progress lines. Ctrl-C cancels the jobs, marks
@@ -202,7 +210,7 @@ def run_batch(logs: Sequence[str | Path], out: str | Path, cfg: RunConfig,
         if notify:
             client.subscribe_topic(PROGRESS_TOPIC, lambda ev: notify(_progress_line(ev[1])))
         futures = {client.submit(replay_job, str(Path(p).resolve()), str(out / name),
-                                 cfg.to_dict(), overwrite, pure=False): i
+                                 cfg.to_dict(), overwrite, progress_every, pure=False): i
                    for i, (p, name) in enumerate(zip(logs, names, strict=True))}
         for fut in as_completed(futures):
             i = futures[fut]
@@ -216,10 +224,11 @@ def run_batch(logs: Sequence[str | Path], out: str | Path, cfg: RunConfig,
     except KeyboardInterrupt:
         interrupted = True
         logging.getLogger("distributed").setLevel(logging.CRITICAL)  # cancellation noise
-        try:
-            client.cancel(list(futures))
-        except Exception:  # the cluster is going down with us; nothing more to cancel
-            pass
+        if cluster is None:  # a shared cluster: free its workers (a local one just stops)
+            try:
+                client.cancel(list(futures))
+            except Exception:  # the scheduler went away as well: nothing more to cancel
+                pass
     finally:
         try:
             client.close()
