@@ -1,7 +1,7 @@
 """Optional compilation of hot loops with numba, with the interpreted function as fallback.
 
-Every kernel in the package is written once, as plain Python over NumPy arrays. When numba
-is installed (the ``fast`` extra) it is compiled; otherwise the same code runs interpreted,
+Every kernel in the package is written once, as plain Python over NumPy arrays. With numba
+(a dependency; ``SLAM_HILBERT_NO_NUMBA=1`` turns it off) it is compiled; otherwise the same code runs interpreted,
 so results are identical either way and only speed differs.
 """
 
@@ -84,5 +84,6 @@ def jit(func: F | None = None, *, inline: bool = False) -> F:
 def warn_if_interpreted(what: str) -> None:
     """Log once per process that a hot loop runs interpreted (correct but slow)."""
     if not HAVE_NUMBA and not getattr(warn_if_interpreted, "_done", False):
-        log.warning("numba not installed: %s runs interpreted (install the 'fast' extra)", what)
+        log.warning("compiled kernels off (numba missing, or SLAM_HILBERT_NO_NUMBA set): %s "
+                    "runs interpreted, same results, slower", what)
         warn_if_interpreted._done = True  # type: ignore[attr-defined]

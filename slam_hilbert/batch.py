@@ -102,6 +102,12 @@ def run_names(logs: Sequence[str | Path]) -> list[str]:
     return names
 
 
+def max_local_workers() -> int:
+    """The most worker processes a local cluster may start: 4 per core (each replay
+    holds its log's keyframes and map, ~0.5-1 GiB)."""
+    return 4 * (os.cpu_count() or 1)
+
+
 def check_scheduler(address: str, timeout: float = SCHEDULER_TIMEOUT) -> dict:
     """Ask ``address`` who it is, within ``timeout`` s: the scheduler's identity, or an
     ``InputError`` saying what answered instead (nothing, a server that is not Dask's, a
@@ -151,13 +157,15 @@ def _client(scheduler: str | None, workers: int | None,
     if not log.isEnabledFor(logging.INFO):  # Dask's own chatter only with -v
         for name in ("distributed", "dask"):
             logging.getLogger(name).setLevel(logging.ERROR)
-    if workers is not None and (not isinstance(workers, int) or workers < 1):
-        raise InputError(f"--workers must be a whole number >= 1, not {workers}")
     if scheduler:
         check_scheduler(scheduler)
         client, cluster = Client(scheduler, timeout=f"{SCHEDULER_TIMEOUT:g}s"), None
         where = f"scheduler {scheduler}"
     else:
+        most = max_local_workers()
+        if workers is not None and (not isinstance(workers, int) or not 1 <= workers <= most):
+            raise InputError(f"--workers must be a whole number from 1 to {most} (4 per "
+                             f"core of this machine), not {workers}")
         n = workers or os.cpu_count() or 1
         quiet = logging.WARNING if log.isEnabledFor(logging.INFO) else logging.CRITICAL
         try:

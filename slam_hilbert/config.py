@@ -349,7 +349,10 @@ def _migrate(data: dict[str, Any], path: str) -> dict[str, Any]:
             if new is None:
                 continue
             log.warning("%s: [%s] %s is now [%s] %s", path, section, key, *new)
-            out.setdefault(new[0], {})[new[1]] = table.pop(key)
+            target = out.setdefault(new[0], {})
+            if not isinstance(target, dict):
+                raise ConfigError(f"config {new[0]}: expected a table [{new[0]}]")
+            target[new[1]] = table.pop(key)
         if section == "slam" and not table:
             del out["slam"]
     return out

@@ -118,6 +118,10 @@ def test_demo_runs_from_a_plain_install_in_any_folder(tmp_path):
     assert str(venv) in where  # the installed copy ran, not the checkout
     m = json.loads((elsewhere / "demo_run" / "metrics.json").read_text())
     assert m["scans"] == 1800 and m["ate_rms_m"] < 0.01
+    # off a terminal: the first run's compilation is a step of its own, then a closing
+    # progress line with the rate
+    assert "compiling kernels (first run only" in r.stderr and m["kernel_compilation_s"] > 1
+    assert "replay: 1,800 scans" in r.stderr and "scans/s" in r.stderr
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,7 @@ from slam_hilbert.mapping import make_map
 
 BAD_VALUES = [
     ("graph", "robust", '"nonsense"', "cauchy, huber"),
-    ("map", "alpha", "-0.001", "> 0"),
+    ("map", "alpha", "-0.001", "[1e-09, 1]"),
     ("map", "l1_ratio", "5", "[0, 1]"),
     ("keyframes", "distance", "-0.5", "> 0"),
     ("input", "max_odom_gap", "-1.0", "> 0"),
@@ -28,7 +28,23 @@ BAD_VALUES = [
     ("input", "odom_time_offset", '"soon"', "auto"),
     ("map", "alpha", '"big"', "expected"),
     ("map", "alpha", "inf", "finite"),
+    # settings that used to give a blank map or a MemoryError after scans had run
+    ("map", "alpha", "1e300", "[1e-09, 1]"),
+    ("features", "gamma", "1e-12", "[0.001, 10000]"),
+    ("features", "gamma", "1e12", "[0.001, 10000]"),
+    ("features", "radius", "1e-6", "[0.02, 5]"),
+    ("features", "tile", "500", "[1, 12]"),
+    ("features", "n_components", "200000000", "[1, 100000]"),
+    ("sampling", "free_per_metre", "1e7", "[0, 20]"),
+    ("input", "max_points", "0", "[1, 2e+07]"),
 ]
+
+
+def test_dense_kinds_are_bounded_by_memory_together():
+    with pytest.raises(ConfigError, match="n_components = 50000: at most 20,000 for kind "
+                                          "nystroem"):
+        config_from_dict({"features": {"kind": "nystroem", "n_components": 50000}})
+    assert config_from_dict({"features": {"kind": "fourier", "n_components": 50000}})
 
 
 @pytest.mark.parametrize(("section", "key", "value", "allowed"), BAD_VALUES,

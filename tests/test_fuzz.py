@@ -218,3 +218,151 @@ def test_damaged_logs_replay_with_every_scan_accounted_or_exit_1(tmp_path_factor
     assert m["scans"] >= 1
     if "auc" in m:  # what was mapped is the true world, not garbage
         assert m["auc"] >= 0.9
+
+
+# ---- transform trees ---------------------------------------------------------------------
+FRAMES = ("map", "odom", "base_link", "lidar", "imu")
+EDGE = st.tuples(st.sampled_from(FRAMES), st.sampled_from(FRAMES), st.booleans(),
+                 st.floats(0.0, 10.0), st.floats(-np.pi, np.pi),
+                 st.sampled_from([0.0, 1.0, np.nan, np.inf]))
+
+
+@settings(max_examples=150, deadline=None, derandomize=True)
+@given(edges=st.lists(EDGE, max_size=10), t=st.floats(-1.0, 12.0))
+def test_any_transform_tree_answers_lookups_without_looping(edges, t):
+    """Random edges among five frames (cycles, two parents, self edges, NaN): adding
+    either works or is a named error; every lookup returns None or a rigid transform whose
+    inverse is the reverse lookup; ``root`` returns or names the cycle. Never loops."""
+    from slam_hilbert.geometry3d import euler_to_quaternion
+    from slam_hilbert.io.cloud_log import TransformTree
+
+    tree = TransformTree()
+    for parent, child, static, stamp, yaw, scale in edges:
+        try:
+            tree.add(stamp, parent, child, np.array([scale, 0.5, 0.0]) * 1.0,
+                     euler_to_quaternion(0.0, 0.0, yaw), static=static)
+        except LogFormatError as exc:
+            assert "transform" in str(exc) or "parents" in str(exc)
+    for a in FRAMES:
+        try:
+            tree.root(a)
+        except LogFormatError as exc:
+            assert "cycle" in str(exc)
+        for b in FRAMES:
+            T = tree.lookup(a, b, t)
+            if T is None:
+                continue
+            assert np.isfinite(T).all()
+            np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
+            back = tree.lookup(b, a, t)
+            assert back is not None
+            np.testing.assert_allclose(T @ back, np.eye(4), atol=1e-9)
+
+
+# ---- PointCloud2 layouts -----------------------------------------------------------------
+@FAST
+@given(n=st.integers(0, 40), dtype=st.sampled_from(["f4", "f8"]), height=st.sampled_from([1, 2]),
+       big=st.booleans(), padding=st.integers(0, 9), extra=st.sampled_from(
+           [{}, {"intensity": "f4"}, {"ring": "u2", "t": "f8"}]), nan_rows=st.integers(0, 5),
+       edits=EDITS, cut=CUT)
+def test_point_cloud2_layouts_round_trip_and_damage_is_named(n, dtype, height, big, padding,
+                                                            extra, nan_rows, edits, cut):
+    from slam_hilbert.io.pointcloud2 import decode_point_cloud2, encode_point_cloud2
+
+    n -= n % height
+    rng = np.random.default_rng(n)
+    pts = rng.uniform(-50, 50, (n, 3))
+    pts[: min(nan_rows, n), 1] = np.nan
+    fields = {k: rng.uniform(0, 100, n).astype(v) for k, v in extra.items()}
+    data = encode_point_cloud2(4.5, "lidar", pts, fields, dtype, height, big, padding)
+    msg = decode_point_cloud2(data, "fuzzed")
+    finite = np.isfinite(pts).all(axis=1)
+    tol = 1e-4 if dtype == "f4" else 0
+    np.testing.assert_allclose(msg.points, pts[finite], atol=tol * 50)
+    assert msg.non_finite == (~finite).sum() and msg.stamp == 4.5
+    try:  # any damage: decoded (some points) or one named error
+        out = decode_point_cloud2(_mutate(data, edits, cut), "fuzzed")
+        assert out.points.shape[1] == 3 and np.isfinite(out.points).all()
+    except LogFormatError as exc:
+        assert "fuzzed" in str(exc)
+
+
+# ---- render / export / batch arguments ---------------------------------------------------
+@pytest.fixture(scope="module")
+def small_map(tmp_path_factory):
+    from worlds import disc_world
+
+    d = tmp_path_factory.mktemp("argmap")
+    HilbertMap().fit(*disc_world(3000, 0), epochs=1).save(
+        d / "map.npz", extra={"bounds": (-5.0, 5.0, -5.0, 5.0)})
+    return d / "map.npz"
+
+
+NUMBER = st.sampled_from(["0", "-1", "1e-9", "0.005", "0.05", "0.3", "2", "1e9", "inf",
+                          "nan", "abc", "1e308"])
+
+
+@settings(max_examples=40, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(command=st.sampled_from(["render", "export-pgm", "export-bt"]), resolution=NUMBER,
+       sigma=NUMBER, suffix=st.sampled_from([".png", ".pgm", ".bt", ".txt", ".svg", ""]))
+def test_render_and_export_arguments_give_a_file_or_one_line(tmp_path_factory, small_map,
+                                                             capsys, command, resolution,
+                                                             sigma, suffix):
+    import time
+
+    out = tmp_path_factory.mktemp("args") / f"out{suffix}"
+    if command == "render":
+        argv = ["render", str(small_map), "--out", str(out), "--resolution", resolution,
+                "--position-sigma", sigma]
+    else:
+        argv = ["export", str(small_map), "--" + command.split("-")[1], str(out),
+                "--resolution", resolution]
+    t = time.perf_counter()
+    try:
+        rc = main(argv)
+    except SystemExit as stop:  # argparse: a value it refuses, exit 2 with the option
+        assert stop.code == 2
+        assert "--" in capsys.readouterr().err
+        return
+    err = capsys.readouterr().err.strip()
+    assert time.perf_counter() - t < 60
+    if rc == 0:
+        assert out.is_file() and out.stat().st_size > 0
+    else:
+        assert rc == 1 and err.startswith("slam-hilbert: error:") and err.count("\n") == 0
+        assert not out.exists()
+
+
+MALFORMED_ADDRESS = st.sampled_from(["tcp://", "tcp://:", "tcp://[::1", "http://127.0.0.1:1",
+                                     "127.0.0.1", "tcp://127.0.0.1:x", "tcp://127.0.0.1:-5",
+                                     "::", "ucx", "tcp://127.0.0.1:99999", ""])
+
+
+@SLOW
+@given(workers=st.sampled_from(["1", "0", "-1", "x", "1.5", "999999999999"]),
+       scheduler=st.none() | MALFORMED_ADDRESS)
+def test_batch_arguments_are_checked_before_any_work(tmp_path_factory, capsys, workers,
+                                                     scheduler):
+    """Worker counts and scheduler addresses that cannot work: exit 2 (argparse) or one
+    line, in seconds, before a cluster starts or a log is read (the log here is absent,
+    so reaching it would be a different error)."""
+    pytest.importorskip("distributed")
+    import time
+
+    d = tmp_path_factory.mktemp("bargs")
+    argv = ["batch", str(d / "absent.mcap"), "--out", str(d / "b"), "--workers", workers]
+    if scheduler is not None:
+        argv += ["--scheduler", scheduler]
+    elif workers == "1":  # a valid local batch would start a cluster: not this test's case
+        argv[-1] = "0"
+    t = time.perf_counter()
+    try:
+        rc = main(argv)
+    except SystemExit as stop:
+        assert stop.code == 2 and "--workers" in capsys.readouterr().err
+        return
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and err.count("\n") == 0, err
+    assert ("--scheduler" in err) if scheduler is not None else ("--workers" in err), err
+    assert time.perf_counter() - t < 15

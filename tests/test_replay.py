@@ -135,3 +135,23 @@ def test_an_error_on_the_map_thread_ends_the_replay_with_the_outputs_written(tmp
     assert metrics["skipped"]["stopped_early"] == 1
     assert metrics["scans"] < len(index_log(log).ground_truth_times) / 2
     assert (tmp_path / "run" / "trajectory.tum").exists()
+
+
+@pytest.mark.slow
+def test_the_interpreted_fallback_replays_as_well(tmp_path):
+    """``SLAM_HILBERT_NO_NUMBA=1``: every kernel runs as plain Python / NumPy (the matcher
+    its KD-tree reference path); the replay still maps the true world and tracks it."""
+    import os
+    import subprocess
+    import sys
+
+    log = tmp_path / "s.mcap"
+    simulate(log, SimConfig(seed=4, duration=20.0))
+    r = subprocess.run([sys.executable, "-m", "slam_hilbert", "replay", str(log), "--out",
+                        str(tmp_path / "run")], capture_output=True, text=True,
+                       env={**os.environ, "SLAM_HILBERT_NO_NUMBA": "1"})
+    assert r.returncode == 0, r.stderr
+    assert "compiled kernels off" in r.stderr and "compiling kernels" not in r.stderr
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert m["scans"] == 200 and m["auc"] > 0.99 and m["ate_rms_m"] < 0.02
+    assert m["kernel_compilation_s"] == 0

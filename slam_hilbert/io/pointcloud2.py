@@ -121,13 +121,14 @@ def decode_point_cloud2(data: bytes, what: str = "PointCloud2") -> CloudMsg:
                              f"fit {n_bytes} data bytes (row_step {row_step})")
     dt = np.dtype({"names": list("xyz"), "formats": formats,
                    "offsets": [fields[a][0] for a in "xyz"], "itemsize": point_step})
+    if not n_points:
+        return CloudMsg(stamp, frame, np.zeros((0, 3)), 0, int(height), int(width))
     if row_step == width * point_step:
         rec = np.frombuffer(payload, dtype=dt, count=n_points)
     else:  # rows padded: read row by row
         rec = np.concatenate([np.frombuffer(payload, dtype=dt, count=width,
                                             offset=i * row_step) for i in range(height)])
-    pts = np.column_stack([rec[a].astype(np.float64) for a in "xyz"]) if n_points else \
-        np.zeros((0, 3))
+    pts = np.column_stack([rec[a].astype(np.float64) for a in "xyz"])
     ok = np.isfinite(pts).all(axis=1)
     return CloudMsg(stamp, frame, pts[ok], int((~ok).sum()), int(height), int(width))
 
