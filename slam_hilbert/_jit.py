@@ -1,8 +1,8 @@
 """Optional compilation of hot loops with numba, with the interpreted function as fallback.
 
 Every kernel in the package is written once, as plain Python over NumPy arrays. With numba
-(a dependency; ``SLAM_HILBERT_NO_NUMBA=1`` turns it off) it is compiled; otherwise the same code runs interpreted,
-so results are identical either way and only speed differs.
+(a dependency; ``SLAM_HILBERT_NO_NUMBA=1`` turns it off) it is compiled; otherwise the
+same code runs interpreted, so results are identical either way and only speed differs.
 """
 
 from __future__ import annotations

@@ -81,8 +81,10 @@ def _replay(log_path: Path, args: argparse.Namespace) -> int:
         print(summary(stop.metrics, args.out))
         print(f"slam-hilbert: {stop}; partial outputs in {args.out}/", file=sys.stderr)
         return EXIT_STATUS[stop.signal_name]
-    finally:
-        progress.close()
+    except BaseException:
+        progress.close(summary=False)
+        raise
+    progress.close()
     print(summary(metrics, args.out))
     return 0
 
@@ -171,8 +173,10 @@ def cmd_convert(args: argparse.Namespace) -> int:
 
         try:
             info = bag_to_mcap(args.log, args.out, one_more)
-        finally:
-            progress.close()
+        except BaseException:
+            progress.close(summary=False)
+            raise
+        progress.close()
         listed = ", ".join(f"{n} on {t}" for t, n in sorted(info["messages"].items()))
         print(f"wrote {args.out}: {info['scans']} scans ({listed})")
         return 0
@@ -206,8 +210,10 @@ def cmd_batch(args: argparse.Namespace) -> int:
         print(markdown_table(stop.rows, _BATCH_COLUMNS))
         print(f"slam-hilbert: {stop}; summary in {args.out}/summary.md", file=sys.stderr)
         return 130
-    finally:
-        progress.close()
+    except BaseException:
+        progress.close(summary=False)
+        raise
+    progress.close()
     print(markdown_table(rows, _BATCH_COLUMNS))
     bad = [r for r in rows if r["status"] != "ok"]
     print(f"{len(rows) - len(bad)} of {len(rows)} logs replayed"

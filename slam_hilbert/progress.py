@@ -75,14 +75,15 @@ class Progress:
         else:
             print(text, file=self.stream, flush=True)
 
-    def close(self) -> None:
-        """End the bar, or print the closing line; once (later calls do nothing)."""
+    def close(self, summary: bool = True) -> None:
+        """End the bar, or print the closing line (not with ``summary`` False: a failed
+        run's one-line error stands alone); once (later calls do nothing)."""
         if self._closed:
             return
         self._closed = True
         if self._bar is not None:
             self._bar.close()
-        elif self.done:
+        elif self.done and summary:
             self._line(time.perf_counter(), final=True)
 
 

@@ -420,3 +420,29 @@ def test_the_blurred_render_is_the_exact_predictive_occupancy(tmp_path, small_lo
     t = time.perf_counter()
     wide = blurred_raster(hmap, b, 0.1, 5.0)
     assert time.perf_counter() - t < 30 and np.abs(wide.prob - 0.5).max() < 0.45
+
+
+def test_a_truncated_log_is_named_once_with_where_it_stops(tmp_path, small_log, capsys,
+                                                           caplog):
+    """Cut part-way: one warning naming the byte and the error type, the summary says the
+    log ends early, metrics say so; cut before any channel record: exit 1 saying the file
+    ends early (not 'no LaserScan channel')."""
+    import logging
+
+    data = small_log.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    with caplog.at_level(logging.WARNING, logger="slam_hilbert"):
+        assert main(["replay", str(cut), "--out", str(tmp_path / "r")]) == 0
+    warned = [r.getMessage() for r in caplog.records if "ends early" in r.getMessage()]
+    assert len(warned) == 1 and f"of {len(data) // 2:,}" in warned[0], warned
+    assert "()" not in warned[0]
+    out = capsys.readouterr().out
+    assert "ends early (truncated or damaged)" in out
+    m = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    assert m["log_truncated"] and 0 < m["scans"] < 400
+    head = tmp_path / "head.mcap"
+    head.write_bytes(data[:40])
+    assert main(["replay", str(head), "--out", str(tmp_path / "h")]) == 1
+    err = _error_line(capsys)
+    assert "ends early" in err and "before any sensor_msgs/msg/LaserScan channel" in err
