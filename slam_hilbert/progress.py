@@ -30,6 +30,7 @@ class Progress:
         self.stream = stream if stream is not None else sys.stderr
         self.done = 0
         self._t0 = self._last = time.perf_counter()
+        self._done_last = 0
         self._bar: Any = None
         self._closed = False
         self._lock = threading.Lock()
@@ -50,12 +51,15 @@ class Progress:
                 return
             now = time.perf_counter()
             if now - self._last >= self.every:
-                self._last = now
                 self._line(now)
+                self._last, self._done_last = now, self.done
 
     def _line(self, now: float, final: bool = False) -> None:
         elapsed = now - self._t0
-        rate = self.done / elapsed if elapsed > 0 else 0.0
+        if final or self._done_last == 0:
+            rate = self.done / elapsed if elapsed > 0 else 0.0
+        else:  # since the previous line: a slow start (compilation) does not linger
+            rate = (self.done - self._done_last) / max(now - self._last, 1e-9)
         text = f"{self.desc}: {self.done:,}"
         if self.total and not final:
             text += f" / {self.total:,} {self.unit}s ({100 * self.done / self.total:.0f} %)"
@@ -64,7 +68,7 @@ class Progress:
         text += f", {rate:,.0f} {self.unit}s/s" if rate >= 10 else f", {rate:.2g} {self.unit}s/s"
         if final:
             text += f", {_duration(elapsed)} in all"
-        elif self.total and rate > 0:
+        elif self.total and rate > 0 and self.done >= 10:
             text += f", about {_duration((self.total - self.done) / rate)} left"
         print(text, file=self.stream, flush=True)
 

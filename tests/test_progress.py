@@ -16,19 +16,24 @@ from slam_hilbert.progress import CompileWatch, Progress
 def test_progress_lines_off_a_terminal_say_count_rate_and_time_left():
     out = io.StringIO()
     p = Progress("replay", total=None, every=0.05, stream=out, terminal=False)
-    for i in range(1, 6):
-        time.sleep(0.03)
-        p(i, 10)  # the total becomes known with the first call
+    p(1, 1000)  # the total becomes known with the first call
+    time.sleep(0.06)
+    p(2, 1000)  # a slow start (compilation): a line, but no estimate from two scans
+    for i in range(1, 5):
+        time.sleep(0.06)
+        p(100 * i, 1000)
     p.close()
     p.close()  # once only
     lines = out.getvalue().strip().splitlines()
-    assert 2 <= len(lines) <= 4
-    m = re.match(r"replay: (\d) / 10 scans \((\d+) %\), ([\d.]+) scans/s, about (\d+) s left",
-                 lines[0])
-    assert m, lines[0]
-    done, rate = int(m.group(1)), float(m.group(3))
-    assert int(m.group(2)) == 10 * done and 10 < rate < 60
-    assert lines[-1].startswith("replay: 5 scans") and "in all" in lines[-1]
+    assert lines[0].startswith("replay: 2 / 1,000 scans (0 %)") and "left" not in lines[0]
+    m = re.match(r"replay: (\d+) / 1,000 scans \((\d+) %\), ([\d,.]+) scans/s, about "
+                 r"(\d+) s left", lines[1])
+    assert m, lines[1]
+    done, rate = int(m.group(1)), float(m.group(3).replace(",", ""))
+    assert int(m.group(2)) == done // 10
+    assert 300 < rate < 2500  # ~100 scans per 0.06 s since the previous line
+    assert int(m.group(4)) == pytest.approx((1000 - done) / rate, abs=1.5)
+    assert lines[-1].startswith("replay: 400 scans") and "in all" in lines[-1]
 
 
 def test_a_first_compilation_is_announced_and_timed():
