@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, field
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
@@ -144,11 +145,50 @@ def _row_of_rooms(identical: bool) -> World:
                  route)
 
 
+def ring_world() -> World:
+    """A 100 × 62 m corridor ring, 6 m wide, around one block: a 300 m lap whose start
+    is seen again only at its end (the late return after a long excursion). Pillars
+    every 9 m on alternating sides, recesses and side rooms make the corridor's stretches
+    tell apart (no two alike), as in real buildings; the long straight runs still leave
+    odometry bias to accumulate."""
+    segs: list[list[float]] = []
+    segs += _box(0, 0, 100, 62)
+    segs += _box(6, 6, 94, 56)  # the block: corridor 6 m wide all round
+    rng = np.random.default_rng(23)
+    route = np.array([[3, 3], [97, 3], [97, 59], [3, 59]], float)
+    lap = np.vstack([route, route[:1]])
+    for a, b in pairwise(lap):
+        length = float(np.linalg.norm(b - a))
+        u = (b - a) / length
+        n = np.array([-u[1], u[0]])
+        for k, d in enumerate(np.arange(6.0, length - 4.0, 9.0)):
+            side = 1 if k % 2 else -1
+            offset = side * rng.uniform(1.6, 2.4)
+            c = a + u * (d + rng.uniform(-1.5, 1.5)) + n * offset
+            size = rng.uniform(0.2, 0.5)
+            segs += _box(c[0] - size, c[1] - size, c[0] + size, c[1] + size)
+    segs += [[20, 62, 20, 60.5], [47, 62, 47, 60.5], [70, 0, 70, 1.5]]  # wall notches
+    return World("ring", np.asarray(segs, float), route)
+
+
+def hall_world() -> World:
+    """A 40 × 30 m hall with six pillars: from its middle a short-range laser sees a
+    pillar or two and little else (the degenerate-matching case)."""
+    segs: list[list[float]] = []
+    segs += _box(0, 0, 40, 30)
+    for cx, cy in [(10, 8), (20, 8), (30, 8), (10, 22), (20, 22), (30, 22)]:
+        segs += _box(cx - 0.4, cy - 0.4, cx + 0.4, cy + 0.4)
+    route = np.array([[6, 15], [15, 12], [25, 18], [34, 15], [25, 12], [15, 18]], float)
+    return World("hall", np.asarray(segs, float), route)
+
+
 WORLDS = {
     "office": office_world,
     "campus": campus_world,
     "twin_rooms": lambda: _row_of_rooms(True),
     "distinct_rooms": lambda: _row_of_rooms(False),
+    "ring": ring_world,
+    "hall": hall_world,
 }
 
 
@@ -170,6 +210,7 @@ class SimConfig:
     odom_rot_noise: float = 0.02  # rad std per rad turned
     odom_rot_per_metre: float = 0.005  # rad std per metre travelled
     heading_bias: float = 0.0015  # rad per metre, systematic
+    wheel_radius_bias: float = 0.0  # fraction: odometry reports (1 + b) × the distance
     mount: tuple[float, float, float] = (0.1, 0.0, 0.0)
     seed: int = 0
     smoothing: float = 1.0  # metres: corner rounding of the route
@@ -211,7 +252,7 @@ def drifting_odometry(truth: np.ndarray, cfg: SimConfig, rng: np.random.Generato
         local = np.array([c * dx + s * dy, -s * dx + c * dy,
                           wrap_angle(truth[k, 2] - truth[k - 1, 2])])
         dist = np.hypot(local[0], local[1])
-        noisy = local + np.array([
+        noisy = local * np.array([1.0 + cfg.wheel_radius_bias] * 2 + [1.0]) + np.array([
             rng.normal(0, cfg.odom_trans_noise * dist),
             rng.normal(0, cfg.odom_trans_noise * dist * 0.5),
             rng.normal(0, cfg.odom_rot_noise * abs(local[2]) + cfg.odom_rot_per_metre * dist)

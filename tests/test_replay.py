@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -75,7 +76,9 @@ def test_truncated_log_and_odometry_gap_still_write_every_output(tmp_path):
 @pytest.mark.parametrize("name,target_m", [("fr079/fr079", 0.06), ("intel/intel", 0.035)])
 def test_raw_public_logs_meet_the_relations_targets(shared_data, tmp_path, name, target_m):
     """Raw CARMEN log → MCAP → replay with defaults, scored by the published relations
-    (Kümmerle 2009): translational mean within target, rotational mean ≤ 1.5°."""
+    (Kümmerle 2009): translational mean within target, rotational mean ≤ 1.5°, and both
+    within 3 % of the committed figures of the SLAM accuracy table
+    (``tests/slam_baselines.json``, ``experiments/bench_slam.py --update``)."""
     from slam_hilbert.io.carmen import read_relations
     from slam_hilbert.io.convert import carmen_to_mcap
     from slam_hilbert.io.tum import read_tum
@@ -87,6 +90,10 @@ def test_raw_public_logs_meet_the_relations_targets(shared_data, tmp_path, name,
     r = relations_error(times, poses, read_relations(shared_data / f"{name}.relations"))
     assert r["left_out"] == 0 and m["loop_closures"] > 50
     assert r["trans_mean_m"] <= target_m and r["rot_mean_deg"] <= 1.5
+    committed = json.loads((Path(__file__).parent / "slam_baselines.json").read_text())[
+        Path(name).name]
+    assert r["trans_mean_m"] <= committed["relations_m"] * 1.03
+    assert r["rot_mean_deg"] <= committed["relations_deg"] * 1.03
 
 
 def test_tracking_and_map_threads_give_the_serial_result(tmp_path):

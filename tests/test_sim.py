@@ -68,3 +68,14 @@ def test_demo_log_is_regenerated_from_its_seed(tmp_path):
         ok = np.isfinite(ra.scan.ranges)
         np.testing.assert_allclose(ra.scan.ranges[ok], rb.scan.ranges[ok], rtol=0, atol=1e-9)
         np.testing.assert_allclose(ra.odom_pose, rb.odom_pose, rtol=0, atol=1e-9)
+
+
+def test_a_wheel_radius_bias_stretches_the_odometry_by_its_fraction(tmp_path):
+    out = tmp_path / "biased.mcap"
+    simulate(out, SimConfig(seed=1, duration=60.0, wheel_radius_bias=0.03,
+                            odom_trans_noise=0.0, odom_rot_noise=0.0, odom_rot_per_metre=0.0,
+                            heading_bias=0.0))
+    idx = index_log(out)
+    odo = np.hypot(*np.diff(idx.odom_poses[:, :2], axis=0).T).sum()
+    gt = np.hypot(*np.diff(idx.ground_truth_poses[:, :2], axis=0).T).sum()
+    assert odo / gt == pytest.approx(1.03, abs=0.003)
