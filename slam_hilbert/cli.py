@@ -285,8 +285,17 @@ def _positive_int(text: str) -> int:
     return value
 
 
-class _Help(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Defaults shown after every option; examples kept as written."""
+class _Help(argparse.RawDescriptionHelpFormatter):
+    """The default after every option that has one (and does not describe it already);
+    examples kept as written."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        shown = action.default is not None and action.default is not False \
+            and action.default != argparse.SUPPRESS
+        if action.option_strings and shown and "default" not in text:
+            text += " (default: %(default)s)"
+        return text
 
 
 EXAMPLES = """examples:
@@ -323,8 +332,8 @@ def build_parser() -> argparse.ArgumentParser:
     overwrite = {"action": "store_true",
                  "help": "write into a non-empty folder that is not a previous run"}
     config = {"default": None, "metavar": "FILE.toml",
-              "help": "configuration overriding the defaults (a run's config.toml "
-                      "reproduces it); default: the built-in defaults"}
+              "help": "configuration overriding the built-in defaults (a run's "
+                      "config.toml reproduces it)"}
 
     p = command("demo", "replay the bundled demo log (a simulated office) end to end",
                 "  slam-hilbert demo\n  slam-hilbert demo --out /tmp/demo --overwrite",

@@ -150,7 +150,8 @@ def test_version_and_every_option_is_described(capsys):
             if isinstance(action, argparse._HelpAction):
                 continue
             assert action.help and len(action.help) > 10, (name, action.dest)
-            if action.option_strings and action.default not in (None, False):
+            if action.option_strings and action.default is not None \
+                    and action.default is not False:
                 assert f"(default: {action.default})" in text, (name, action.dest)
 
 
