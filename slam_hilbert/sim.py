@@ -171,6 +171,20 @@ def ring_world() -> World:
     return World("ring", np.asarray(segs, float), route)
 
 
+def plain_ring_world() -> World:
+    """The ring's corridor with bare walls: nothing along its straight 88 m and 50 m
+    runs tells one stretch from the next, so scan matching fixes the across-corridor
+    position and heading but not the distance travelled along it (a hospital or office
+    corridor). Only the four corners, and a few pillars by the start, are landmarks."""
+    segs: list[list[float]] = []
+    segs += _box(0, 0, 100, 62)
+    segs += _box(6, 6, 94, 56)
+    for cx, cy in [(9.0, 1.2), (14.0, 4.8), (1.2, 10.0)]:  # by the start only
+        segs += _box(cx - 0.3, cy - 0.3, cx + 0.3, cy + 0.3)
+    route = np.array([[3, 3], [97, 3], [97, 59], [3, 59]], float)
+    return World("plain_ring", np.asarray(segs, float), route)
+
+
 def hall_world() -> World:
     """A 40 × 30 m hall with six pillars: from its middle a short-range laser sees a
     pillar or two and little else (the degenerate-matching case)."""
@@ -188,6 +202,7 @@ WORLDS = {
     "twin_rooms": lambda: _row_of_rooms(True),
     "distinct_rooms": lambda: _row_of_rooms(False),
     "ring": ring_world,
+    "plain_ring": plain_ring_world,
     "hall": hall_world,
 }
 

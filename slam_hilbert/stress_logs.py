@@ -2,7 +2,8 @@
 says, with the truth (trajectory, world) to score them against.
 
 Each entry is a ``SimConfig``: long loops (300 m) with a wheel-radius bias and a heading
-bias, a late return to the start after the whole lap, sensors of 180 / 360 / 1,080 beams
+bias, a late return to the start after the whole lap, corridors too bare for matching to
+fix the distance along them, sensors of 180 / 360 / 1,080 beams
 over 180° / 270° and 30 / 50 / 80 m, a large hall where a short-range laser sees little.
 ``stress_log(name, folder)`` writes the log once (the seed fixes it) and returns its path;
 ``experiments/bench_slam.py`` replays them all beside the real logs.
@@ -27,6 +28,11 @@ STRESS_LOGS: dict[str, SimConfig] = {
     "ring_late": SimConfig(world="ring", duration=1.1 * RING_LAP_S, seed=2,
                            wheel_radius_bias=-0.03, heading_bias=-0.003,
                            beams=360, fov=1.5 * math.pi, max_range=50.0),
+    # the ring with bare corridor walls: matching cannot fix the distance along them, so
+    # the wheel-radius bias moves the estimate (drift beyond the model: the hard case)
+    "plain_ring": SimConfig(world="plain_ring", duration=1.1 * RING_LAP_S, seed=6,
+                            wheel_radius_bias=0.025, heading_bias=0.003,
+                            beams=180, fov=math.pi, max_range=30.0),
     # an office with a dense 1,080-beam 270° 80 m scanner and biased wheels
     "office_dense": SimConfig(world="office", duration=240.0, seed=3,
                               wheel_radius_bias=0.02, beams=1080, fov=1.5 * math.pi,
