@@ -1,0 +1,143 @@
+"""Branch-and-bound correlative scan matching over wide windows (Olson 2009; the fast
+correlative matcher of Cartographer, Hess et al. 2016).
+
+The target's likelihood grid (``scan_matching.LikelihoodGrid``) is max-pooled into
+levels: level L holds at each cell the largest value of the 2^L × 2^L block starting
+there, so the mean over a scan's points of level L at a translation offset bounds the
+score of every offset in the block it starts. A depth-first search over (rotation,
+block) nodes, best bound first, prunes every block whose bound cannot beat the best
+score found so far; leaves are single cells of the finest grid, scored exactly. The
+result is the exhaustive search's optimum over the same discrete poses (tested), at a
+cost that grows with the window far more slowly than the exhaustive search's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .._jit import jit
+from .scan_matching import LikelihoodGrid, _rotated
+
+
+class PooledGrids:
+    """The likelihood grid of ``points`` at ``resolution`` (σ = 1.5 cells) with
+    ``levels`` max-pooled levels above it, for searches within ``margin`` m of them."""
+
+    def __init__(self, points: np.ndarray, resolution: float, margin: float,
+                 levels: int) -> None:
+        base = LikelihoodGrid(points, resolution, 1.5 * resolution, margin)
+        self.origin, self.res = base.origin, resolution
+        stack = [base.grid]
+        for level in range(1, levels + 1):
+            stack.append(_pool(stack[-1], 1 << (level - 1)))
+        self.levels = np.stack(stack)  # (levels + 1, nx, ny)
+
+
+def _pool(grid: np.ndarray, step: int) -> np.ndarray:
+    """Largest of ``grid`` at (i, j), (i + step, j), (i, j + step), (i + step, j + step);
+    cells past the edge count 0 (the likelihood of open space)."""
+    padded = np.zeros((grid.shape[0] + step, grid.shape[1] + step))
+    padded[: grid.shape[0], : grid.shape[1]] = grid
+    a = np.maximum(padded[:-step, :-step], padded[step:, :-step])
+    b = np.maximum(padded[:-step, step:], padded[step:, step:])
+    return np.maximum(a, b)
+
+
+def branch_and_bound(source: np.ndarray, grids: PooledGrids, center: np.ndarray,
+                     xy_window: float, theta_window: float, theta_step: float | None = None,
+                     min_score: float = 0.0, max_points: int = 200
+                     ) -> tuple[np.ndarray, float]:
+    """The pose of ``source`` points (N, 2, source frame) within ±``xy_window`` m and
+    ±``theta_window`` rad of ``center`` with the best mean likelihood on ``grids``, and
+    that score; ``(center, -1)`` when nothing reaches ``min_score``. Translations step one
+    cell of the finest grid, rotations ``theta_step`` (default: a cell at the 90 %
+    quantile of the points' range)."""
+    if len(source) > max_points:
+        source = source[np.linspace(0, len(source) - 1, max_points).astype(int)]
+    res = grids.res
+    reach = float(np.quantile(np.hypot(source[:, 0], source[:, 1]), 0.9)) if len(source) \
+        else 1.0
+    if theta_step is None:
+        theta_step = float(np.clip(res / max(reach, 1.0), np.radians(0.1), np.radians(1.0)))
+    thetas = center[2] + np.arange(-theta_window, theta_window + 1e-12, theta_step)
+    width = int(np.floor(2 * xy_window / res)) + 1  # translation offsets per axis
+    corner = np.asarray(center[:2], float) - xy_window
+    pts = _rotated(source, thetas) + corner  # (R, N, 2) at offset (0, 0)
+    cells = np.floor((pts - grids.origin) / res).astype(np.int64)
+    top = min(grids.levels.shape[0] - 1, max(0, int(np.ceil(np.log2(max(width, 1))))))
+    r, a, b, score = _search(grids.levels, cells, width, top, float(min_score))
+    if r < 0:
+        return np.asarray(center, float).copy(), -1.0
+    return np.array([corner[0] + a * res, corner[1] + b * res, thetas[r]]), float(score)
+
+
+@jit
+def _bound(levels, cells, r, level, a, b):  # pragma: no cover - compiled
+    """Mean over the points of rotation ``r`` of ``levels[level]`` at offset (a, b)."""
+    grid = levels[level]
+    nx, ny = grid.shape
+    total = 0.0
+    for i in range(cells.shape[1]):
+        cx, cy = cells[r, i, 0] + a, cells[r, i, 1] + b
+        if 0 <= cx < nx and 0 <= cy < ny:
+            total += grid[cx, cy]
+    return total / cells.shape[1]
+
+
+@jit
+def _search(levels, cells, width, top, min_score):  # pragma: no cover - compiled
+    """Depth-first branch and bound; returns (rotation, a, b, score) of the best leaf
+    above ``min_score``, rotation -1 when none is."""
+    step = 1 << top
+    n_rot = cells.shape[0]
+    per_axis = (width + step - 1) // step
+    n_roots = n_rot * per_axis * per_axis
+    roots = np.empty((n_roots, 4), dtype=np.int64)
+    bounds = np.empty(n_roots)
+    k = 0
+    for r in range(n_rot):
+        for i in range(per_axis):
+            for j in range(per_axis):
+                roots[k, 0], roots[k, 1], roots[k, 2], roots[k, 3] = r, i * step, j * step, top
+                bounds[k] = _bound(levels, cells, r, top, i * step, j * step)
+                k += 1
+    order = np.argsort(-bounds)
+    cap = n_roots + 4 * (top + 1) + 8
+    stack = np.empty((cap, 4), dtype=np.int64)
+    stack_bound = np.empty(cap)
+    best, best_r, best_a, best_b = min_score, -1, 0, 0
+    for o in range(n_roots):
+        q = order[o]
+        if bounds[q] <= best:
+            break  # roots are sorted: none after this one can win
+        n = 0
+        stack[0] = roots[q]
+        stack_bound[0] = bounds[q]
+        n = 1
+        while n > 0:
+            n -= 1
+            r, a, b, level = stack[n, 0], stack[n, 1], stack[n, 2], stack[n, 3]
+            if stack_bound[n] <= best:
+                continue
+            if level == 0:
+                best, best_r, best_a, best_b = stack_bound[n], r, a, b
+                continue
+            half = 1 << (level - 1)
+            child = np.empty((4, 4), dtype=np.int64)
+            cb = np.empty(4)
+            m = 0
+            for da in (0, half):
+                for db in (0, half):
+                    if a + da < width and b + db < width:
+                        child[m, 0], child[m, 1], child[m, 2], child[m, 3] = (
+                            r, a + da, b + db, level - 1)
+                        cb[m] = _bound(levels, cells, r, level - 1, a + da, b + db)
+                        m += 1
+            idx = np.argsort(cb[:m])  # ascending: the best child is pushed last, popped first
+            for t in range(m):
+                c = idx[t]
+                if cb[c] > best:
+                    stack[n] = child[c]
+                    stack_bound[n] = cb[c]
+                    n += 1
+    return best_r, best_a, best_b, best
