@@ -8,7 +8,7 @@ import time
 import numpy as np
 
 from slam_hilbert.geometry import compose, transform_points
-from slam_hilbert.sim import SimConfig, WORLDS, laser_ranges
+from slam_hilbert.sim import WORLDS, SimConfig, laser_ranges
 from slam_hilbert.slam.branch_bound import PooledGrids, branch_and_bound
 from slam_hilbert.slam.scan_matching import _rotated, correlative_match
 
