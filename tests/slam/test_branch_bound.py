@@ -29,7 +29,8 @@ def test_branch_and_bound_is_the_exhaustive_optimum():
     rng = np.random.default_rng(0)
     world = WORLDS["office"]()
     truth = np.array([12.0, 6.0, 0.4])
-    target = _submap(world, [truth + [0.5, 0.2, 0.1], truth - [0.4, 0.3, 0.2]], rng)
+    target = _submap(world, [truth + np.array([0.5, 0.2, 0.1]),
+                             truth - np.array([0.4, 0.3, 0.2])], rng)
     source = _scan(world, truth, rng)[::4]
     grids = PooledGrids(target, 0.05, 2.0, 5)
     center = truth + np.array([0.3, -0.2, 0.05])
