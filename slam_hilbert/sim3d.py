@@ -177,6 +177,7 @@ class LidarSimConfig:
     mount_rpy: tuple[float, float, float] = (0.0, np.radians(8.0), 0.0)
     seed: int = 0
     smoothing: float = 1.0
+    wheel_radius_bias: float = 0.0  # fraction, as ``SimConfig.wheel_radius_bias``
 
 
 def lidar_directions(cfg: LidarSimConfig) -> np.ndarray:
