@@ -25,6 +25,7 @@ def test_demo_writes_every_output(tmp_path, capsys):
         assert (out / name).stat().st_size > 0, name
     m = json.loads((out / "metrics.json").read_text())
     assert m["scans"] == 1800 and 0 < m["keyframes"] < m["scans"]
+    assert m["training_auc"] > 0.95 and "warnings" not in m
     times, _ = read_tum(out / "trajectory.tum")
     assert len(times) == m["scans"] and np.all(np.diff(times) > 0)
     hmap = load_map(out / "map.npz")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from slam_hilbert import LaserScan
 
@@ -24,3 +25,19 @@ def test_removed_beams_split_keeps_test_beams_out_of_training_scans():
         assert not np.isin(kept, test_ranges).any()
     # and every removed beam is tested: 40% of 3 x 90 returns
     assert len(test_ranges) == 3 * round(0.4 * n)
+
+
+def test_a_blank_map_is_flagged_by_its_own_training_samples():
+    """A map that cannot separate its training samples (AUC ~0.5) gets a warning; a map
+    that learnt them does not; one class only: nothing to say."""
+    from worlds import disc_world
+
+    from slam_hilbert import HilbertMap
+    from slam_hilbert.evaluation import fit_warning
+
+    X, y = disc_world(4000, 0)
+    auc, warning = fit_warning(lambda P: np.full(len(P), 0.5), X, y)
+    assert auc == pytest.approx(0.5) and "nearly blank" in warning
+    auc, warning = fit_warning(HilbertMap().fit(X, y, epochs=1).occupancy, X, y)
+    assert auc > 0.95 and warning is None
+    assert fit_warning(lambda P: np.zeros(len(P)), X, np.ones(len(y))) == (None, None)
