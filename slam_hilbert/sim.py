@@ -185,6 +185,32 @@ def plain_ring_world() -> World:
     return World("plain_ring", np.asarray(segs, float), route)
 
 
+def excursion_world() -> World:
+    """A furnished start room, a bare 4 m corridor 100 m out, a furnished far room, and a
+    furnished corridor back to the start, walled off from the bare one: on the way out
+    matching cannot fix the distance along the corridor (biased wheels move the estimate
+    metres along it), on the way back it can, and the start room is seen again only at
+    the end of the 230 m lap (the late return)."""
+    segs: list[list[float]] = []
+    segs += _box(0, 0, 124, 16)  # outer shell
+    segs += [[12, 4, 112, 4], [12, 6, 112, 6]]  # the wall pair between the corridors
+    rng = np.random.default_rng(31)
+    for x0, x1 in [(0.5, 11.5), (112.5, 123.5)]:  # the two rooms: boxes and pillars
+        for _ in range(10):
+            c = rng.uniform([x0 + 0.8, 1.0], [x1 - 0.8, 15.0])
+            if min(abs(c[1] - 2.0), abs(c[1] - 11.0), abs(c[0] - 4.0),
+                   abs(c[0] - 118.0)) < 1.3:
+                continue  # keep the route clear
+            size = rng.uniform(0.2, 0.6)
+            segs += _box(c[0] - size, c[1] - size, c[0] + size, c[1] + size)
+    for x in np.arange(16.0, 110.0, 5.5):  # the way back: posts on both sides, uneven
+        y = 7.2 if int(x) % 2 else 14.8
+        size = rng.uniform(0.15, 0.4)
+        segs += _box(x + rng.uniform(-1, 1) - size, y - size, x + size, y + size)
+    route = np.array([[4, 2], [118, 2], [118, 11], [4, 11]], float)
+    return World("excursion", np.asarray(segs, float), route)
+
+
 def hall_world() -> World:
     """A 40 × 30 m hall with six pillars: from its middle a short-range laser sees a
     pillar or two and little else (the degenerate-matching case)."""
@@ -203,6 +229,7 @@ WORLDS = {
     "distinct_rooms": lambda: _row_of_rooms(False),
     "ring": ring_world,
     "plain_ring": plain_ring_world,
+    "excursion": excursion_world,
     "hall": hall_world,
 }
 

@@ -33,6 +33,11 @@ STRESS_LOGS: dict[str, SimConfig] = {
     "plain_ring": SimConfig(world="plain_ring", duration=1.1 * RING_LAP_S, seed=6,
                             wheel_radius_bias=0.025, heading_bias=0.003,
                             beams=180, fov=math.pi, max_range=30.0),
+    # the late return that today's search gets wrong: 100 m of bare corridor out with
+    # 4 % biased wheels (the estimate ends ~3 m along it), a furnished corridor back; at
+    # the start room the drift is beyond the 3-sigma window
+    "excursion": SimConfig(world="excursion", duration=246.0 / 0.8 + 25.0, seed=7,
+                           wheel_radius_bias=0.04, beams=180, fov=math.pi, max_range=30.0),
     # an office with a dense 1,080-beam 270° 80 m scanner and biased wheels
     "office_dense": SimConfig(world="office", duration=240.0, seed=3,
                               wheel_radius_bias=0.02, beams=1080, fov=1.5 * math.pi,
