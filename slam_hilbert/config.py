@@ -212,6 +212,21 @@ class LoopClosureConfig:
     search_max_xy: float = _f(2.5, _positive, "m: cap of the verification half-width")
     search_max_theta: float = _f(0.6, _positive, "rad")
     cooldown: int = _f(3, _non_negative, "keyframes after a closure before searching again")
+    wide_search: bool = _f(False, doc="experimental: search wide once unmodelled drift may "
+                                      "exceed the gated window; such closures need a second "
+                                      "that agrees (off: it does not pay yet, see "
+                                      "experiments/README)")
+    drift_per_metre: float = _f(0.02, _between(0.0, 0.5),
+                                "m of unmodelled drift per m travelled since the last closure")
+    drift_theta_per_metre: float = _f(0.002, _between(0.0, 0.1), "rad per m, likewise")
+    wide_max_xy: float = _f(8.0, _between(0.5, 50.0), "m: cap of the wide search's window")
+    max_groups: int = _f(3, _between(1, 50), "distinct submaps the wide search tries")
+    agreement_window: int = _f(15, _between(1, 1000),
+                               "keyframes a wide closure waits for a second that agrees")
+    agreement_xy: float = _f(0.3, _positive, "m: two agreeing loops differ by at most this")
+    agreement_theta: float = _f(0.05, _positive, "rad: ... and this")
+    agreement_min_stretch: float = _f(2.0, _non_negative,
+                                      "m between the keyframes of two agreeing closures")
 
 
 @dataclass

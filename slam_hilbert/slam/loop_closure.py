@@ -1,5 +1,13 @@
 """The loop closer: candidates gated by the marginal covariance, verification by
-correlative search + ICP, a consistency test against the graph, robust loop factors."""
+correlative search + ICP, a consistency test against the graph, robust loop factors.
+
+When the path since the last accepted closure is long enough that unmodelled drift
+(biased wheels, ``drift_per_metre`` of the path) could exceed the largest gated window,
+the closer searches wide instead: every earlier keyframe within reach, grouped into
+distinct submaps, matched by branch and bound over the drift window; such a closure lies
+outside the covariance by construction, so instead of the Mahalanobis test it waits for a
+second one that agrees with it (pairwise consistency of the two loops), and is refused
+when none does within ``agreement_window`` keyframes."""
 
 from __future__ import annotations
 
@@ -11,8 +19,9 @@ import numpy as np
 
 from ..config import LoopClosureConfig
 from ..errors import SlamHilbertError
-from ..geometry import between
+from ..geometry import between, compose
 from ..telemetry import Count, Stage, StageTimer
+from .branch_bound import PooledGrids, branch_and_bound
 from .keyframes import Keyframe, points_in_map
 from .pose_graph import PoseGraph
 from .scan_matching import MatchResult, PointMap, correlative_match, icp
@@ -64,6 +73,12 @@ def consistent_with_prior(estimate: np.ndarray, verified: np.ndarray, cov_rel: n
     return m2 <= cfg.consistency_chi2
 
 
+def acceptable(r: MatchResult, cfg: LoopClosureConfig) -> bool:
+    """A verified match: converged, constrained in every direction, close and broad."""
+    return (r.converged and not r.degenerate and r.rms <= cfg.max_rms
+            and r.inlier_fraction >= cfg.min_inliers)
+
+
 def verify(source: np.ndarray, submap: np.ndarray, guess: np.ndarray, cov_k: np.ndarray,
            cfg: LoopClosureConfig) -> tuple[MatchResult | None, float]:
     """Match the keyframe's points against a submap: correlative search over the window the
@@ -76,8 +91,7 @@ def verify(source: np.ndarray, submap: np.ndarray, guess: np.ndarray, cov_k: np.
     win_th = float(np.clip(cfg.gate_sigmas * sig_th, 0.1, cfg.search_max_theta))
 
     def good(r: MatchResult) -> bool:
-        return (r.converged and not r.degenerate and r.rms <= cfg.max_rms
-                and r.inlier_fraction >= cfg.min_inliers)
+        return acceptable(r, cfg)
 
     if win_xy <= 0.3 and win_th <= 0.1:  # the guess is inside ICP's basin: refine directly
         res = icp(source, PointMap(submap), guess, max_distance=0.3)
@@ -87,6 +101,48 @@ def verify(source: np.ndarray, submap: np.ndarray, guess: np.ndarray, cov_k: np.
         return None, score
     res = icp(source, PointMap(submap), start, max_distance=0.3)
     return (res if good(res) else None), score
+
+
+@dataclass
+class Hypothesis:
+    """A verified match found by the wide search, waiting for a second that agrees."""
+
+    j: int
+    k: int
+    pose_k: np.ndarray
+    relative: np.ndarray  # measured pose of k in j's frame
+    match: MatchResult
+    score: float
+
+
+def agree(a: Hypothesis, b: Hypothesis, poses: np.ndarray, tol_xy: float, tol_theta: float,
+          min_stretch: float = 0.0, per_metre: float = 0.02) -> bool:
+    """Pairwise consistency of two loop hypotheses: the pose of ``b.k`` in ``a.j``'s frame
+    through ``a`` and the graph's new stretch (a.k → b.k) equals the one through the old
+    stretch (a.j → b.j) and ``b``, within ``tol_xy`` m (+ ``per_metre`` of the stretches)
+    and ``tol_theta`` rad. The graph's stretches are locally accurate even when its global
+    drift is metres: that is what the test relies on. The two must be taken at least
+    ``min_stretch`` m apart: neighbouring keyframes see one view and repeat one mistake."""
+    old = between(poses[a.j], poses[b.j])
+    new = between(poses[a.k], poses[b.k])
+    if float(np.hypot(*new[:2])) < min_stretch:
+        return False
+    e = between(compose(a.relative, new), compose(old, b.relative))
+    slack = tol_xy + per_metre * (float(np.hypot(*old[:2])) + float(np.hypot(*new[:2])))
+    return float(np.hypot(*e[:2])) <= slack and abs(float(e[2])) <= tol_theta
+
+
+def distinct_submaps(ids: np.ndarray, d: np.ndarray, half: int) -> list[int]:
+    """One representative keyframe (the nearest) per run of candidate indices, runs split
+    where indices are more than a submap apart, nearest run first."""
+    if not len(ids):
+        return []
+    order = np.argsort(ids)
+    ids, d = ids[order], d[order]
+    cuts = np.flatnonzero(np.diff(ids) > 2 * half + 1) + 1
+    reps = [(float(dd.min()), int(ii[dd.argmin()]))
+            for ii, dd in zip(np.split(ids, cuts), np.split(d, cuts), strict=True)]
+    return [j for _, j in sorted(reps)]
 
 
 class LoopCloser:
@@ -102,17 +158,30 @@ class LoopCloser:
         self.timer = timer
         self.closures: list[LoopClosure] = []
         self._cooldown = 0
+        self._travelled = 0.0  # m along the keyframes since the last accepted closure
+        self._pending: list[Hypothesis] = []
+
+    def drift_window(self) -> float:
+        """Half-width (m) that unmodelled drift could have reached since the last closure."""
+        return min(self.cfg.drift_per_metre * self._travelled, self.cfg.wide_max_xy)
 
     def search(self, k: int) -> list[LoopClosure]:
-        """Closures found for keyframe ``k`` (at most one), already optimised."""
+        """Closures found for keyframe ``k`` (at most one, or two confirming each other),
+        already optimised."""
         s = self.cfg
-        if not s.enabled or not len(self.keyframes[k].points):
+        if not s.enabled:
+            return []
+        g = self.graph
+        poses = g.poses()
+        if k > 0:
+            self._travelled += float(np.hypot(*(poses[k, :2] - poses[k - 1, :2])))
+        if not len(self.keyframes[k].points):
             return []
         if self._cooldown > 0:
             self._cooldown -= 1
             return []
-        g = self.graph
-        poses = g.poses()
+        if s.wide_search and self.drift_window() > s.search_max_xy:
+            return self._wide(k, poses)
         cov_k = g.marginal(k)
         for j in candidates(k, poses, cov_k, s):
             with self.timer.stage(Stage.LOOP_VERIFICATION):
@@ -138,8 +207,82 @@ class LoopCloser:
                 continue
             lc = LoopClosure(int(j), k, res.pose, rel, res, score,
                              float(np.hypot(*(g.pose(k)[:2] - before[:2]))))
-            self.closures.append(lc)
-            self._cooldown = s.cooldown
+            self._accepted([lc])
             log.info("loop closure %d -> %d, correction %.3f m", j, k, lc.correction)
             return [lc]
         return []
+
+    def _accepted(self, closures: list[LoopClosure]) -> None:
+        self.closures.extend(closures)
+        self._cooldown = self.cfg.cooldown
+        self._travelled = 0.0
+        self._pending.clear()
+
+    def _wide(self, k: int, poses: np.ndarray) -> list[LoopClosure]:
+        """The wide search (module docstring): a hypothesis for ``k``, accepted with an
+        earlier one it agrees with, else kept to wait for one."""
+        s = self.cfg
+        window = self.drift_window()
+        stale = [h for h in self._pending if k - h.k > s.agreement_window]
+        if stale:
+            self.counts[Count.CLOSURES_WITHOUT_AGREEMENT] += len(stale)
+            self._pending = [h for h in self._pending if k - h.k <= s.agreement_window]
+        hyp = self._wide_match(k, poses, window)
+        if hyp is None:
+            return []
+        partner = next((h for h in reversed(self._pending)
+                        if agree(h, hyp, poses, s.agreement_xy, s.agreement_theta,
+                                 s.agreement_min_stretch)), None)
+        if partner is None:
+            self._pending.append(hyp)
+            self.counts[Count.CLOSURES_AWAITING_AGREEMENT] += 1
+            return []
+        before = poses[k].copy()
+        g = self.graph
+        for h in (partner, hyp):
+            g.add_match(h.j, h.k, h.relative, h.match.covariance, robust=True)
+        try:
+            g.update(extra_iterations=g.closure_iterations)
+        except SlamHilbertError as exc:
+            log.warning("keyframe %d: %s", k, exc)
+            self.counts[Count.FAILED_OPTIMISATIONS] += 1
+            return []
+        moved = float(np.hypot(*(g.pose(k)[:2] - before[:2])))
+        found = [LoopClosure(h.j, h.k, h.pose_k, h.relative, h.match, h.score, moved)
+                 for h in (partner, hyp)]
+        self.counts[Count.CLOSURES_BY_AGREEMENT] += 2
+        self._accepted(found)
+        log.info("loop closures %d -> %d and %d -> %d agree (wide search over %.1f m), "
+                 "correction %.3f m", partner.j, partner.k, hyp.j, k, window, moved)
+        return found
+
+    def _wide_match(self, k: int, poses: np.ndarray, window: float) -> Hypothesis | None:
+        """The best verified match of keyframe ``k`` over ±``window`` m against the distinct
+        submaps within reach (branch and bound, then ICP)."""
+        s = self.cfg
+        last = k - s.min_separation
+        if last < 0:
+            return None
+        d = np.hypot(*(poses[: last + 1, :2] - poses[k, :2]).T)
+        near = np.flatnonzero(d <= s.radius + window)
+        theta = float(np.clip(s.drift_theta_per_metre * self._travelled, 0.1,
+                              s.search_max_theta))
+        source = self.keyframes[k].points
+        best: Hypothesis | None = None
+        for j in distinct_submaps(near, d[near], s.submap_half)[: s.max_groups]:
+            with self.timer.stage(Stage.LOOP_VERIFICATION):
+                ids = range(max(0, j - s.submap_half), min(last + 1, j + s.submap_half + 1))
+                sub = points_in_map(self.keyframes, ids, poses)
+                self.counts[Count.LOOP_CANDIDATES] += 1
+                if len(sub) < 30 or len(source) < 30:
+                    continue
+                grids = PooledGrids(sub, 0.05, window + 1.0, 7)
+                start, score = branch_and_bound(source, grids, poses[k], window, theta,
+                                                min_score=s.min_score)
+                if score < s.min_score or (best is not None and score <= best.score):
+                    continue
+                res = icp(source, PointMap(sub), start, max_distance=0.3)
+            if acceptable(res, s):
+                best = Hypothesis(int(j), k, res.pose, between(poses[j], res.pose), res,
+                                  score)
+        return best

@@ -76,3 +76,47 @@ def test_a_loop_1_5_m_outside_the_3_sigma_window_is_found():
     assert np.hypot(*(pose[:2] - truth[:2])) < 0.06 and abs(pose[2] - truth[2]) < 0.02
     assert score > gated_score + 0.2
     assert took < 1.0
+
+
+def _hypothesis(j, k, truth, offset=(0.0, 0.0, 0.0)):
+    """A loop hypothesis measuring k in j's frame as the truth says, plus ``offset``."""
+    from slam_hilbert.geometry import between
+    from slam_hilbert.slam.loop_closure import Hypothesis
+    from slam_hilbert.slam.scan_matching import MatchResult
+
+    rel = compose(between(truth[j], truth[k]), np.asarray(offset, float))
+    match = MatchResult(truth[k], np.eye(3) * 1e-4, 0.01, 0.9, False, True, 5)
+    return Hypothesis(j, k, compose(truth[j], rel), rel, match, 0.9)
+
+
+def test_two_loops_agree_only_when_the_graph_chains_them_consistently():
+    """Truth: a path out and back; the graph has drifted 3 m east on the way back (a
+    rigid offset: locally right). Two correct closures agree although both are far from
+    the graph's estimate; a closure 1 m off agrees with neither; two from keyframes closer
+    than ``min_stretch`` never confirm each other."""
+    from slam_hilbert.slam.loop_closure import agree
+
+    x = np.linspace(0, 20, 21)
+    out = np.column_stack([x, np.zeros_like(x), np.zeros_like(x)])
+    back = np.column_stack([x[::-1], np.full_like(x, 1.0), np.full_like(x, np.pi)])
+    truth = np.vstack([out, back])
+    graph = truth.copy()
+    graph[21:, 0] += 3.0  # drift beyond any 3-sigma window
+    a = _hypothesis(2, 39, truth)
+    b = _hypothesis(8, 33, truth)
+    wrong = _hypothesis(5, 36, truth, (1.0, 0.0, 0.0))
+    assert agree(a, b, graph, 0.3, 0.05, min_stretch=2.0)
+    assert not agree(a, wrong, graph, 0.3, 0.05, min_stretch=2.0)
+    assert not agree(wrong, b, graph, 0.3, 0.05, min_stretch=2.0)
+    near = _hypothesis(3, 38, truth)
+    assert agree(a, near, graph, 0.3, 0.05) and not agree(a, near, graph, 0.3, 0.05,
+                                                         min_stretch=2.0)
+
+
+def test_candidates_are_grouped_into_distinct_submaps_nearest_first():
+    from slam_hilbert.slam.loop_closure import distinct_submaps
+
+    ids = np.array([3, 4, 5, 6, 40, 41, 42, 90])
+    d = np.array([2.0, 1.5, 1.8, 2.5, 0.7, 0.9, 1.1, 3.0])
+    assert distinct_submaps(ids, d, half=5) == [40, 4, 90]
+    assert distinct_submaps(np.array([], dtype=int), np.array([]), half=5) == []
