@@ -108,6 +108,23 @@ def max_local_workers() -> int:
     return 4 * (os.cpu_count() or 1)
 
 
+def address_problem(address: str) -> str | None:
+    """Why ``address`` cannot name a Dask scheduler (scheme, host, port), or None."""
+    from distributed.comm.addressing import parse_address, parse_host_port
+    from distributed.comm.registry import backends
+
+    try:
+        scheme, location = parse_address(address)
+        _host, port = parse_host_port(location)
+    except ValueError as exc:
+        return str(exc)
+    if scheme not in backends:
+        return f"unknown scheme {scheme!r} (known: {', '.join(sorted(backends))})"
+    if not 0 < port < 65536:
+        return f"port {port} is out of range"
+    return None
+
+
 def check_scheduler(address: str, timeout: float = SCHEDULER_TIMEOUT) -> dict:
     """Ask ``address`` who it is, within ``timeout`` s: the scheduler's identity, or an
     ``InputError`` saying what answered instead (nothing, a server that is not Dask's, a
@@ -116,6 +133,11 @@ def check_scheduler(address: str, timeout: float = SCHEDULER_TIMEOUT) -> dict:
 
     from distributed.core import rpc
 
+    problem = address_problem(address)
+    if problem:
+        raise InputError(f"--scheduler {address}: not a scheduler address ({problem}); "
+                         "expected tcp://host:port")
+
     async def ask() -> dict:
         r = rpc(address, timeout=timeout)
         try:
@@ -123,17 +145,8 @@ def check_scheduler(address: str, timeout: float = SCHEDULER_TIMEOUT) -> dict:
         finally:
             await r.close_rpc()
 
-    async def bounded() -> dict:
-        return await asyncio.wait_for(ask(), timeout)
-
     try:
-        ident = asyncio.run(bounded())
-    except ValueError as exc:
-        if "address" in str(exc) or "scheme" in str(exc) or "port" in str(exc):
-            raise InputError(f"--scheduler {address}: not a scheduler address ({exc}); "
-                             "expected tcp://host:port") from None
-        raise InputError(f"--scheduler {address}: the server there is not a Dask "
-                         f"scheduler (its answer did not parse: {exc})") from None
+        ident = asyncio.run(asyncio.wait_for(ask(), timeout))
     except (TimeoutError, OSError) as exc:
         raise InputError(f"--scheduler {address}: no Dask scheduler answered within "
                          f"{timeout:g} s ({type(exc).__name__}: {exc or 'no reply'})"

@@ -12,19 +12,37 @@ import argparse
 import logging
 import sys
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .errors import InputError, SlamHilbertError
+
+if TYPE_CHECKING:
+    from .progress import Progress
 
 log = logging.getLogger("slam_hilbert.cli")
 
 
-def _progress(desc: str, unit: str = "scan", total: int | None = None):
-    """Progress of a long command: a bar on a terminal, a line every 10 s elsewhere."""
+@contextmanager
+def _progress(desc: str, unit: str = "scan", total: int | None = None,
+              finished: tuple[type[BaseException], ...] = ()) -> Iterator[Progress]:
+    """Progress of a long command: a bar on a terminal, a line every 10 s elsewhere. The
+    closing line is printed when the work ends or raises one of ``finished`` (a stop
+    with outputs written), not before a failure's one-line error."""
     from .progress import Progress
 
-    return Progress(desc, unit, total)
+    progress = Progress(desc, unit, total)
+    try:
+        yield progress
+    except finished:
+        progress.close()
+        raise
+    except BaseException:
+        progress.close(summary=False)
+        raise
+    progress.close()
 
 
 def summary(metrics: dict, out: str | Path) -> str:
@@ -72,19 +90,14 @@ def _replay(log_path: Path, args: argparse.Namespace) -> int:
         cfg.input.odom_topic = args.odom_topic
     from .pipeline import EXIT_STATUS, ReplayInterrupted
 
-    progress = _progress("replay")
     try:
-        metrics = run_replay(log_path, args.out, cfg, progress, overwrite=args.overwrite,
-                             notify=progress.note)
+        with _progress("replay", finished=(ReplayInterrupted,)) as progress:
+            metrics = run_replay(log_path, args.out, cfg, progress,
+                                 overwrite=args.overwrite, notify=progress.note)
     except ReplayInterrupted as stop:
-        progress.close()
         print(summary(stop.metrics, args.out))
         print(f"slam-hilbert: {stop}; partial outputs in {args.out}/", file=sys.stderr)
         return EXIT_STATUS[stop.signal_name]
-    except BaseException:
-        progress.close(summary=False)
-        raise
-    progress.close()
     print(summary(metrics, args.out))
     return 0
 
@@ -164,19 +177,14 @@ def cmd_convert(args: argparse.Namespace) -> int:
         raise InputError(f"{args.log}: already an MCAP log; replay it directly "
                          f"(slam-hilbert replay {args.log} --out DIR)")
     if is_bag(args.log):
-        progress = _progress("convert", unit="message")
-        count = [0]
+        with _progress("convert", unit="message") as progress:
+            count = [0]
 
-        def one_more(n: int) -> None:
-            count[0] += n
-            progress(count[0])
+            def one_more(n: int) -> None:
+                count[0] += n
+                progress(count[0])
 
-        try:
             info = bag_to_mcap(args.log, args.out, one_more)
-        except BaseException:
-            progress.close(summary=False)
-            raise
-        progress.close()
         listed = ", ".join(f"{n} on {t}" for t, n in sorted(info["messages"].items()))
         print(f"wrote {args.out}: {info['scans']} scans ({listed})")
         return 0
@@ -193,27 +201,22 @@ def cmd_batch(args: argparse.Namespace) -> int:
     from .config import load_config
 
     cfg = load_config(args.config)
-    progress = _progress("batch", unit="log", total=len(args.logs))
     done = [0]
-
-    def finished(row: dict) -> None:
-        done[0] += 1
-        progress.note(f"  {Path(row['log']).name}: {row['status']}"
-                      + (f" ({row['reason']})" if row.get("reason") else ""))
-        progress(done[0], len(args.logs))
-
     try:
-        rows = run_batch(args.logs, args.out, cfg, args.scheduler, args.workers,
-                         args.overwrite, finished, notify=progress.note)
+        with _progress("batch", "log", len(args.logs), (BatchInterrupted,)) as progress:
+
+            def finished(row: dict) -> None:
+                done[0] += 1
+                progress.note(f"  {Path(row['log']).name}: {row['status']}"
+                              + (f" ({row['reason']})" if row.get("reason") else ""))
+                progress(done[0], len(args.logs))
+
+            rows = run_batch(args.logs, args.out, cfg, args.scheduler, args.workers,
+                             args.overwrite, finished, notify=progress.note)
     except BatchInterrupted as stop:
-        progress.close()
         print(markdown_table(stop.rows, _BATCH_COLUMNS))
         print(f"slam-hilbert: {stop}; summary in {args.out}/summary.md", file=sys.stderr)
         return 130
-    except BaseException:
-        progress.close(summary=False)
-        raise
-    progress.close()
     print(markdown_table(rows, _BATCH_COLUMNS))
     bad = [r for r in rows if r["status"] != "ok"]
     print(f"{len(rows) - len(bad)} of {len(rows)} logs replayed"
@@ -244,8 +247,8 @@ def cmd_render(args: argparse.Namespace) -> int:
     check_output_file(args.out)
     if args.position_sigma > MAX_POSITION_SIGMA:
         raise InputError(f"--position-sigma {args.position_sigma:g}: at most "
-                         f"{MAX_POSITION_SIGMA:g} m (wider noise blurs the map to nothing and "
-                         "its quadrature grows with the square of the width)")
+                         f"{MAX_POSITION_SIGMA:g} m (wider noise blurs any indoor map to "
+                         "nothing)")
     render_map_file(args.map, args.out, args.resolution, args.position_sigma)
     print(f"wrote {args.out}")
     return 0

@@ -70,6 +70,7 @@ def resolve_odom_time_offset(log_path: str | Path, idx: LogIndex, cfg: InputConf
     """``odom_time_offset`` in seconds: the configured number, or with ``"auto"`` the
     estimate from the log's own scans (``slam.odom_lag``), zero when it is not reliable."""
     from .io.mcap_reader import read_log
+    from .io.mcap_records import ReadStats
     from .slam.odom_lag import estimate_odom_time_offset
 
     value = cfg.odom_time_offset
@@ -77,7 +78,7 @@ def resolve_odom_time_offset(log_path: str | Path, idx: LogIndex, cfg: InputConf
         return float(value)
     records = read_log(log_path, reorder_window=cfg.reorder_window,
                        max_odom_gap=cfg.max_odom_gap, index=idx, max_range=cfg.max_range,
-                       max_beams=cfg.max_beams)
+                       max_beams=cfg.max_beams, stats=ReadStats(report_damage=False))
     est = estimate_odom_time_offset(records, idx.odom_times, idx.odom_poses)
     if not est.reliable:
         log.info("odometry time offset: no clear estimate from %d scan pairs; using 0 s",

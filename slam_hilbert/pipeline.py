@@ -79,7 +79,7 @@ class ReplayPipeline:
         self.progress = progress
         self.notify = notify  # one-line notes for a person (kernel compilation)
         self.expected_scans: int | None = None  # from the file's summary, when it says
-        self.compile = CompileWatch()
+        self.compile = CompileWatch(notify)  # kernel compilation seconds of this run
         self.overwrite = overwrite
         self.stopped_by: str | None = None  # the signal that stopped the replay
         self.failure: BaseException | None = None
@@ -97,7 +97,6 @@ class ReplayPipeline:
         self._started = time.perf_counter()
         if not self.log_path.exists():  # before the run folder: nothing to leave behind
             raise InputError(f"{self.log_path}: no such file or folder")
-        self.compile = CompileWatch(self.notify)
         with self._stop_on_signals(), self.compile:
             with self.timer.stage(Stage.IO):  # what no inner stage claims: reading, writing
                 self.prepare_outputs()
@@ -217,7 +216,11 @@ class ReplayPipeline:
                            np.array([kf.stamp for kf in system.keyframes]), key_poses)
         if system.hmap.is_fitted:
             self.check_fit(system.hmap.occupancy, *self._training_sample(key_poses))
-            self.metrics.update(self._truth_metrics(times, poses, keyscans))
+            truth = self._truth_metrics(times, poses, keyscans)
+            if truth:  # a simulated log: its true poses beside the trajectory, for evo
+                write_ground_truth(self.out, times, self.index.ground_truth_times,
+                                   self.index.ground_truth_poses)
+            self.metrics.update(truth)
             self.metrics["map_picture_resolution_m"] = write_map_files(
                 self.out, system.hmap, cfg.to_dict(),
                 f"Hilbert map ({cfg.features.kind}, poses: {cfg.poses})",
@@ -230,14 +233,13 @@ class ReplayPipeline:
         from .geometry import compose, transform_points
 
         kfs = self.system.keyframes
-        total = sum(len(kf.samples) for kf in kfs)
-        step = max(1, total // target)  # keyframes apart, for ~target samples in all
-        X = [transform_points(compose(key_poses[i], kfs[i].mount), kfs[i].samples.points)
-             for i in range(0, len(kfs), step) if len(kfs[i].samples)]
-        y = [kfs[i].samples.labels for i in range(0, len(kfs), step) if len(kfs[i].samples)]
-        if not X:
+        step = max(1, sum(len(kf.samples) for kf in kfs) // target)  # keyframes apart
+        chosen = [i for i in range(0, len(kfs), step) if len(kfs[i].samples)]
+        if not chosen:
             return np.zeros((0, 2)), np.zeros(0)
-        return np.vstack(X), np.concatenate(y)
+        return (np.vstack([transform_points(compose(key_poses[i], kfs[i].mount),
+                                            kfs[i].samples.points) for i in chosen]),
+                np.concatenate([kfs[i].samples.labels for i in chosen]))
 
     def check_fit(self, occupancy, X: np.ndarray, y: np.ndarray) -> None:
         """The map's AUC on its own training samples (``training_auc``) and a warning in
@@ -294,7 +296,6 @@ class ReplayPipeline:
             log.warning("%s: the world attachment is malformed (%s); no ground-truth scores",
                         self.log_path, exc)
             return {}
-        write_ground_truth(self.out, times, idx.ground_truth_times, idx.ground_truth_poses)
         return {"auc": world_auc(self.system.hmap.occupancy, world, keyscans,
                                  idx.ground_truth_times, idx.ground_truth_poses),
                 "ate_rms_m": ate_rms(times, poses, idx.ground_truth_times,

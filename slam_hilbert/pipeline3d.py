@@ -111,11 +111,10 @@ class CloudReplayPipeline(ReplayPipeline):
                 self.times.append(rec.stamp)
                 self.base_poses.append(rec.base_pose)
                 self.hit_z.append(X[y == 1, 2][::10])
-                if i % 5 == 0:  # a thin sample of the training data, for check_fit
+                if i % 5 == 0:  # test rays, and a thin sample of the data for check_fit
+                    self.test_clouds.append(rec)
                     self.fit_X.append(X[::50])
                     self.fit_y.append(y[::50])
-                if i % 5 == 0:
-                    self.test_clouds.append(rec)
                 pending.append((X, y))
                 n_pending += len(y)
                 if n_pending >= TRAIN_BATCH:

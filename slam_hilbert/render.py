@@ -177,6 +177,7 @@ def blurred_raster(hmap, bounds: tuple[float, float, float, float], resolution: 
     Exact up to the raster's sampling of f (a pixel is far finer than the kernels), and
     its cost does not grow with σ as the per-point quadrature does."""
     from scipy.ndimage import gaussian_filter
+    from scipy.special import expit
 
     k = int(np.ceil(4.0 * sigma / resolution))  # margin in pixels
     pad = k * resolution
@@ -190,8 +191,8 @@ def blurred_raster(hmap, bounds: tuple[float, float, float, float], resolution: 
     f = rasterize(hmap.log_odds, wide, resolution).prob
     f = gaussian_filter(f, sigma / resolution, mode="nearest", truncate=4.0)
     ny, nx = raster_shape(bounds, resolution)
-    return Raster(1.0 / (1.0 + np.exp(-f[k : k + ny, k : k + nx])),
-                  np.array([bounds[0], bounds[2]]), resolution)
+    return Raster(expit(f[k : k + ny, k : k + nx]), np.array([bounds[0], bounds[2]]),
+                  resolution)
 
 
 def render_map_file(map_path: str | Path, out: str | Path, resolution: float,

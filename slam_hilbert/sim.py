@@ -145,17 +145,21 @@ def _row_of_rooms(identical: bool) -> World:
                  route)
 
 
+def _ring_shell() -> tuple[list[list[float]], np.ndarray]:
+    """Walls of a 100 × 62 m building with a 6 m corridor round its central block, and
+    the 300 m route along the corridor's middle."""
+    segs = _box(0, 0, 100, 62) + _box(6, 6, 94, 56)
+    return segs, np.array([[3, 3], [97, 3], [97, 59], [3, 59]], float)
+
+
 def ring_world() -> World:
     """A 100 × 62 m corridor ring, 6 m wide, around one block: a 300 m lap whose start
     is seen again only at its end (the late return after a long excursion). Pillars
     every 9 m on alternating sides, recesses and side rooms make the corridor's stretches
     tell apart (no two alike), as in real buildings; the long straight runs still leave
     odometry bias to accumulate."""
-    segs: list[list[float]] = []
-    segs += _box(0, 0, 100, 62)
-    segs += _box(6, 6, 94, 56)  # the block: corridor 6 m wide all round
+    segs, route = _ring_shell()
     rng = np.random.default_rng(23)
-    route = np.array([[3, 3], [97, 3], [97, 59], [3, 59]], float)
     lap = np.vstack([route, route[:1]])
     for a, b in pairwise(lap):
         length = float(np.linalg.norm(b - a))
@@ -176,12 +180,9 @@ def plain_ring_world() -> World:
     runs tells one stretch from the next, so scan matching fixes the across-corridor
     position and heading but not the distance travelled along it (a hospital or office
     corridor). Only the four corners, and a few pillars by the start, are landmarks."""
-    segs: list[list[float]] = []
-    segs += _box(0, 0, 100, 62)
-    segs += _box(6, 6, 94, 56)
+    segs, route = _ring_shell()
     for cx, cy in [(9.0, 1.2), (14.0, 4.8), (1.2, 10.0)]:  # by the start only
         segs += _box(cx - 0.3, cy - 0.3, cx + 0.3, cy + 0.3)
-    route = np.array([[3, 3], [97, 3], [97, 59], [3, 59]], float)
     return World("plain_ring", np.asarray(segs, float), route)
 
 

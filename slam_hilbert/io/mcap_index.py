@@ -153,7 +153,7 @@ def _attachments(path: Path) -> dict[str, bytes]:
             return {a.name: bytes(a.data) for a in make_reader(fh).iter_attachments()}
     except Exception:
         out: dict[str, bytes] = {}
-        for rec in iter_records(path, ReadStats()):
+        for rec in iter_records(path, ReadStats(report_damage=False)):
             if type(rec).__name__ == "Attachment":
                 out[rec.name] = bytes(rec.data)
         return out

@@ -34,6 +34,9 @@ class ReadStats:
     skipped: Counter = field(default_factory=Counter)
     repaired: Counter = field(default_factory=Counter)
     truncated: bool = False
+    # whether this read logs the damage it meets: off for the side passes of a replay
+    # (channel listing, attachments, estimates), whose main reading reports it once
+    report_damage: bool = True
 
     def summary(self) -> str:
         parts = [f"{self.scans} scans"]
@@ -42,9 +45,6 @@ class ReadStats:
         if self.truncated:
             parts.append("file ends early")
         return ", ".join(parts)
-
-
-_WARNED: set[tuple[str, int]] = set()  # (file, size): a damaged file is reported once
 
 
 def _damage(path: Path, fh, exc: BaseException) -> str:
@@ -58,9 +58,9 @@ def _damage(path: Path, fh, exc: BaseException) -> str:
     return f"{at} ({detail})"
 
 
-def iter_records(path: Path, stats: ReadStats | None, quiet: bool = False) -> Iterator:
+def iter_records(path: Path, stats: ReadStats | None) -> Iterator:
     """All records of an MCAP file in file order; a damaged tail ends the stream (logged
-    once per file and process unless ``quiet``)."""
+    once per ``stats``, when it reports damage; an error without ``stats``)."""
     try:
         fh = open(path, "rb")
     except OSError as exc:
@@ -72,9 +72,7 @@ def iter_records(path: Path, stats: ReadStats | None, quiet: bool = False) -> It
             if stats is None:
                 raise LogFormatError(f"{path}: not a readable MCAP file "
                                      f"({_damage(path, fh, exc)})") from exc
-            key = (str(Path(path).resolve()), path.stat().st_size)
-            if not stats.truncated and not quiet and key not in _WARNED:
-                _WARNED.add(key)
+            if not stats.truncated and stats.report_damage:
                 log.warning("%s: the file ends early (truncated or damaged) %s; what comes "
                             "before is used", path, _damage(path, fh, exc))
             stats.truncated = True
@@ -86,8 +84,8 @@ def file_ends_early(path: str | Path) -> bool:
     path = Path(path)
     if is_bag(path):
         return False
-    stats = ReadStats()
-    for _ in iter_records(path, stats, quiet=True):
+    stats = ReadStats(report_damage=False)
+    for _ in iter_records(path, stats):
         pass
     return stats.truncated
 
@@ -179,7 +177,7 @@ def list_channels(path: str | Path, use_summary: bool = True) -> dict[str, str]:
         pass
     schemas: dict[int, str] = {}
     topics: dict[str, str] = {}
-    for rec in iter_records(path, ReadStats(), quiet=True):
+    for rec in iter_records(path, ReadStats(report_damage=False)):
         if isinstance(rec, Schema):
             schemas[rec.id] = rec.name
         elif isinstance(rec, Channel):

@@ -89,18 +89,14 @@ def verify(source: np.ndarray, submap: np.ndarray, guess: np.ndarray, cov_k: np.
     sig_th = float(np.sqrt(max(cov_k[2, 2], 0.0)))
     win_xy = float(np.clip(cfg.gate_sigmas * sig_xy, 0.3, cfg.search_max_xy))
     win_th = float(np.clip(cfg.gate_sigmas * sig_th, 0.1, cfg.search_max_theta))
-
-    def good(r: MatchResult) -> bool:
-        return acceptable(r, cfg)
-
     if win_xy <= 0.3 and win_th <= 0.1:  # the guess is inside ICP's basin: refine directly
         res = icp(source, PointMap(submap), guess, max_distance=0.3)
-        return (res if good(res) else None), res.inlier_fraction
+        return (res if acceptable(res, cfg) else None), res.inlier_fraction
     start, score = correlative_match(source, submap, guess, win_xy, win_th)
     if score < cfg.min_score:  # most candidates end here: no normals needed
         return None, score
     res = icp(source, PointMap(submap), start, max_distance=0.3)
-    return (res if good(res) else None), score
+    return (res if acceptable(res, cfg) else None), score
 
 
 @dataclass
@@ -172,14 +168,14 @@ class LoopCloser:
         if not s.enabled:
             return []
         g = self.graph
-        poses = g.poses()
-        if k > 0:
-            self._travelled += float(np.hypot(*(poses[k, :2] - poses[k - 1, :2])))
+        if s.wide_search and k > 0:
+            self._travelled += float(np.hypot(*(g.pose(k)[:2] - g.pose(k - 1)[:2])))
         if not len(self.keyframes[k].points):
             return []
         if self._cooldown > 0:
             self._cooldown -= 1
             return []
+        poses = g.poses()
         if s.wide_search and self.drift_window() > s.search_max_xy:
             return self._wide(k, poses)
         cov_k = g.marginal(k)
@@ -223,10 +219,10 @@ class LoopCloser:
         earlier one it agrees with, else kept to wait for one."""
         s = self.cfg
         window = self.drift_window()
-        stale = [h for h in self._pending if k - h.k > s.agreement_window]
-        if stale:
-            self.counts[Count.CLOSURES_WITHOUT_AGREEMENT] += len(stale)
-            self._pending = [h for h in self._pending if k - h.k <= s.agreement_window]
+        waiting = [h for h in self._pending if k - h.k <= s.agreement_window]
+        if len(waiting) < len(self._pending):
+            self.counts[Count.CLOSURES_WITHOUT_AGREEMENT] += len(self._pending) - len(waiting)
+            self._pending = waiting
         hyp = self._wide_match(k, poses, window)
         if hyp is None:
             return []
