@@ -1,7 +1,8 @@
 """SLAM accuracy table: every real log with relations and every stress log, beside the
 committed figures.
 
-    python experiments/bench_slam.py [--log intel fr079 ring_bias ...] [--update]
+    python experiments/bench_slam.py [--log intel fr079 ring_bias ...] [--config C.toml]
+                                     [--update]
 
 Real logs (``$SLAM_HILBERT_DATA``: Intel, Freiburg 079) are converted to MCAP once and
 replayed with the default configuration; their relations error (Kümmerle et al. 2009)
@@ -11,8 +12,10 @@ are simulated from their seeds and scored against their truth: ATE, AUC against 
 world, loop closures and false closures (measured relative pose off the ground truth by
 more than 0.2 m / 3°). Every figure is printed beside the committed one
 (``tests/slam_baselines.json``) with its change; a change to SLAM or matching code shows
-this table. ``--update`` writes the figures of this run as the new committed ones;
-``tests/test_replay.py`` asserts each real-log figure ≤ committed + 3 %.
+this table; ``--config`` replays with a candidate configuration instead of the defaults
+(the table a change of default must show). ``--update`` writes the figures of this run as
+the new committed ones; ``tests/test_replay.py`` asserts each real-log figure ≤ committed
++ 3 %.
 """
 
 from __future__ import annotations
@@ -21,11 +24,12 @@ import argparse
 import json
 import tempfile
 import time
+import tomllib
 from pathlib import Path
 
 from common import require, save_result
 
-from slam_hilbert.config import RunConfig
+from slam_hilbert.config import RunConfig, load_config
 from slam_hilbert.evaluation import false_closures
 from slam_hilbert.io.carmen import read_relations
 from slam_hilbert.io.convert import carmen_to_mcap
@@ -40,8 +44,8 @@ BASELINES = Path(__file__).resolve().parent.parent / "tests" / "slam_baselines.j
 TOLERANCE = 0.03  # a figure more than 3 % worse than committed is flagged
 
 
-def score(name: str, cache: Path, out: Path) -> dict:
-    """Replay one log with the defaults; its figures (lower is better except AUC)."""
+def score(name: str, cache: Path, out: Path, cfg: RunConfig) -> dict:
+    """Replay one log with ``cfg``; its figures (lower is better except AUC)."""
     if name in REAL:
         log = cache / f"{name}.mcap"
         if not log.exists():
@@ -49,7 +53,7 @@ def score(name: str, cache: Path, out: Path) -> dict:
     else:
         log = stress_log(name, cache)
     t = time.perf_counter()
-    m = run_replay(log, out, RunConfig(), overwrite=True)
+    m = run_replay(log, out, cfg, overwrite=True)
     row = {"log": name, "scans": m["scans"], "closures": m["loop_closures"],
            "wall_s": round(time.perf_counter() - t, 2)}
     if name in REAL:
@@ -90,20 +94,27 @@ def main() -> None:
                     help=f"logs: {', '.join([*REAL, *STRESS_LOGS])}")
     ap.add_argument("--cache", default=None,
                     help="folder for converted and simulated logs (default: a temporary one)")
+    ap.add_argument("--config", default=None, metavar="FILE.toml",
+                    help="replay with this configuration (default: the built-in defaults)")
     ap.add_argument("--update", action="store_true",
                     help="write this run's figures as the committed ones")
     args = ap.parse_args()
+    if args.update and args.config:
+        ap.error("--update commits the defaults' figures; drop --config")
+    cfg = load_config(args.config)
     committed = json.loads(BASELINES.read_text()) if BASELINES.exists() else {}
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         cache = Path(args.cache) if args.cache else Path(tmp)
         for name in args.log:
-            row = score(name, cache, Path(tmp) / "runs" / name)
+            row = score(name, cache, Path(tmp) / "runs" / name, cfg)
             rows.append(row)
             print(f"{name}: {row['scans']} scans, {row['closures']} closures, "
                   f"{row['wall_s']:.1f} s")
             print("\n".join(compare(row, committed.get(name))), flush=True)
-    save_result("bench_slam", {"logs": rows})
+    name = "bench_slam" if not args.config else f"bench_slam_{Path(args.config).stem}"
+    save_result(name, {"config": tomllib.loads(Path(args.config).read_text())
+                       if args.config else {}, "logs": rows})
     if args.update:
         for row in rows:
             committed[row["log"]] = {k: v for k, v in row.items() if k not in ("log", "wall_s")}

@@ -192,6 +192,17 @@ class FrontendConfig:
     odom_min_sigma_xy: float = _f(0.02, _positive)
     odom_min_sigma_theta: float = _f(0.01, _positive)
     odometry_factor_with_match: bool = _f(True, doc="keep the odometry factor beside a match")
+    odometry_calibration: bool = _f(False, doc="experimental: estimate the wheel scale, "
+                                               "heading drift and turn scale from matches "
+                                               "that constrain every direction and remove "
+                                               "them from the odometry (off: the table in "
+                                               "experiments/README is mixed)")
+    calibration_scale_sigma: float = _f(0.05, _positive,
+                                        "prior sigma of the wheel-scale error (fraction)")
+    calibration_heading_sigma: float = _f(0.005, _positive,
+                                          "rad per m: prior sigma of the heading drift")
+    calibration_memory_m: float = _f(200.0, _positive,
+                                     "m of matched travel over which old evidence fades")
 
 
 @dataclass
@@ -208,7 +219,12 @@ class LoopClosureConfig:
     submap_half: int = _f(5, _non_negative)
     consistency_chi2: float = _f(14.2, _positive, "3-dof chi-square, 99.7 %")
     prior_floor: tuple[float, float, float] = _f((0.2, 0.2, 0.05), _floors)
-    max_candidates: int = _f(2, _at_least(1))
+    max_candidates: int = _f(2, _at_least(1), "keyframes (or submaps) verified per search")
+    group_candidates: bool = _f(False, doc="verify one keyframe per distinct submap inside "
+                                           "the gate instead of the nearest keyframes")
+    hold_margin: float = _f(0.0, _between(0.0, 0.5),
+                            "a closure this close to min_score / min_inliers waits for a "
+                            "second that agrees (0: never)")
     search_max_xy: float = _f(2.5, _positive, "m: cap of the verification half-width")
     search_max_theta: float = _f(0.6, _positive, "rad")
     cooldown: int = _f(3, _non_negative, "keyframes after a closure before searching again")

@@ -279,6 +279,7 @@ class ReplayPipeline:
                 "skipped": dict(stats.skipped), "repaired": dict(stats.repaired),
                 "log_truncated": stats.truncated, "poses": self.cfg.poses,
                 "slam_counts": dict(system.counts),
+                "odometry_calibration": system.frontend.calibration_summary(),
                 "closures": [{"from": c.j, "to": c.k, "correction_m": round(c.correction, 4),
                               "score": round(c.score, 3),
                               "relative_pose": [round(float(v), 5) for v in c.relative]}

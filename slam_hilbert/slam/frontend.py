@@ -13,6 +13,7 @@ from ..geometry import between, compose, transform_points
 from ..scan import ScanRecord
 from ..telemetry import Count, Stage, StageTimer
 from .keyframes import Keyframe, points_in_map
+from .odometry_calibration import OdometryCalibration
 from .pose_graph import PoseGraph
 from .scan_matching import MatchResult, PointMap, correlative_match, icp
 
@@ -37,6 +38,10 @@ class FrontEnd:
         self.counts = counts
         self.timer = timer
         self._local: tuple[tuple[int, int], PointMap | None] | None = None
+        self.calibration = (OdometryCalibration(cfg.calibration_scale_sigma,
+                                                cfg.calibration_heading_sigma,
+                                                cfg.calibration_memory_m)
+                            if cfg.odometry_calibration else None)
         self._thread = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="tracking")
                         if cfg.background else None)
 
@@ -49,6 +54,20 @@ class FrontEnd:
         kc = self.keyframing
         return bool(np.hypot(d[0], d[1]) >= kc.distance or abs(d[2]) >= kc.rotation
                     or rec.scan.stamp - last.stamp >= kc.interval)
+
+    def odometry_increment(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """The motion from odometry pose ``a`` to ``b`` in ``a``'s frame, with the
+        calibrated wheel-scale and heading bias removed (``odometry_calibration``)."""
+        d = between(a, b)
+        return self.calibration.correct(d) if self.calibration is not None else d
+
+    def calibration_summary(self) -> dict | None:
+        """The calibration reached (``metrics.json``), None when it is off."""
+        c = self.calibration
+        if c is None:
+            return None
+        return {"wheel_scale": round(c.scale, 5), "heading_rad_per_m": round(c.heading_per_m, 6),
+                "matched_steps": c.observations}
 
     def track(self, rec: ScanRecord, k: int, delta: np.ndarray) -> np.ndarray | Future:
         """Pose of a scan between keyframes relative to keyframe ``k``: matched against the
@@ -143,7 +162,7 @@ class FrontEnd:
             g.update()
             return
         prev = self.keyframes[k - 1]
-        d_odo = between(prev.odom_pose, kf.odom_pose)
+        d_odo = self.odometry_increment(prev.odom_pose, kf.odom_pose)
         guess = compose(g.pose(k - 1), d_odo)
         g.add_keyframe(k, guess)
         odo_cov = self.odometry_covariance(d_odo)
@@ -153,7 +172,11 @@ class FrontEnd:
         elif res.converged and res.inlier_fraction > self.cfg.match_min_inliers:
             # a degenerate match still fixes the directions it constrains; its
             # covariance hands the others (along a corridor) to odometry
-            g.add_match(k - 1, k, between(g.pose(k - 1), res.pose), res.covariance)
+            d_match = between(g.pose(k - 1), res.pose)
+            g.add_match(k - 1, k, d_match, res.covariance)
+            if self.calibration is not None and not res.degenerate and self._good_fit(res):
+                self.calibration.observe(between(prev.odom_pose, kf.odom_pose), d_match,
+                                         odo_cov, res.covariance * g.match_cov_scale)
             self.counts[Count.DEGENERATE_SCAN_MATCHES if res.degenerate
                         else Count.SCAN_MATCHES] += 1
             if self.cfg.odometry_factor_with_match:

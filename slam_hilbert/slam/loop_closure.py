@@ -73,6 +73,13 @@ def consistent_with_prior(estimate: np.ndarray, verified: np.ndarray, cov_rel: n
     return m2 <= cfg.consistency_chi2
 
 
+def near_threshold(r: MatchResult, score: float, cfg: LoopClosureConfig) -> bool:
+    """A verified match within ``hold_margin`` of the score or inlier limit: one such
+    closure may be a look-alike that just passed, so it waits for a second that agrees."""
+    m = cfg.hold_margin
+    return score < cfg.min_score + m or r.inlier_fraction < cfg.min_inliers + m
+
+
 def acceptable(r: MatchResult, cfg: LoopClosureConfig) -> bool:
     """A verified match: converged, constrained in every direction, close and broad."""
     return (r.converged and not r.degenerate and r.rms <= cfg.max_rms
@@ -175,11 +182,12 @@ class LoopCloser:
         if self._cooldown > 0:
             self._cooldown -= 1
             return []
+        self._expire(k)
         poses = g.poses()
         if s.wide_search and self.drift_window() > s.search_max_xy:
             return self._wide(k, poses)
         cov_k = g.marginal(k)
-        for j in candidates(k, poses, cov_k, s):
+        for j in self._gated(k, poses, cov_k):
             with self.timer.stage(Stage.LOOP_VERIFICATION):
                 ids = range(max(0, j - s.submap_half),
                             min(k - s.min_separation + 1, j + s.submap_half + 1))
@@ -192,21 +200,67 @@ class LoopCloser:
             if not consistent_with_prior(poses[k], res.pose, cov_rel, s):
                 self.counts[Count.CLOSURES_INCONSISTENT] += 1
                 continue
-            before = poses[k].copy()
-            rel = between(poses[j], res.pose)
-            g.add_match(int(j), k, rel, res.covariance, robust=True)
-            try:
-                g.update(extra_iterations=g.closure_iterations)
-            except SlamHilbertError as exc:
-                log.warning("keyframe %d: %s", k, exc)
-                self.counts[Count.FAILED_OPTIMISATIONS] += 1
-                continue
-            lc = LoopClosure(int(j), k, res.pose, rel, res, score,
-                             float(np.hypot(*(g.pose(k)[:2] - before[:2]))))
-            self._accepted([lc])
-            log.info("loop closure %d -> %d, correction %.3f m", j, k, lc.correction)
-            return [lc]
+            hyp = Hypothesis(int(j), k, res.pose, between(poses[j], res.pose), res, score)
+            if near_threshold(res, score, s):
+                return self._confirm(hyp, poses)
+            return self._add([hyp], poses[k])
         return []
+
+    def _gated(self, k: int, poses: np.ndarray, cov_k: np.ndarray) -> list[int]:
+        """The keyframes to verify ``k`` against: the nearest ``max_candidates`` inside
+        the gate, or with ``group_candidates`` one per distinct submap, nearest first."""
+        s = self.cfg
+        if not s.group_candidates:
+            return [int(j) for j in candidates(k, poses, cov_k, s)]
+        last = k - s.min_separation
+        if last < 0:
+            return []
+        d = np.hypot(*(poses[: last + 1, :2] - poses[k, :2]).T)
+        sigma = float(np.sqrt(max(np.linalg.eigvalsh(cov_k[:2, :2]).max(), 0.0)))
+        ok = np.flatnonzero(d <= s.radius + s.gate_sigmas * sigma)
+        return distinct_submaps(ok, d[ok], s.submap_half)[: s.max_candidates]
+
+    def _add(self, found: list[Hypothesis], before: np.ndarray, robust: bool = True
+             ) -> list[LoopClosure]:
+        """Add verified closures as factors (robust unless ``robust`` is False: a pair
+        confirmed by agreement must be able to move the graph by more than its
+        covariance, which a robust kernel would refuse), optimise, and record them."""
+        g = self.graph
+        for h in found:
+            g.add_match(h.j, h.k, h.relative, h.match.covariance, robust=robust)
+        try:
+            g.update(extra_iterations=g.closure_iterations)
+        except SlamHilbertError as exc:
+            log.warning("keyframe %d: %s", found[-1].k, exc)
+            self.counts[Count.FAILED_OPTIMISATIONS] += 1
+            return []
+        moved = float(np.hypot(*(g.pose(found[-1].k)[:2] - before[:2])))
+        closures = [LoopClosure(h.j, h.k, h.pose_k, h.relative, h.match, h.score, moved)
+                    for h in found]
+        self._accepted(closures)
+        for c in closures:
+            log.info("loop closure %d -> %d, correction %.3f m", c.j, c.k, c.correction)
+        return closures
+
+    def _confirm(self, hyp: Hypothesis, poses: np.ndarray) -> list[LoopClosure]:
+        """A hypothesis that may not stand alone: accepted with an earlier waiting one it
+        agrees with (both), else kept to wait ``agreement_window`` keyframes for one."""
+        s = self.cfg
+        partner = next((h for h in reversed(self._pending)
+                        if agree(h, hyp, poses, s.agreement_xy, s.agreement_theta,
+                                 s.agreement_min_stretch)), None)
+        if partner is None:
+            self._pending.append(hyp)
+            self.counts[Count.CLOSURES_AWAITING_AGREEMENT] += 1
+            return []
+        self.counts[Count.CLOSURES_BY_AGREEMENT] += 2
+        return self._add([partner, hyp], poses[hyp.k], robust=False)
+
+    def _expire(self, k: int) -> None:
+        """Refuse (and count) the waiting hypotheses no second one agreed with in time."""
+        waiting = [h for h in self._pending if k - h.k <= self.cfg.agreement_window]
+        self.counts[Count.CLOSURES_WITHOUT_AGREEMENT] += len(self._pending) - len(waiting)
+        self._pending = waiting
 
     def _accepted(self, closures: list[LoopClosure]) -> None:
         self.closures.extend(closures)
@@ -217,40 +271,8 @@ class LoopCloser:
     def _wide(self, k: int, poses: np.ndarray) -> list[LoopClosure]:
         """The wide search (module docstring): a hypothesis for ``k``, accepted with an
         earlier one it agrees with, else kept to wait for one."""
-        s = self.cfg
-        window = self.drift_window()
-        waiting = [h for h in self._pending if k - h.k <= s.agreement_window]
-        if len(waiting) < len(self._pending):
-            self.counts[Count.CLOSURES_WITHOUT_AGREEMENT] += len(self._pending) - len(waiting)
-            self._pending = waiting
-        hyp = self._wide_match(k, poses, window)
-        if hyp is None:
-            return []
-        partner = next((h for h in reversed(self._pending)
-                        if agree(h, hyp, poses, s.agreement_xy, s.agreement_theta,
-                                 s.agreement_min_stretch)), None)
-        if partner is None:
-            self._pending.append(hyp)
-            self.counts[Count.CLOSURES_AWAITING_AGREEMENT] += 1
-            return []
-        before = poses[k].copy()
-        g = self.graph
-        for h in (partner, hyp):
-            g.add_match(h.j, h.k, h.relative, h.match.covariance, robust=True)
-        try:
-            g.update(extra_iterations=g.closure_iterations)
-        except SlamHilbertError as exc:
-            log.warning("keyframe %d: %s", k, exc)
-            self.counts[Count.FAILED_OPTIMISATIONS] += 1
-            return []
-        moved = float(np.hypot(*(g.pose(k)[:2] - before[:2])))
-        found = [LoopClosure(h.j, h.k, h.pose_k, h.relative, h.match, h.score, moved)
-                 for h in (partner, hyp)]
-        self.counts[Count.CLOSURES_BY_AGREEMENT] += 2
-        self._accepted(found)
-        log.info("loop closures %d -> %d and %d -> %d agree (wide search over %.1f m), "
-                 "correction %.3f m", partner.j, partner.k, hyp.j, k, window, moved)
-        return found
+        hyp = self._wide_match(k, poses, self.drift_window())
+        return [] if hyp is None else self._confirm(hyp, poses)
 
     def _wide_match(self, k: int, poses: np.ndarray, window: float) -> Hypothesis | None:
         """The best verified match of keyframe ``k`` over ±``window`` m against the distinct

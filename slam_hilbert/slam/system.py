@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import RunConfig
-from ..geometry import between, compose, transform_points
+from ..geometry import compose, transform_points
 from ..hilbert_map import HilbertMap
 from ..mapping import MapUpdater
 from ..scan import ScanRecord
@@ -103,7 +103,8 @@ class SlamSystem:
         keyframe that joins the graph, may close a loop and trains the map."""
         if not self.frontend.is_keyframe(rec):
             last = len(self.keyframes) - 1
-            delta = between(self.keyframes[last].odom_pose, rec.odom_pose)
+            delta = self.frontend.odometry_increment(self.keyframes[last].odom_pose,
+                                                     rec.odom_pose)
             if self.graph is not None and self.cfg.frontend.track_scans:
                 delta = self.frontend.track(rec, last, delta)
                 if isinstance(delta, Future):
