@@ -42,16 +42,19 @@ class LoopClosure:
     correction: float = 0.0  # m moved by k when the closure was optimised
 
 
-def candidates(k: int, poses: np.ndarray, cov_k: np.ndarray, cfg: LoopClosureConfig) -> np.ndarray:
+def candidates(k: int, poses: np.ndarray, cov_k: np.ndarray, cfg: LoopClosureConfig
+               ) -> tuple[np.ndarray, np.ndarray]:
     """Earlier keyframes (outside the recent window) whose position is plausible: within
-    the overlap radius plus ``gate_sigmas`` standard deviations of k's position."""
+    the overlap radius plus ``gate_sigmas`` standard deviations of k's position; their
+    indices and distances (m) from k, nearest first."""
     last = k - cfg.min_separation
     if last < 0:
-        return np.empty(0, dtype=np.int64)
+        return np.empty(0, dtype=np.int64), np.empty(0)
     d = np.hypot(*(poses[: last + 1, :2] - poses[k, :2]).T)
     sigma = float(np.sqrt(max(np.linalg.eigvalsh(cov_k[:2, :2]).max(), 0.0)))
     ok = np.flatnonzero(d <= cfg.radius + cfg.gate_sigmas * sigma)
-    return ok[np.argsort(d[ok])][: cfg.max_candidates]
+    order = np.argsort(d[ok])
+    return ok[order], d[ok][order]
 
 
 def relative_covariance(cov_k: np.ndarray, cov_j: np.ndarray, floor: float = 1e-4):
@@ -210,15 +213,10 @@ class LoopCloser:
         """The keyframes to verify ``k`` against: the nearest ``max_candidates`` inside
         the gate, or with ``group_candidates`` one per distinct submap, nearest first."""
         s = self.cfg
-        if not s.group_candidates:
-            return [int(j) for j in candidates(k, poses, cov_k, s)]
-        last = k - s.min_separation
-        if last < 0:
-            return []
-        d = np.hypot(*(poses[: last + 1, :2] - poses[k, :2]).T)
-        sigma = float(np.sqrt(max(np.linalg.eigvalsh(cov_k[:2, :2]).max(), 0.0)))
-        ok = np.flatnonzero(d <= s.radius + s.gate_sigmas * sigma)
-        return distinct_submaps(ok, d[ok], s.submap_half)[: s.max_candidates]
+        ids, d = candidates(k, poses, cov_k, s)
+        if s.group_candidates:
+            return distinct_submaps(ids, d, s.submap_half)[: s.max_candidates]
+        return [int(j) for j in ids[: s.max_candidates]]
 
     def _add(self, found: list[Hypothesis], before: np.ndarray, robust: bool = True
              ) -> list[LoopClosure]:
