@@ -58,7 +58,9 @@ class FrontEnd:
     def odometry_increment(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """The motion from odometry pose ``a`` to ``b`` in ``a``'s frame, with the
         calibrated wheel-scale and heading bias removed (``odometry_calibration``)."""
-        d = between(a, b)
+        return self._calibrated(between(a, b))
+
+    def _calibrated(self, d: np.ndarray) -> np.ndarray:
         return self.calibration.correct(d) if self.calibration is not None else d
 
     def calibration_summary(self) -> dict | None:
@@ -162,7 +164,8 @@ class FrontEnd:
             g.update()
             return
         prev = self.keyframes[k - 1]
-        d_odo = self.odometry_increment(prev.odom_pose, kf.odom_pose)
+        d_raw = between(prev.odom_pose, kf.odom_pose)
+        d_odo = self._calibrated(d_raw)
         guess = compose(g.pose(k - 1), d_odo)
         g.add_keyframe(k, guess)
         odo_cov = self.odometry_covariance(d_odo)
@@ -175,8 +178,8 @@ class FrontEnd:
             d_match = between(g.pose(k - 1), res.pose)
             g.add_match(k - 1, k, d_match, res.covariance)
             if self.calibration is not None and not res.degenerate and self._good_fit(res):
-                self.calibration.observe(between(prev.odom_pose, kf.odom_pose), d_match,
-                                         odo_cov, res.covariance * g.match_cov_scale)
+                self.calibration.observe(d_raw, d_match, odo_cov,
+                                         res.covariance * g.match_cov_scale)
             self.counts[Count.DEGENERATE_SCAN_MATCHES if res.degenerate
                         else Count.SCAN_MATCHES] += 1
             if self.cfg.odometry_factor_with_match:
