@@ -192,16 +192,16 @@ class FrontendConfig:
     odom_min_sigma_xy: float = _f(0.02, _positive)
     odom_min_sigma_theta: float = _f(0.01, _positive)
     odometry_factor_with_match: bool = _f(True, doc="keep the odometry factor beside a match")
-    odometry_calibration: bool = _f(False, doc="experimental: estimate the wheel scale, "
-                                               "heading drift and turn scale from matches "
-                                               "that constrain every direction and remove "
-                                               "them from the odometry (off: the table in "
+    odometry_calibration: bool = _f(False, doc="experimental: estimate the wheel scale and "
+                                               "heading drift from matches that constrain "
+                                               "every direction and remove them from the "
+                                               "odometry (off: the table in "
                                                "experiments/README is mixed)")
-    calibration_scale_sigma: float = _f(0.05, _positive,
+    calibration_scale_sigma: float = _f(0.05, _between(1e-4, 1.0),
                                         "prior sigma of the wheel-scale error (fraction)")
-    calibration_heading_sigma: float = _f(0.005, _positive,
+    calibration_heading_sigma: float = _f(0.005, _between(1e-5, 0.1),
                                           "rad per m: prior sigma of the heading drift")
-    calibration_memory_m: float = _f(200.0, _positive,
+    calibration_memory_m: float = _f(200.0, _between(1.0, 1e6),
                                      "m of matched travel over which old evidence fades")
 
 
@@ -238,7 +238,8 @@ class LoopClosureConfig:
     wide_max_xy: float = _f(8.0, _between(0.5, 50.0), "m: cap of the wide search's window")
     max_groups: int = _f(3, _between(1, 50), "distinct submaps the wide search tries")
     agreement_window: int = _f(15, _between(1, 1000),
-                               "keyframes a wide closure waits for a second that agrees")
+                               "keyframes a held or wide closure waits for a second that "
+                               "agrees")
     agreement_xy: float = _f(0.3, _positive, "m: two agreeing loops differ by at most this")
     agreement_theta: float = _f(0.05, _positive, "rad: ... and this")
     agreement_min_stretch: float = _f(2.0, _non_negative,

@@ -12,7 +12,7 @@ import numpy as np
 from .config import AdaptationConfig, RunConfig, SamplesConfig
 from .features import make_features
 from .features.base import stack_rows
-from .geometry import between, compose, transform_points
+from .geometry import between
 from .hilbert_map import HilbertMap
 from .scan import BeamSamples, LaserScan, SamplingConfig, sample_beams
 from .slam.keyframes import Keyframe
@@ -146,10 +146,6 @@ class MapUpdater:
         """Training samples of a new keyframe's scan (laser frame; seeded stream)."""
         return sample_beams(scan, self.sampling, self.rng)
 
-    def _world_samples(self, k: int, pose: np.ndarray) -> np.ndarray:
-        kf = self.keyframes[k]
-        return transform_points(compose(pose, kf.mount), kf.samples.points)
-
     def train(self, k: int) -> None:
         """One SGD pass over keyframe ``k``'s samples at its current pose."""
         kf = self.keyframes[k]
@@ -157,7 +153,7 @@ class MapUpdater:
         self._trained_at.append(pose)
         if not len(kf.samples):
             return
-        X, y = self._world_samples(k, pose), kf.samples.labels
+        X, y = kf.samples_in_map(pose), kf.samples.labels
         self._fitted = True
         self._mapped_since_adaptation += len(X)
         self._run(Stage.MAPPING, lambda hmap: hmap.partial_fit(X, y), len(X))
@@ -261,7 +257,7 @@ class MapUpdater:
         for k, kf in enumerate(self.keyframes):
             self._trained_at[k] = poses[k].copy()
             if len(kf.samples):
-                batches.append((self._world_samples(k, poses[k]), kf.samples.labels))
+                batches.append((kf.samples_in_map(poses[k]), kf.samples.labels))
         self._fitted = bool(batches)
 
         def retrain(hmap: HilbertMap) -> None:

@@ -230,15 +230,12 @@ class ReplayPipeline:
     def _training_sample(self, key_poses: np.ndarray, target: int = 20000
                          ) -> tuple[np.ndarray, np.ndarray]:
         """Training samples of evenly spread keyframes at their final poses (map frame)."""
-        from .geometry import compose, transform_points
-
         kfs = self.system.keyframes
         step = max(1, sum(len(kf.samples) for kf in kfs) // target)  # keyframes apart
         chosen = [i for i in range(0, len(kfs), step) if len(kfs[i].samples)]
         if not chosen:
             return np.zeros((0, 2)), np.zeros(0)
-        return (np.vstack([transform_points(compose(key_poses[i], kfs[i].mount),
-                                            kfs[i].samples.points) for i in chosen]),
+        return (np.vstack([kfs[i].samples_in_map(key_poses[i]) for i in chosen]),
                 np.concatenate([kfs[i].samples.labels for i in chosen]))
 
     def check_fit(self, occupancy, X: np.ndarray, y: np.ndarray) -> None:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from collections.abc import Callable
 from typing import IO, Any
 
 
@@ -97,7 +98,7 @@ class CompileWatch:
     the first compilation starts: on a first run this is a step of its own, ~20 s, and
     the kernels are cached for every later run."""
 
-    def __init__(self, notify=None) -> None:
+    def __init__(self, notify: Callable[[str], None] | None = None) -> None:
         self.notify = notify
         self.seconds = 0.0
         self.kernels = 0

@@ -15,9 +15,8 @@ from ..telemetry import Count, Stage, StageTimer
 from .keyframes import Keyframe, points_in_map
 from .odometry_calibration import OdometryCalibration
 from .pose_graph import PoseGraph
-from .scan_matching import MatchResult, PointMap, correlative_match, icp
+from .scan_matching import MIN_MATCH_POINTS, MatchResult, PointMap, correlative_match, icp
 
-MIN_MATCH_POINTS = 30  # fewer returns (scan or local map) are not matched
 TRACKING_MAX_DISTANCE = 0.3  # m: ICP gate for tracked scans (close to their keyframe)
 
 

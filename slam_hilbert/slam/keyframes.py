@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import transform_points
+from ..geometry import compose, transform_points
 from ..scan import BeamSamples, ScanRecord
 
 
@@ -22,6 +22,11 @@ class Keyframe:
     points: np.ndarray  # returns in the base_link frame (N, 2)
     samples: BeamSamples  # training samples in the laser frame
     record: ScanRecord
+
+    def samples_in_map(self, pose: np.ndarray) -> np.ndarray:
+        """The training sample points ``(N, 2)`` in the map frame with the base at
+        ``pose`` (labels: ``samples.labels``)."""
+        return transform_points(compose(pose, self.mount), self.samples.points)
 
 
 def points_in_map(keyframes: list[Keyframe], ids: Iterable[int],

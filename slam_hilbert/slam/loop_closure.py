@@ -24,14 +24,15 @@ from ..telemetry import Count, Stage, StageTimer
 from .branch_bound import PooledGrids, branch_and_bound
 from .keyframes import Keyframe, points_in_map
 from .pose_graph import PoseGraph
-from .scan_matching import MatchResult, PointMap, correlative_match, icp
+from .scan_matching import MIN_MATCH_POINTS, MatchResult, PointMap, correlative_match, icp
 
 log = logging.getLogger(__name__)
 
 
 @dataclass
-class LoopClosure:
-    """An accepted closure: keyframe ``j`` (earlier) seen again from keyframe ``k``."""
+class Hypothesis:
+    """A verified match of keyframe ``k`` against the submap of an earlier keyframe ``j``
+    (accepted at once, or waiting for a second that agrees)."""
 
     j: int
     k: int
@@ -39,7 +40,26 @@ class LoopClosure:
     relative: np.ndarray  # the measured pose of k in j's frame (the factor's value)
     match: MatchResult
     score: float
+
+
+@dataclass
+class LoopClosure(Hypothesis):
+    """An accepted closure: keyframe ``j`` (earlier) seen again from keyframe ``k``."""
+
     correction: float = 0.0  # m moved by k when the closure was optimised
+
+
+def within_reach(k: int, poses: np.ndarray, reach: float, min_separation: int
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Keyframes at least ``min_separation`` before ``k`` whose position is within
+    ``reach`` m of k's: their indices and distances, nearest first."""
+    last = k - min_separation
+    if last < 0:
+        return np.empty(0, dtype=np.int64), np.empty(0)
+    d = np.hypot(*(poses[: last + 1, :2] - poses[k, :2]).T)
+    ok = np.flatnonzero(d <= reach)
+    order = np.argsort(d[ok])
+    return ok[order], d[ok][order]
 
 
 def candidates(k: int, poses: np.ndarray, cov_k: np.ndarray, cfg: LoopClosureConfig
@@ -47,14 +67,8 @@ def candidates(k: int, poses: np.ndarray, cov_k: np.ndarray, cfg: LoopClosureCon
     """Earlier keyframes (outside the recent window) whose position is plausible: within
     the overlap radius plus ``gate_sigmas`` standard deviations of k's position; their
     indices and distances (m) from k, nearest first."""
-    last = k - cfg.min_separation
-    if last < 0:
-        return np.empty(0, dtype=np.int64), np.empty(0)
-    d = np.hypot(*(poses[: last + 1, :2] - poses[k, :2]).T)
     sigma = float(np.sqrt(max(np.linalg.eigvalsh(cov_k[:2, :2]).max(), 0.0)))
-    ok = np.flatnonzero(d <= cfg.radius + cfg.gate_sigmas * sigma)
-    order = np.argsort(d[ok])
-    return ok[order], d[ok][order]
+    return within_reach(k, poses, cfg.radius + cfg.gate_sigmas * sigma, cfg.min_separation)
 
 
 def relative_covariance(cov_k: np.ndarray, cov_j: np.ndarray, floor: float = 1e-4):
@@ -93,7 +107,7 @@ def verify(source: np.ndarray, submap: np.ndarray, guess: np.ndarray, cov_k: np.
            cfg: LoopClosureConfig) -> tuple[MatchResult | None, float]:
     """Match the keyframe's points against a submap: correlative search over the window the
     uncertainty allows (skipped when it is small), ICP refinement, thresholds."""
-    if len(submap) < 30 or len(source) < 30:
+    if len(submap) < MIN_MATCH_POINTS or len(source) < MIN_MATCH_POINTS:
         return None, 0.0
     sig_xy = float(np.sqrt(max(np.linalg.eigvalsh(cov_k[:2, :2]).max(), 0.0)))
     sig_th = float(np.sqrt(max(cov_k[2, 2], 0.0)))
@@ -107,18 +121,6 @@ def verify(source: np.ndarray, submap: np.ndarray, guess: np.ndarray, cov_k: np.
         return None, score
     res = icp(source, PointMap(submap), start, max_distance=0.3)
     return (res if acceptable(res, cfg) else None), score
-
-
-@dataclass
-class Hypothesis:
-    """A verified match found by the wide search, waiting for a second that agrees."""
-
-    j: int
-    k: int
-    pose_k: np.ndarray
-    relative: np.ndarray  # measured pose of k in j's frame
-    match: MatchResult
-    score: float
 
 
 def agree(a: Hypothesis, b: Hypothesis, poses: np.ndarray, tol_xy: float, tol_theta: float,
@@ -192,9 +194,7 @@ class LoopCloser:
         cov_k = g.marginal(k)
         for j in self._gated(k, poses, cov_k):
             with self.timer.stage(Stage.LOOP_VERIFICATION):
-                ids = range(max(0, j - s.submap_half),
-                            min(k - s.min_separation + 1, j + s.submap_half + 1))
-                sub = points_in_map(self.keyframes, ids, poses)
+                sub = self._submap(j, k, poses)
                 cov_rel = relative_covariance(cov_k, g.marginal(int(j)))
                 res, score = verify(self.keyframes[k].points, sub, poses[k], cov_rel, s)
             self.counts[Count.LOOP_CANDIDATES] += 1
@@ -208,6 +208,14 @@ class LoopCloser:
                 return self._confirm(hyp, poses)
             return self._add([hyp], poses[k])
         return []
+
+    def _submap(self, j: int, k: int, poses: np.ndarray) -> np.ndarray:
+        """The returns of keyframe ``j`` and its ``submap_half`` neighbours each side (none
+        within ``min_separation`` of ``k``) at ``poses``, map frame."""
+        s = self.cfg
+        ids = range(max(0, j - s.submap_half),
+                    min(k - s.min_separation + 1, j + s.submap_half + 1))
+        return points_in_map(self.keyframes, ids, poses)
 
     def _gated(self, k: int, poses: np.ndarray, cov_k: np.ndarray) -> list[int]:
         """The keyframes to verify ``k`` against: the nearest ``max_candidates`` inside
@@ -276,21 +284,16 @@ class LoopCloser:
         """The best verified match of keyframe ``k`` over ±``window`` m against the distinct
         submaps within reach (branch and bound, then ICP)."""
         s = self.cfg
-        last = k - s.min_separation
-        if last < 0:
-            return None
-        d = np.hypot(*(poses[: last + 1, :2] - poses[k, :2]).T)
-        near = np.flatnonzero(d <= s.radius + window)
+        near, d = within_reach(k, poses, s.radius + window, s.min_separation)
         theta = float(np.clip(s.drift_theta_per_metre * self._travelled, 0.1,
                               s.search_max_theta))
         source = self.keyframes[k].points
         best: Hypothesis | None = None
-        for j in distinct_submaps(near, d[near], s.submap_half)[: s.max_groups]:
+        for j in distinct_submaps(near, d, s.submap_half)[: s.max_groups]:
             with self.timer.stage(Stage.LOOP_VERIFICATION):
-                ids = range(max(0, j - s.submap_half), min(last + 1, j + s.submap_half + 1))
-                sub = points_in_map(self.keyframes, ids, poses)
+                sub = self._submap(j, k, poses)
                 self.counts[Count.LOOP_CANDIDATES] += 1
-                if len(sub) < 30 or len(source) < 30:
+                if len(sub) < MIN_MATCH_POINTS or len(source) < MIN_MATCH_POINTS:
                     continue
                 grids = PooledGrids(sub, 0.05, window + 1.0, 7)
                 start, score = branch_and_bound(source, grids, poses[k], window, theta,

@@ -41,6 +41,7 @@ class MatchResult:
     iterations: int
 
 
+MIN_MATCH_POINTS = 30  # fewer returns (scan, local map or submap) are not matched
 INDEX_CELL = 0.1  # m: cell of the compiled matcher's neighbour index
 NORMALS_CELL = 0.05  # m: cell of the index the normals' neighbours are found through
 
