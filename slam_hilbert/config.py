@@ -192,17 +192,23 @@ class FrontendConfig:
     odom_min_sigma_xy: float = _f(0.02, _positive)
     odom_min_sigma_theta: float = _f(0.01, _positive)
     odometry_factor_with_match: bool = _f(True, doc="keep the odometry factor beside a match")
-    odometry_calibration: bool = _f(False, doc="experimental: estimate the wheel scale and "
-                                               "heading drift from matches that constrain "
-                                               "every direction and remove them from the "
-                                               "odometry (off: the table in "
-                                               "experiments/README is mixed)")
+    information_radius: float = _f(0.25, _between(0.0, 2.0),
+                                   "m: a keyframe match's information from normals fitted "
+                                   "over this span (0: its k-nearest normals, whose noise "
+                                   "gives bare corridors a length they do not measure)")
+    odometry_calibration: bool = _f(True, doc="estimate the wheel scale and heading drift "
+                                              "from matches that constrain every direction "
+                                              "and remove them from the odometry")
     calibration_scale_sigma: float = _f(0.05, _between(1e-4, 1.0),
                                         "prior sigma of the wheel-scale error (fraction)")
     calibration_heading_sigma: float = _f(0.005, _between(1e-5, 0.1),
                                           "rad per m: prior sigma of the heading drift")
     calibration_memory_m: float = _f(200.0, _between(1.0, 1e6),
                                      "m of matched travel over which old evidence fades")
+    calibration_reissue: float = _f(0.002, _between(0.0, 1.0),
+                                    "re-issue every odometry factor once the wheel scale "
+                                    "(or the heading drift per 10 m) has moved this much "
+                                    "since they were issued (0: never)")
 
 
 @dataclass
@@ -223,15 +229,17 @@ class LoopClosureConfig:
     group_candidates: bool = _f(False, doc="verify one keyframe per distinct submap inside "
                                            "the gate instead of the nearest keyframes")
     hold_margin: float = _f(0.0, _between(0.0, 0.5),
-                            "a closure this close to min_score / min_inliers waits for a "
-                            "second that agrees (0: never)")
+                            "a closure this close to min_score / min_inliers waits for "
+                            "agreement_size that agree (0: never)")
+    information_radius: float = _f(0.25, _between(0.0, 2.0),
+                                   "m: as [frontend] information_radius, for verification "
+                                   "(a corridor closure then is degenerate: refused)")
     search_max_xy: float = _f(2.5, _positive, "m: cap of the verification half-width")
     search_max_theta: float = _f(0.6, _positive, "rad")
     cooldown: int = _f(3, _non_negative, "keyframes after a closure before searching again")
-    wide_search: bool = _f(False, doc="experimental: search wide once unmodelled drift may "
-                                      "exceed the gated window; such closures need a second "
-                                      "that agrees (off: it does not pay yet, see "
-                                      "experiments/README)")
+    wide_search: bool = _f(True, doc="search wide once unmodelled drift may exceed the "
+                                     "gated window; such closures need agreement_size "
+                                     "that agree")
     drift_per_metre: float = _f(0.02, _between(0.0, 0.5),
                                 "m of unmodelled drift per m travelled since the last closure")
     drift_theta_per_metre: float = _f(0.002, _between(0.0, 0.1), "rad per m, likewise")
@@ -240,6 +248,8 @@ class LoopClosureConfig:
     agreement_window: int = _f(15, _between(1, 1000),
                                "keyframes a held or wide closure waits for a second that "
                                "agrees")
+    agreement_size: int = _f(3, _between(2, 10), "closures that must agree pairwise before a "
+                                                  "held or wide one is accepted")
     agreement_xy: float = _f(0.3, _positive, "m: two agreeing loops differ by at most this")
     agreement_theta: float = _f(0.05, _positive, "rad: ... and this")
     agreement_min_stretch: float = _f(2.0, _non_negative,

@@ -208,6 +208,11 @@ def excursion_world() -> World:
         y = 7.2 if int(x) % 2 else 14.8
         size = rng.uniform(0.15, 0.4)
         segs += _box(x + rng.uniform(-1, 1) - size, y - size, x + size, y + size)
+    # the start room's fixed furniture, in view both leaving along y = 2 and returning
+    # down x = 4 (the random boxes above mostly fall behind one view or the other, which
+    # left the return's matches degenerate along x even at the true pose)
+    segs += _box(6.8, 0.0, 8.0, 1.0) + _box(10.4, 0.0, 10.55, 1.2)  # cabinet, partition
+    segs += _box(8.95, 3.45, 9.45, 3.95) + _box(6.2, 5.2, 6.8, 5.8)  # two pillars
     route = np.array([[4, 2], [118, 2], [118, 11], [4, 11]], float)
     return World("excursion", np.asarray(segs, float), route)
 

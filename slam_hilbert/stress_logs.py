@@ -33,7 +33,7 @@ STRESS_LOGS: dict[str, SimConfig] = {
     "plain_ring": SimConfig(world="plain_ring", duration=1.1 * RING_LAP_S, seed=6,
                             wheel_radius_bias=0.025, heading_bias=0.003,
                             beams=180, fov=math.pi, max_range=30.0),
-    # the late return that today's search gets wrong: 100 m of bare corridor out with
+    # the late return the gated search alone gets wrong: 100 m of bare corridor out with
     # 4 % biased wheels (the estimate ends ~3 m along it), a furnished corridor back; at
     # the start room the drift is beyond the 3-sigma window
     "excursion": SimConfig(world="excursion", duration=246.0 / 0.8 + 25.0, seed=7,

@@ -53,6 +53,7 @@ class Count:
     CLOSURES_WITHOUT_AGREEMENT = "closures_refused_without_agreement"
     CLOSURES_BY_AGREEMENT = "closures_accepted_by_agreement"
     FAILED_OPTIMISATIONS = "failed_optimisations"
+    ODOMETRY_REISSUES = "odometry_reissues"  # the odometry factors re-issued, recalibrated
     ADAPTED_KEYFRAMES = "adapted_keyframes"
     ADAPTATION_INPUTS_AS_POINTS = "adaptation_inputs_wider_than_max_sigma_as_points"
     ADAPTATION_KEYFRAMES_DEFERRED = "adaptation_keyframes_deferred_by_budget"

@@ -41,6 +41,8 @@ class FrontEnd:
                                                 cfg.calibration_heading_sigma,
                                                 cfg.calibration_memory_m)
                             if cfg.odometry_calibration else None)
+        self._odometry_steps: dict[int, np.ndarray] = {}  # raw increment per odometry factor
+        self._issued = (1.0, 0.0)  # calibration the odometry factors were issued with
         self._thread = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="tracking")
                         if cfg.background else None)
 
@@ -127,17 +129,21 @@ class FrontEnd:
                     and res.rms <= self.cfg.good_fit_rms)
 
     def _match(self, points: np.ndarray, target: PointMap, guess: np.ndarray,
-               max_distance: float, counter: str, counts: Counter) -> MatchResult:
+               max_distance: float, counter: str, counts: Counter,
+               information_radius: float = 0.0) -> MatchResult:
         """ICP from the odometry guess; when the fit is poor (odometry priors can be
         degrees off in fast turns, or slip), a coarse correlative search then ICP again,
-        keeping whichever fit explains more of the scan."""
+        keeping whichever fit explains more of the scan. ``information_radius``: see
+        ``icp`` (keyframe matches, whose covariance enters the graph)."""
         s = self.cfg
-        res = icp(points, target, guess, max_distance=max_distance)
+        res = icp(points, target, guess, max_distance=max_distance,
+                  information_radius=information_radius)
         if s.search_xy > 0 and not self._good_fit(res):
             start, _ = correlative_match(points, target.points, guess, s.search_xy,
                                          s.search_theta, coarse=0.05, fine=None,
                                          grids=target.grids)
-            alt = icp(points, target, start, max_distance=max_distance)
+            alt = icp(points, target, start, max_distance=max_distance,
+                      information_radius=information_radius)
             counts[counter] += 1
             if alt.converged and (alt.inlier_fraction, -alt.rms) > (res.inlier_fraction,
                                                                     -res.rms):
@@ -170,23 +176,56 @@ class FrontEnd:
         odo_cov = self.odometry_covariance(d_odo)
         res = self._match_keyframe(k, kf, guess)
         if res is None:
-            g.add_between(k - 1, k, d_odo, odo_cov)
+            self._add_odometry(k, d_raw)
         elif res.converged and res.inlier_fraction > self.cfg.match_min_inliers:
             # a degenerate match still fixes the directions it constrains; its
             # covariance hands the others (along a corridor) to odometry
             d_match = between(g.pose(k - 1), res.pose)
             g.add_match(k - 1, k, d_match, res.covariance)
             if self.calibration is not None and not res.degenerate and self._good_fit(res):
-                self.calibration.observe(d_raw, d_match, odo_cov,
-                                         res.covariance * g.match_cov_scale)
+                if self.calibration.observe(d_raw, d_match, odo_cov,
+                                            res.covariance * g.match_cov_scale):
+                    self._reissue_if_moved()
             self.counts[Count.DEGENERATE_SCAN_MATCHES if res.degenerate
                         else Count.SCAN_MATCHES] += 1
             if self.cfg.odometry_factor_with_match:
-                g.add_between(k - 1, k, d_odo, odo_cov)
+                self._add_odometry(k, d_raw)
         else:
             self.counts[Count.FAILED_MATCHES] += 1
-            g.add_between(k - 1, k, d_odo, odo_cov)
+            self._add_odometry(k, d_raw)
         g.update()
+
+    def _add_odometry(self, k: int, d_raw: np.ndarray) -> None:
+        """The odometry factor of keyframe ``k - 1`` → ``k`` (calibrated), kept by its raw
+        increment so that it can be re-issued when the calibration moves."""
+        d = self._calibrated(d_raw)
+        self.graph.add_between(k - 1, k, d, self.odometry_covariance(d), tag=("odometry", k))
+        self._odometry_steps[k] = d_raw
+
+    def loop_closed(self) -> None:
+        """A loop closure measured the odometry up to here: its factors are no longer
+        re-issued (and re-issuing stays bounded by the path since the last closure)."""
+        self._odometry_steps.clear()
+        if self.calibration is not None:
+            self._issued = (self.calibration.scale, self.calibration.heading_per_m)
+
+    def _reissue_if_moved(self) -> None:
+        """Re-issue the odometry factors since the last loop closure with the current
+        calibration once it has moved more than ``calibration_reissue`` (wheel scale;
+        heading drift in rad per 10 m) since they were issued: the factors added while it
+        was converging, along a corridor matching cannot measure, would otherwise keep its
+        early error for good."""
+        c, step = self.calibration, self.cfg.calibration_reissue
+        if step <= 0.0:
+            return
+        moved = max(abs(c.scale - self._issued[0]), 10.0 * abs(c.heading_per_m - self._issued[1]))
+        if moved < step:
+            return
+        for k, d_raw in self._odometry_steps.items():
+            d = c.correct(d_raw)
+            self.graph.replace(("odometry", k), k - 1, k, d, self.odometry_covariance(d))
+        self._issued = (c.scale, c.heading_per_m)
+        self.counts[Count.ODOMETRY_REISSUES] += 1
 
     def _match_keyframe(self, k: int, kf: Keyframe, guess: np.ndarray) -> MatchResult | None:
         """The keyframe matched against the local map of its predecessors; None (counted)
@@ -195,6 +234,7 @@ class FrontEnd:
             local = self.local_map(k - 1)
             if local is not None and len(kf.points) >= MIN_MATCH_POINTS:
                 return self._match(kf.points, local, guess, self.cfg.icp_max_distance,
-                                   Count.KEYFRAME_SEARCHES, self.counts)
+                                   Count.KEYFRAME_SEARCHES, self.counts,
+                                   self.cfg.information_radius)
         self.counts[Count.TOO_FEW_POINTS] += 1
         return None

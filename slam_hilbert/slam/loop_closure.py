@@ -5,9 +5,11 @@ When the path since the last accepted closure is long enough that unmodelled dri
 (biased wheels, ``drift_per_metre`` of the path) could exceed the largest gated window,
 the closer searches wide instead: every earlier keyframe within reach, grouped into
 distinct submaps, matched by branch and bound over the drift window; such a closure lies
-outside the covariance by construction, so instead of the Mahalanobis test it waits for a
-second one that agrees with it (pairwise consistency of the two loops), and is refused
-when none does within ``agreement_window`` keyframes."""
+outside the covariance by construction, so instead of the Mahalanobis test it waits until
+``agreement_size`` closures (it included) agree pairwise (consistency of the loops, as
+in PCM), and is refused when none do within ``agreement_window`` keyframes. Verification
+takes the match's information from normals fitted over ``information_radius`` (see
+``scan_matching.span_information``): a corridor closure is degenerate and refused."""
 
 from __future__ import annotations
 
@@ -32,7 +34,7 @@ log = logging.getLogger(__name__)
 @dataclass
 class Hypothesis:
     """A verified match of keyframe ``k`` against the submap of an earlier keyframe ``j``
-    (accepted at once, or waiting for a second that agrees)."""
+    (accepted at once, or waiting for others that agree)."""
 
     j: int
     k: int
@@ -92,7 +94,8 @@ def consistent_with_prior(estimate: np.ndarray, verified: np.ndarray, cov_rel: n
 
 def near_threshold(r: MatchResult, score: float, cfg: LoopClosureConfig) -> bool:
     """A verified match within ``hold_margin`` of the score or inlier limit: one such
-    closure may be a look-alike that just passed, so it waits for a second that agrees."""
+    closure may be a look-alike that just passed, so it waits for others that agree
+    (``agreement_size``)."""
     m = cfg.hold_margin
     return score < cfg.min_score + m or r.inlier_fraction < cfg.min_inliers + m
 
@@ -114,12 +117,14 @@ def verify(source: np.ndarray, submap: np.ndarray, guess: np.ndarray, cov_k: np.
     win_xy = float(np.clip(cfg.gate_sigmas * sig_xy, 0.3, cfg.search_max_xy))
     win_th = float(np.clip(cfg.gate_sigmas * sig_th, 0.1, cfg.search_max_theta))
     if win_xy <= 0.3 and win_th <= 0.1:  # the guess is inside ICP's basin: refine directly
-        res = icp(source, PointMap(submap), guess, max_distance=0.3)
+        res = icp(source, PointMap(submap), guess, max_distance=0.3,
+                  information_radius=cfg.information_radius)
         return (res if acceptable(res, cfg) else None), res.inlier_fraction
     start, score = correlative_match(source, submap, guess, win_xy, win_th)
     if score < cfg.min_score:  # most candidates end here: no normals needed
         return None, score
-    res = icp(source, PointMap(submap), start, max_distance=0.3)
+    res = icp(source, PointMap(submap), start, max_distance=0.3,
+              information_radius=cfg.information_radius)
     return (res if acceptable(res, cfg) else None), score
 
 
@@ -151,6 +156,19 @@ def distinct_submaps(ids: np.ndarray, d: np.ndarray, half: int) -> list[int]:
     reps = [(float(dd.min()), int(ii[dd.argmin()]))
             for ii, dd in zip(np.split(ids, cuts), np.split(d, cuts), strict=True)]
     return [j for _, j in sorted(reps)]
+
+
+def _clique(candidates: list[Hypothesis], size: int, agrees) -> list[Hypothesis] | None:
+    """``size`` of ``candidates`` that pairwise ``agrees`` (the first such set in
+    candidate order), or None."""
+    if size <= 0:
+        return []
+    for i, h in enumerate(candidates):
+        rest = _clique([c for c in candidates[i + 1:] if agrees(c, h)],
+                       size - 1, agrees)
+        if rest is not None:
+            return [h, *rest]
+    return None
 
 
 class LoopCloser:
@@ -249,18 +267,24 @@ class LoopCloser:
         return closures
 
     def _confirm(self, hyp: Hypothesis, poses: np.ndarray) -> list[LoopClosure]:
-        """A hypothesis that may not stand alone: accepted with an earlier waiting one it
-        agrees with (both), else kept to wait ``agreement_window`` keyframes for one."""
+        """A hypothesis that may not stand alone: accepted with earlier waiting ones when
+        ``agreement_size`` of them, it included, all agree pairwise (all enter), else kept
+        to wait ``agreement_window`` keyframes for them."""
         s = self.cfg
-        partner = next((h for h in reversed(self._pending)
-                        if agree(h, hyp, poses, s.agreement_xy, s.agreement_theta,
-                                 s.agreement_min_stretch)), None)
-        if partner is None:
+
+        def agrees(a: Hypothesis, b: Hypothesis) -> bool:
+            return agree(a, b, poses, s.agreement_xy, s.agreement_theta,
+                         s.agreement_min_stretch)
+
+        group = _clique([h for h in reversed(self._pending) if agrees(h, hyp)],
+                        s.agreement_size - 1, agrees)
+        if group is None:
             self._pending.append(hyp)
             self.counts[Count.CLOSURES_AWAITING_AGREEMENT] += 1
             return []
-        self.counts[Count.CLOSURES_BY_AGREEMENT] += 2
-        return self._add([partner, hyp], poses[hyp.k], robust=False)
+        found = [*sorted(group, key=lambda h: h.k), hyp]
+        self.counts[Count.CLOSURES_BY_AGREEMENT] += len(found)
+        return self._add(found, poses[hyp.k], robust=False)
 
     def _expire(self, k: int) -> None:
         """Refuse (and count) the waiting hypotheses no second one agreed with in time."""
@@ -300,7 +324,8 @@ class LoopCloser:
                                                 min_score=s.min_score)
                 if score < s.min_score or (best is not None and score <= best.score):
                     continue
-                res = icp(source, PointMap(sub), start, max_distance=0.3)
+                res = icp(source, PointMap(sub), start, max_distance=0.3,
+                          information_radius=s.information_radius)
             if acceptable(res, s):
                 best = Hypothesis(int(j), k, res.pose, between(poses[j], res.pose), res,
                                   score)

@@ -17,6 +17,10 @@ from .._jit import jit
 
 MAX_CELLS = 1 << 18  # cell index size cap: wider extents get coarser cells
 TIE_TOLERANCE = 1e-9  # relative, on squared distances: neighbours this close to the k-th tie
+# an ICP information direction is unconstrained below this share of the largest
+# eigenvalue or below this absolute value (m⁻², about 5 points' worth)
+DEGENERATE_RATIO = 1e-3
+DEGENERATE_MIN = 5.0
 
 
 def cell_index(points: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray,
@@ -184,6 +188,7 @@ def fill_normals(rows, normals, ready, pts, origin, cell, search
         order_key = search
     n = pts.shape[0]
     bd = np.empty(k)
+    scatter = np.empty(6)
     grow = 1.0 + TIE_TOLERANCE
     for p in rows:
         if ready[p]:
@@ -234,20 +239,11 @@ def fill_normals(rows, normals, ready, pts, origin, cell, search
                     i -= 1
                 order_key[i] = key
                 m += 1
-        mx, my, sxx, sxy, syy = 0.0, 0.0, 0.0, 0.0, 0.0
+        scatter[:] = 0.0
         for j in range(m):
             row = order_key[j] % n
-            dx = pts[row, 0] - x
-            dy = pts[row, 1] - y
-            mx += dx
-            my += dy
-            sxx += dx * dx
-            sxy += dx * dy
-            syy += dy * dy
-        mx /= m
-        my /= m
-        normals[p, 0], normals[p, 1] = _smallest_eigenvector(
-            sxx / m - mx * mx, sxy / m - mx * my, syy / m - my * my)
+            _add_to_scatter(scatter, pts[row, 0] - x, pts[row, 1] - y)
+        normals[p, 0], normals[p, 1], _, _ = _scatter_normal(scatter)
         ready[p] = True
 
 
@@ -259,6 +255,77 @@ def _fill_matched_normals(rows, normals, ready, pts, origin, cell, search
         if not ready[p]:
             fill_normals(rows, normals, ready, pts, origin, cell, search)
             return
+
+
+@jit
+def span_rows(source, pose, pts, start, origin, cell, nx, ny, normals_search, radius, gate
+              ):  # pragma: no cover - compiled
+    """Rows of ``scan_matching.span_information`` on sorted target points: for each
+    ``source`` point at ``pose`` with a target point within ``gate``, the normal fitted to
+    every target point within ``radius`` of that one, and the residual to the fitted line.
+    Returns (normals (M, 2), residuals (M,), lever arms (M, 2), neighbour counts (M,))."""
+    fine_order, fine_start, fine_origin, fine_cell, fnx, fny = (
+        normals_search[1], normals_search[2], normals_search[3], normals_search[4],
+        normals_search[5], normals_search[6])
+    n = source.shape[0]
+    normals = np.empty((n, 2))
+    res = np.empty(n)
+    lever = np.empty((n, 2))
+    count = np.empty(n, np.int64)
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    rings = int(np.ceil(radius / fine_cell))
+    r2 = radius * radius
+    scatter = np.empty(6)
+    m = 0
+    for i in range(n):
+        x = pose[0] + c * source[i, 0] - s * source[i, 1]
+        y = pose[1] + s * source[i, 0] + c * source[i, 1]
+        row = _nearest(x, y, pts, start, origin, cell, nx, ny, gate * gate)
+        if row < 0:
+            continue
+        qx, qy = pts[row, 0], pts[row, 1]
+        fx = int(np.floor((qx - fine_origin[0]) / fine_cell))
+        fy = int(np.floor((qy - fine_origin[1]) / fine_cell))
+        scatter[:] = 0.0
+        for ix in range(max(fx - rings, 0), min(fx + rings, fnx - 1) + 1):
+            for iy in range(max(fy - rings, 0), min(fy + rings, fny - 1) + 1):
+                cc = ix * fny + iy
+                for slot in range(fine_start[cc], fine_start[cc + 1]):
+                    p = fine_order[slot]
+                    dx = pts[p, 0] - qx
+                    dy = pts[p, 1] - qy
+                    if dx * dx + dy * dy <= r2:
+                        _add_to_scatter(scatter, dx, dy)
+        nxr, nyr, mx, my = _scatter_normal(scatter)
+        normals[m, 0], normals[m, 1] = nxr, nyr
+        res[m] = (x - qx - mx) * nxr + (y - qy - my) * nyr
+        lever[m, 0], lever[m, 1] = x - pose[0], y - pose[1]
+        count[m] = int(scatter[0])
+        m += 1
+    return normals[:m], res[:m], lever[:m], count[:m]
+
+
+@jit
+def _add_to_scatter(scatter, dx, dy):  # pragma: no cover - compiled
+    """Add the offset (dx, dy) to ``scatter`` = (count, Σx, Σy, Σx², Σxy, Σy²)."""
+    scatter[0] += 1.0
+    scatter[1] += dx
+    scatter[2] += dy
+    scatter[3] += dx * dx
+    scatter[4] += dx * dy
+    scatter[5] += dy * dy
+
+
+@jit
+def _scatter_normal(scatter):  # pragma: no cover - compiled
+    """Unit normal (smallest-eigenvalue direction) of the points summed in ``scatter``,
+    and their mean offset: (nx, ny, mean x, mean y)."""
+    m = scatter[0]
+    mx = scatter[1] / m
+    my = scatter[2] / m
+    nx, ny = _smallest_eigenvector(scatter[3] / m - mx * mx, scatter[4] / m - mx * my,
+                                   scatter[5] / m - my * my)
+    return nx, ny, mx, my
 
 
 @jit
@@ -398,7 +465,7 @@ def match_covariance(H, theta, rms, sigma_floor, weak_sigma):  # pragma: no cove
     ``H`` = JᵀJ and residual ``rms``, and whether the match is degenerate (see ``icp``)."""
     sigma2 = max(rms * rms, sigma_floor * sigma_floor)
     evals = np.linalg.eigvalsh(H)
-    degenerate = evals[0] < 1e-3 * evals[-1] or evals[0] < 5.0
+    degenerate = evals[0] < DEGENERATE_RATIO * evals[-1] or evals[0] < DEGENERATE_MIN
     # σ²(H + σ²/s²·I)⁻¹: directions the scene does not constrain (along a corridor) get a
     # variance of about s² = (weak_sigma)², so odometry decides them in the graph
     cov_world = sigma2 * np.linalg.inv(H + (sigma2 / (weak_sigma * weak_sigma)) * np.eye(3))

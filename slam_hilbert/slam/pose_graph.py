@@ -46,6 +46,9 @@ class PoseGraph:
         self.closure_iterations = closure_iterations  # extra relinearisations after a loop
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
+        self._pending_tags: list = []  # per pending factor: its tag (see add_between) or None
+        self._removals: list[int] = []
+        self._tagged: dict = {}  # tag -> index of the factor inside iSAM2
         self._estimate: np.ndarray = np.zeros((0, 3))
         self._marginals: dict[int, np.ndarray] = {}
         self.n_factors = 0
@@ -67,11 +70,13 @@ class PoseGraph:
         self._values.insert(k, _pose(initial))
         if prior_cov is not None:
             self._graph.add(gtsam.PriorFactorPose2(k, _pose(initial), gaussian(prior_cov)))
+            self._pending_tags.append(None)
             self.n_factors += 1
 
     def add_between(self, i: int, j: int, measured: np.ndarray, cov: np.ndarray,
-                    robust: bool = False) -> None:
-        """A relative-pose factor: the pose of ``j`` in ``i``'s frame is ``measured``."""
+                    robust: bool = False, tag: object = None) -> None:
+        """A relative-pose factor: the pose of ``j`` in ``i``'s frame is ``measured``.
+        A ``tag`` names it for ``replace``."""
         noise = gaussian(cov)
         if robust:
             est = (gtsam.noiseModel.mEstimator.Cauchy.Create(self.robust_k)
@@ -79,7 +84,17 @@ class PoseGraph:
                    else gtsam.noiseModel.mEstimator.Huber.Create(self.robust_k))
             noise = gtsam.noiseModel.Robust.Create(est, noise)
         self._graph.add(gtsam.BetweenFactorPose2(i, j, _pose(measured), noise))
+        self._pending_tags.append(tag)
         self.n_factors += 1
+
+    def replace(self, tag: object, i: int, j: int, measured: np.ndarray,
+                cov: np.ndarray) -> None:
+        """Swap the factor added with ``tag`` for a new one (at the next ``update``):
+        odometry re-issued once its calibration has moved."""
+        if tag in self._tagged:
+            self._removals.append(self._tagged.pop(tag))
+            self.n_factors -= 1
+        self.add_between(i, j, measured, cov, tag=tag)
 
     def add_match(self, i: int, j: int, measured: np.ndarray, icp_cov: np.ndarray,
                   robust: bool = False) -> None:
@@ -90,13 +105,18 @@ class PoseGraph:
     def update(self, extra_iterations: int = 0) -> None:
         """Fold pending factors and values into iSAM2 (plus extra relinearisation steps)."""
         try:
-            self.isam.update(self._graph, self._values)
+            result = self.isam.update(self._graph, self._values, self._removals)
             for _ in range(extra_iterations):
                 self.isam.update()
         except RuntimeError as exc:  # indeterminant system and similar
             raise SlamHilbertError(f"pose-graph optimisation failed: {exc}") from exc
+        for tag, index in zip(self._pending_tags, result.getNewFactorsIndices(), strict=True):
+            if tag is not None:
+                self._tagged[tag] = index
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
+        self._pending_tags = []
+        self._removals = []
         est = self.isam.calculateEstimate()
         # keys are the keyframe indices 0 … n−1, so key order is keyframe order
         self._estimate = np.asarray(gtsam.utilities.extractPose2(est)).reshape(-1, 3)

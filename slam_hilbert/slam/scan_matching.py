@@ -18,6 +18,8 @@ from scipy.spatial import cKDTree
 from .._jit import HAVE_NUMBA
 from ..geometry import transform_points
 from .matching_kernels import (
+    DEGENERATE_MIN,
+    DEGENERATE_RATIO,
     TIE_TOLERANCE,
     cell_index,
     fill_normals,
@@ -26,6 +28,7 @@ from .matching_kernels import (
     match_covariance,
     normals_buffers,
     sorted_cells,
+    span_rows,
     window_scores,
 )
 
@@ -92,6 +95,61 @@ class PointMap:
         return cKDTree(self.points)
 
 
+def span_information(source: np.ndarray, target: PointMap, pose: np.ndarray,
+                     radius: float, gate: float) -> np.ndarray:
+    """Information JᵀJ (3×3, world increment x, y, θ) of ``source`` at ``pose`` against
+    ``target``, with each point's normal fitted to the target points within ``radius`` m
+    of its match instead of to its ``k`` nearest.
+
+    Normals of a few neighbours in a stacked local map tilt by several degrees with 1 cm
+    range noise; summed over a scan, the tilts give a bare corridor a few mm of apparent
+    precision along it, which no wall provides. Fitted over a fixed span the tilt is about
+    σ / (span √n): along a corridor the information vanishes and the match is
+    degenerate, as it should be. Points without a target point within ``gate`` m,
+    residuals (to the fitted line) beyond three robust deviations and neighbourhoods of
+    fewer than 3 points are left out. Directions below the degeneracy limits keep no
+    information at all, so the covariance gives them the weak prior (``icp``'s
+    ``weak_sigma``) and nothing else."""
+    if target.compiled:
+        start, origin, cell, nx, ny = target.index
+        n, r, lever, count = span_rows(
+            np.ascontiguousarray(source, dtype=np.float64), np.asarray(pose, np.float64),
+            target.sorted_points, start, origin, cell, nx, ny, target.normals_search,
+            float(radius), float(gate))
+    else:
+        n, r, lever, count = _span_rows(source, target, pose, radius, gate)
+    if len(r) < 3:
+        return np.zeros((3, 3))
+    keep = (count >= 3) & (np.abs(r) <= max(3.0 * 1.4826 * float(np.median(np.abs(r))), 0.02))
+    n, lever = n[keep], lever[keep]
+    J = np.column_stack([n[:, 0], n[:, 1], n[:, 1] * lever[:, 0] - n[:, 0] * lever[:, 1]])
+    evals, evecs = np.linalg.eigh(J.T @ J)
+    evals[(evals < DEGENERATE_RATIO * evals[-1]) | (evals < DEGENERATE_MIN)] = 0.0
+    return (evecs * evals) @ evecs.T
+
+
+def _span_rows(source: np.ndarray, target: PointMap, pose: np.ndarray, radius: float,
+               gate: float) -> tuple:
+    """``span_rows`` with a KD-tree (the reference path)."""
+    P = transform_points(pose, source)
+    d, idx = target.tree.query(P, distance_upper_bound=gate)
+    ok = np.isfinite(d)
+    P, q = P[ok], target.points[idx[ok]]
+    hoods = target.tree.query_ball_point(q, radius * (1 + 1e-12))
+    count = np.fromiter((len(h) for h in hoods), np.int64, len(hoods))
+    n = np.empty((len(q), 2))
+    r = np.empty(len(q))
+    for i, h in enumerate(hoods):
+        d = target.points[h] - q[i]
+        d = d[(d**2).sum(1) <= radius * radius]
+        count[i] = len(d)
+        mean = d.mean(0)
+        c = d - mean
+        n[i] = np.linalg.eigh(c.T @ c / len(d))[1][:, 0]
+        r[i] = (P[i] - q[i] - mean) @ n[i]
+    return n, r, P - pose[:2], count
+
+
 def _reference_normals(points: np.ndarray, tree: cKDTree, k: int) -> np.ndarray:
     """Normals as ``knn_normals`` computes them (the ``k`` nearest and every point tied
     with the k-th), with a KD-tree and a batched eigen-decomposition."""
@@ -108,7 +166,7 @@ def _reference_normals(points: np.ndarray, tree: cKDTree, k: int) -> np.ndarray:
 def icp(source: np.ndarray, target: PointMap, init: np.ndarray, max_iterations: int = 40,
         max_distance: float = 0.5, min_distance: float = 0.1, tol: float = 1e-4,
         min_points: int = 20, sigma_floor: float = 0.01, weak_sigma: float = 0.5,
-        compiled: bool | None = None) -> MatchResult:
+        information_radius: float = 0.0, compiled: bool | None = None) -> MatchResult:
     """Point-to-line ICP of ``source`` points (source frame) against ``target``.
 
     Correspondences farther than the gate (shrinking from ``max_distance`` to
@@ -116,8 +174,10 @@ def icp(source: np.ndarray, target: PointMap, init: np.ndarray, max_iterations: 
     deviations. The covariance is σ²(JᵀJ)⁻¹ with σ² the residual variance (at least
     ``sigma_floor``²), regularised so that unconstrained directions get a standard
     deviation of about ``weak_sigma``, rotated into the body frame; a match whose
-    information matrix is ill-conditioned (corridors) is flagged ``degenerate``.
-    ``compiled`` defaults to the target's path.
+    information matrix is ill-conditioned (corridors) is flagged ``degenerate``. With
+    ``information_radius`` > 0 that information is ``span_information`` over this radius
+    at the final pose (the iterations are unchanged). ``compiled`` defaults to the
+    target's path.
     """
     compiled = target.compiled if compiled is None else compiled
     init = np.array(init, dtype=np.float64)
@@ -133,6 +193,8 @@ def icp(source: np.ndarray, target: PointMap, init: np.ndarray, max_iterations: 
         pose, H, rms, frac, it, converged = _icp_iterations(
             source, target, init, max_iterations, max_distance, min_distance, tol,
             min_points)
+    if information_radius > 0.0 and np.isfinite(rms):
+        H = span_information(source, target, pose, information_radius, min_distance)
     return _match_result(pose, H, float(rms), float(frac), int(it), bool(converged),
                          sigma_floor, weak_sigma)
 

@@ -131,6 +131,7 @@ class SlamSystem:
         self.scan_track.append((rec.scan.stamp, k, np.zeros(3)))
         self.mapper.train(k)
         if closures:
+            self.frontend.loop_closed()
             self.mapper.on_closure()
         return StepResult(k, closures)
 

@@ -1,7 +1,7 @@
 """Acceptance by agreement in the loop closer, on a real iSAM2 graph: a closure near the
-thresholds is held until a second one agrees (then both enter the graph and pull it to
-the truth); a wrong one that agrees with nothing is refused and counted, and never
-reaches the graph."""
+thresholds is held until others agree (then all enter the graph and pull it to the
+truth); a wrong one that agrees with nothing is refused and counted, and never reaches
+the graph; two wrong ones that repeat one mistake are not enough when three must agree."""
 
 from __future__ import annotations
 
@@ -43,8 +43,8 @@ def _hypothesis(j, k, truth, offset=(0.0, 0.0, 0.0), inliers=0.62):
     return Hypothesis(j, k, compose(truth[j], rel), rel, match, 0.6)
 
 
-def _closer(g):
-    cfg = LoopClosureConfig(hold_margin=0.1, agreement_window=5)
+def _closer(g, agreement_size=2):
+    cfg = LoopClosureConfig(hold_margin=0.1, agreement_window=5, agreement_size=agreement_size)
     return LoopCloser(cfg, g, [], Counter(), StageTimer()), cfg
 
 
@@ -85,3 +85,31 @@ def test_a_wrong_closure_that_agrees_with_nothing_is_refused():
     closer._expire(39 + cfg.agreement_window + 1)
     assert closer.counts[Count.CLOSURES_WITHOUT_AGREEMENT] == 2
     assert closer._pending == [] and g.n_factors == factors
+
+
+def test_two_closures_repeating_one_mistake_wait_for_a_third_that_agrees():
+    """A look-alike seen from two neighbouring keyframes gives two wrong closures that
+    agree with each other (the same 1 m slip along the corridor): as a pair they would
+    enter the graph; with three required (the default) they wait, and three correct ones
+    go in together."""
+    truth, g = _out_and_back()
+    pair, _ = _closer(g, agreement_size=2)
+    slip = (1.0, 0.0, 0.0)
+    assert pair._confirm(_hypothesis(5, 36, truth, slip), g.poses()) == []
+    assert len(pair._confirm(_hypothesis(9, 32, truth, slip), g.poses())) == 2  # accepted
+
+    truth, g = _out_and_back()
+    cfg = LoopClosureConfig(hold_margin=0.1, agreement_window=8)
+    assert cfg.agreement_size == 3
+    closer = LoopCloser(cfg, g, [], Counter(), StageTimer())
+    factors = g.n_factors
+    assert closer._confirm(_hypothesis(5, 36, truth, slip), g.poses()) == []
+    assert closer._confirm(_hypothesis(9, 32, truth, slip), g.poses()) == []
+    assert g.n_factors == factors  # the wrong pair is held, not added
+    assert closer._confirm(_hypothesis(2, 39, truth), g.poses()) == []
+    assert closer._confirm(_hypothesis(12, 29, truth), g.poses()) == []
+    found = closer._confirm(_hypothesis(16, 25, truth), g.poses())
+    assert sorted((c.j, c.k) for c in found) == [(2, 39), (12, 29), (16, 25)]
+    assert g.n_factors == factors + 3
+    err = np.hypot(*(g.poses()[25:40, :2] - truth[25:40, :2]).T)
+    assert err.max() < 0.3

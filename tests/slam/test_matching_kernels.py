@@ -105,3 +105,19 @@ def test_stamped_likelihood_grid_and_window_scores_match_the_distance_transform(
         reference = exact.score(sets[:, None, :, :] + steps[None, :, None, :])
         assert scores.shape == (7, 81)
         assert np.abs(scores - reference).max() < 1e-6
+
+
+def test_span_information_compiled_equals_the_reference():
+    """The compiled span rows and the KD-tree reference give the same information."""
+    from slam_hilbert.slam.scan_matching import span_information
+
+    rng = np.random.default_rng(3)
+    for trial in range(3):
+        target = _scan(np.array([0.0, 0.0, 0.0]), 10 + trial)
+        target = np.vstack([target + rng.normal(0, 0.005, target.shape) for _ in range(5)])
+        src = _scan(np.array([0.3, 0.1, 0.05]), 20 + trial)
+        pose = np.array([0.3, 0.1, 0.05])
+        a = span_information(src, PointMap(target, compiled=True), pose, 0.25, 0.1)
+        b = span_information(src, PointMap(target, compiled=False), pose, 0.25, 0.1)
+        assert np.abs(a).max() > 1.0
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)

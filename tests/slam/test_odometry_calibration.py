@@ -103,3 +103,46 @@ def test_a_biased_log_reports_the_bias_the_simulator_applied(tmp_path):
     assert abs(cal["heading_rad_per_m"] - 0.003) < 0.001
     assert off["odometry_calibration"] is None
     assert on["ate_rms_m"] <= off["ate_rms_m"] * 1.05
+
+
+def test_odometry_issued_before_the_calibration_converged_is_reissued():
+    """A 100 m run of biased wheels (+4 %) whose steps nothing but odometry measures: the
+    chain issued with the uncalibrated steps ends 4 m long. Once the calibration has
+    learnt the scale (from matched steps elsewhere), the factors since the last loop
+    closure are re-issued (real iSAM2 graph): the chain's end moves to exactly what the
+    learnt scale says, within 3σ of the scale's precision (0.1 m per 100 m from 400 noisy
+    steps) of the truth, and a loop closure stops older factors from being re-issued."""
+    from collections import Counter
+
+    from slam_hilbert.config import FrontendConfig, KeyframeConfig
+    from slam_hilbert.slam.frontend import FrontEnd
+    from slam_hilbert.slam.pose_graph import PoseGraph
+    from slam_hilbert.telemetry import Count, StageTimer
+
+    g = PoseGraph()
+    front = FrontEnd(FrontendConfig(background=False), KeyframeConfig(), g, [], Counter(),
+                     StageTimer())
+    g.add_keyframe(0, np.zeros(3), np.diag([1e-6, 1e-6, 1e-8]))
+    g.update()
+    raw = np.array([0.5 * 1.04, 0.0, 0.0])
+    for k in range(1, 201):  # 100 m straight
+        g.add_keyframe(k, compose(g.pose(k - 1), raw))
+        front._add_odometry(k, raw)
+        g.update()
+    assert abs(g.pose(200)[0] - 104.0) < 1e-6
+    rng = np.random.default_rng(0)
+    _, odom, match = _steps(400, rng, 0.04, 0.0)
+    for o, m in zip(odom, match, strict=True):
+        front.calibration.observe(o, m, _cov_odom(o), COV_MATCH)
+    front._reissue_if_moved()
+    g.update(extra_iterations=3)  # the re-issued chain bends: a few relinearisations
+    assert front.counts[Count.ODOMETRY_REISSUES] == 1
+    expected = np.zeros(3)
+    for _ in range(200):
+        expected = compose(expected, front.calibration.correct(raw))
+    assert np.allclose(g.pose(200), expected, atol=1e-6)
+    assert abs(g.pose(200)[0] - 100.0) < 0.3
+    factors = g.n_factors
+    front.loop_closed()
+    front._reissue_if_moved()  # nothing left to re-issue, nothing moved
+    assert front.counts[Count.ODOMETRY_REISSUES] == 1 and g.n_factors == factors

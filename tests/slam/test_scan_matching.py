@@ -54,3 +54,48 @@ def test_searches_against_one_map_reuse_its_likelihood_grids():
         assert np.array_equal(fresh[0], kept[0]) and fresh[1] == kept[1]
         assert np.all(np.abs(kept[0] - p1) < [0.04, 0.04, np.radians(1.0)])
     assert len(target.grids) == 2  # the coarse and the fine grid, built once
+
+
+def _stacked(world: World, poses: list[np.ndarray], noise: float, seed: int) -> np.ndarray:
+    """A local map: scans of ``world`` with ``noise`` m range noise, stacked at ``poses``."""
+    cfg = SimConfig(range_noise=noise, dropout=0.0)
+    a = -0.5 * cfg.fov + cfg.fov / (cfg.beams - 1) * np.arange(cfg.beams)
+    parts = []
+    for i, p in enumerate(poses):
+        r = laser_ranges(world, p, cfg, np.random.default_rng(seed + i))
+        ok = np.isfinite(r)
+        parts.append(transform_points(p, np.column_stack([r[ok] * np.cos(a[ok]),
+                                                          r[ok] * np.sin(a[ok])])))
+    return np.vstack(parts)
+
+
+def test_span_information_leaves_a_bare_corridor_its_length_unmeasured():
+    """A straight 4 m corridor constrains nothing along it (analytically: zero
+    information). Against a 20-scan local map with 1 cm range noise, normals of 6
+    neighbours tilt enough to claim millimetres along it; normals fitted over 0.25 m do
+    not: the match is degenerate and its along-corridor deviation is the weak prior's.
+    In a room (walls every way) the span information keeps every direction constrained
+    and the pose is where the deviations say."""
+    corridor = World("corridor", np.array([[-60, -2, 60, -2], [-60, 2, 60, 2]], float),
+                     np.zeros((1, 2)))
+    poses = [np.array([-5.0 + 0.25 * i, 0.0, 0.0]) for i in range(20)]
+    target = PointMap(_stacked(corridor, poses, 0.01, 0))
+    p = np.array([0.2, 0.05, 0.01])
+    src = _stacked(corridor, [np.zeros(3)], 0.01, 100)
+    knn = icp(src, target, p, max_distance=0.3)
+    span = icp(src, target, p, max_distance=0.3, information_radius=0.25)
+    assert np.sqrt(knn.covariance[0, 0]) < 0.005  # the claimed length precision
+    assert span.degenerate and np.sqrt(span.covariance[0, 0]) > 0.1
+    assert np.sqrt(span.covariance[1, 1]) < 0.01  # across it: still the walls' precision
+    assert np.array_equal(span.pose, knn.pose)  # the iterations are the same
+    room = World("room", np.array([[0, 0, 10, 0], [10, 0, 10, 8], [10, 8, 0, 8],
+                                   [0, 8, 0, 0]], float), np.zeros((1, 2)))
+    p0, p1 = np.array([4.0, 3.0, 0.1]), np.array([4.4, 3.1, 0.15])
+    step = np.array([0.1, 0.0, 0.0])
+    walls = PointMap(_stacked(room, [p0 + i * step for i in range(10)], 0.01, 7))
+    c, s = np.cos(p1[2]), np.sin(p1[2])
+    src = (_stacked(room, [p1], 0.01, 200) - p1[:2]) @ np.array([[c, -s], [s, c]])
+    res = icp(src, walls, p1 + np.array([0.1, -0.1, 0.03]), information_radius=0.25)
+    sd = np.sqrt(np.diag(res.covariance))
+    assert res.converged and not res.degenerate and np.all(sd < [0.01, 0.01, 0.005])
+    assert np.all(np.abs(res.pose - p1) < 4 * sd)
