@@ -182,6 +182,9 @@ class FrontendConfig:
     icp_max_distance: float = _f(0.5, _positive)
     search_xy: float = _f(0.2, _non_negative, "m: correlative search before ICP (0 = off)")
     search_theta: float = _f(0.3, _non_negative, "rad")
+    search_turn_share: float = _f(0.0, _between(0.0, 2.0),
+                                  "the rotational search also covers this share of the "
+                                  "odometry's turn since the keyframe (slipping spins)")
     track_scans: bool = _f(True, doc="match scans between keyframes too")
     background: bool = _f(True, doc="match tracked scans on a second thread (same result)")
     good_fit_inliers: float = _f(0.85, _ratio, "ICP fits below this get the search")

@@ -101,7 +101,7 @@ class FrontEnd:
     def _track(self, pts: np.ndarray, target: PointMap, kp: np.ndarray, delta: np.ndarray,
                counts: Counter) -> np.ndarray:
         res = self._match(pts, target, compose(kp, delta), TRACKING_MAX_DISTANCE,
-                          Count.TRACKING_SEARCHES, counts)
+                          Count.TRACKING_SEARCHES, counts, turn=float(delta[2]))
         if res.converged and res.inlier_fraction > self.cfg.match_min_inliers:
             counts[Count.TRACKED_SCANS] += 1
             return between(kp, res.pose)
@@ -130,7 +130,7 @@ class FrontEnd:
 
     def _match(self, points: np.ndarray, target: PointMap, guess: np.ndarray,
                max_distance: float, counter: str, counts: Counter,
-               information_radius: float = 0.0) -> MatchResult:
+               information_radius: float = 0.0, turn: float = 0.0) -> MatchResult:
         """ICP from the odometry guess; when the fit is poor (odometry priors can be
         degrees off in fast turns, or slip), a coarse correlative search then ICP again,
         keeping whichever fit explains more of the scan. ``information_radius``: see
@@ -139,9 +139,9 @@ class FrontEnd:
         res = icp(points, target, guess, max_distance=max_distance,
                   information_radius=information_radius)
         if s.search_xy > 0 and not self._good_fit(res):
-            start, _ = correlative_match(points, target.points, guess, s.search_xy,
-                                         s.search_theta, coarse=0.05, fine=None,
-                                         grids=target.grids)
+            theta = max(s.search_theta, s.search_turn_share * abs(turn))
+            start, _ = correlative_match(points, target.points, guess, s.search_xy, theta,
+                                         coarse=0.05, fine=None, grids=target.grids)
             alt = icp(points, target, start, max_distance=max_distance,
                       information_radius=information_radius)
             counts[counter] += 1
@@ -174,7 +174,7 @@ class FrontEnd:
         guess = compose(g.pose(k - 1), d_odo)
         g.add_keyframe(k, guess)
         odo_cov = self.odometry_covariance(d_odo)
-        res = self._match_keyframe(k, kf, guess)
+        res = self._match_keyframe(k, kf, guess, float(d_odo[2]))
         if res is None:
             self._add_odometry(k, d_raw)
         elif res.converged and res.inlier_fraction > self.cfg.match_min_inliers:
@@ -227,14 +227,16 @@ class FrontEnd:
         self._issued = (c.scale, c.heading_per_m)
         self.counts[Count.ODOMETRY_REISSUES] += 1
 
-    def _match_keyframe(self, k: int, kf: Keyframe, guess: np.ndarray) -> MatchResult | None:
-        """The keyframe matched against the local map of its predecessors; None (counted)
-        when either has too few points."""
+    def _match_keyframe(self, k: int, kf: Keyframe, guess: np.ndarray, turn: float
+                        ) -> MatchResult | None:
+        """The keyframe matched against the local map of its predecessors (``turn``: the
+        odometry's rotation since the last keyframe, rad); None (counted) when either has
+        too few points."""
         with self.timer.stage(Stage.KEYFRAME_MATCHING):
             local = self.local_map(k - 1)
             if local is not None and len(kf.points) >= MIN_MATCH_POINTS:
                 return self._match(kf.points, local, guess, self.cfg.icp_max_distance,
                                    Count.KEYFRAME_SEARCHES, self.counts,
-                                   self.cfg.information_radius)
+                                   self.cfg.information_radius, turn)
         self.counts[Count.TOO_FEW_POINTS] += 1
         return None

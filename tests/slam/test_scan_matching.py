@@ -99,3 +99,31 @@ def test_span_information_leaves_a_bare_corridor_its_length_unmeasured():
     sd = np.sqrt(np.diag(res.covariance))
     assert res.converged and not res.degenerate and np.all(sd < [0.01, 0.01, 0.005])
     assert np.all(np.abs(res.pose - p1) < 4 * sd)
+
+
+def test_a_slipping_spin_is_recovered_when_the_rotational_search_follows_the_turn():
+    """Odometry that over-reports a 1.2 rad spin by 0.9 rad (wheel slip) puts the guess
+    beyond the ±0.3 rad search: the match stays wrong. With ``search_turn_share`` 0.6
+    the rotational window covers 1.26 rad of that turn and the true pose is found."""
+    from collections import Counter
+
+    from slam_hilbert.config import FrontendConfig, KeyframeConfig
+    from slam_hilbert.geometry import compose
+    from slam_hilbert.slam.frontend import FrontEnd
+    from slam_hilbert.slam.pose_graph import PoseGraph
+    from slam_hilbert.telemetry import StageTimer
+
+    w = office_world()
+    p0 = np.array([6.0, 2.0, 0.1])
+    truth = compose(p0, np.array([0.0, 0.0, 1.2]))
+    target = PointMap(_stacked(w, [p0, compose(p0, np.array([0.0, 0.0, 0.6])), truth], 0.01, 3))
+    src = _scan_points(w, truth, 9)
+    guess = compose(p0, np.array([0.0, 0.0, 2.1]))  # the odometry's 2.1 rad
+    found = {}
+    for share in (0.0, 0.6):
+        front = FrontEnd(FrontendConfig(background=False, search_turn_share=share),
+                         KeyframeConfig(), PoseGraph(), [], Counter(), StageTimer())
+        res = front._match(src, target, guess, 0.5, "searches", Counter(), turn=2.1)
+        found[share] = abs(np.remainder(res.pose[2] - truth[2] + np.pi, 2 * np.pi) - np.pi)
+    assert found[0.0] > 0.2  # the ±0.3 rad window cannot reach it
+    assert found[0.6] < np.radians(1.0)
