@@ -209,9 +209,10 @@ class FrontendConfig:
     calibration_memory_m: float = _f(200.0, _between(1.0, 1e6),
                                      "m of matched travel over which old evidence fades")
     calibration_reissue: float = _f(0.002, _between(0.0, 1.0),
-                                    "re-issue every odometry factor once the wheel scale "
-                                    "(or the heading drift per 10 m) has moved this much "
-                                    "since they were issued (0: never)")
+                                    "re-issue the odometry factors since the last loop "
+                                    "closure once the wheel scale (or the heading drift "
+                                    "per 10 m) has moved this much since they were issued "
+                                    "(0: never)")
 
 
 @dataclass
@@ -249,8 +250,8 @@ class LoopClosureConfig:
     wide_max_xy: float = _f(8.0, _between(0.5, 50.0), "m: cap of the wide search's window")
     max_groups: int = _f(3, _between(1, 50), "distinct submaps the wide search tries")
     agreement_window: int = _f(15, _between(1, 1000),
-                               "keyframes a held or wide closure waits for a second that "
-                               "agrees")
+                               "keyframes a held or wide closure waits for others that "
+                               "agree")
     agreement_size: int = _f(3, _between(2, 10), "closures that must agree pairwise before a "
                                                   "held or wide one is accepted")
     agreement_xy: float = _f(0.3, _positive, "m: two agreeing loops differ by at most this")

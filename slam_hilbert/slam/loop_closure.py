@@ -246,7 +246,7 @@ class LoopCloser:
 
     def _add(self, found: list[Hypothesis], before: np.ndarray, robust: bool = True
              ) -> list[LoopClosure]:
-        """Add verified closures as factors (robust unless ``robust`` is False: a pair
+        """Add verified closures as factors (robust unless ``robust`` is False: a group
         confirmed by agreement must be able to move the graph by more than its
         covariance, which a robust kernel would refuse), optimise, and record them."""
         g = self.graph
@@ -287,7 +287,7 @@ class LoopCloser:
         return self._add(found, poses[hyp.k], robust=False)
 
     def _expire(self, k: int) -> None:
-        """Refuse (and count) the waiting hypotheses no second one agreed with in time."""
+        """Refuse (and count) the waiting hypotheses no agreeing group formed with in time."""
         waiting = [h for h in self._pending if k - h.k <= self.cfg.agreement_window]
         self.counts[Count.CLOSURES_WITHOUT_AGREEMENT] += len(self._pending) - len(waiting)
         self._pending = waiting
@@ -299,8 +299,8 @@ class LoopCloser:
         self._pending.clear()
 
     def _wide(self, k: int, poses: np.ndarray) -> list[LoopClosure]:
-        """The wide search (module docstring): a hypothesis for ``k``, accepted with an
-        earlier one it agrees with, else kept to wait for one."""
+        """The wide search (module docstring): a hypothesis for ``k``, accepted once it
+        completes an agreeing group (``_confirm``), else kept to wait for one."""
         hyp = self._wide_match(k, poses, self.drift_window())
         return [] if hyp is None else self._confirm(hyp, poses)
 

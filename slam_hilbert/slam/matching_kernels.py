@@ -264,9 +264,7 @@ def span_rows(source, pose, pts, start, origin, cell, nx, ny, normals_search, ra
     ``source`` point at ``pose`` with a target point within ``gate``, the normal fitted to
     every target point within ``radius`` of that one, and the residual to the fitted line.
     Returns (normals (M, 2), residuals (M,), lever arms (M, 2), neighbour counts (M,))."""
-    fine_order, fine_start, fine_origin, fine_cell, fnx, fny = (
-        normals_search[1], normals_search[2], normals_search[3], normals_search[4],
-        normals_search[5], normals_search[6])
+    fine_order, fine_start, fine_origin, fine_cell, fnx, fny = normals_search[1:7]
     n = source.shape[0]
     normals = np.empty((n, 2))
     res = np.empty(n)
