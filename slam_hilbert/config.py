@@ -241,6 +241,15 @@ class LoopClosureConfig:
     search_max_xy: float = _f(2.5, _positive, "m: cap of the verification half-width")
     search_max_theta: float = _f(0.6, _positive, "rad")
     cooldown: int = _f(3, _non_negative, "keyframes after a closure before searching again")
+    settled_closures: int = _f(8, _at_least(1),
+                               "a place closed this often before (closures within radius) "
+                               "...")
+    settled_correction: float = _f(0.01, _non_negative,
+                                   "m: ... by one more that moves its keyframe less ...")
+    settled_spacing: float = _f(0.0, _non_negative,
+                                "m: ... is closed: the next search waits until the robot has "
+                                "travelled this far (closures grow with the area revisited, "
+                                "not with the time spent there; 0: off — see experiments/README)")
     wide_search: bool = _f(True, doc="search wide once unmodelled drift may exceed the "
                                      "gated window; such closures need agreement_size "
                                      "that agree")
@@ -267,6 +276,9 @@ class GraphConfig:
     robust: str = _f("cauchy", _one_of(*ROBUST_KERNELS), "robust kernel of loop factors")
     match_cov_scale: float = _f(4.0, _positive, "inflation of ICP covariances (optimistic)")
     extra_iterations: int = _f(3, _non_negative, "relinearisations after a closure")
+    relinearize_skip: int = _f(1, _between(1, 100),
+                               "iSAM2 updates between relinearisations (updates that close "
+                               "a loop or re-issue factors always relinearise)")
 
 
 @dataclass

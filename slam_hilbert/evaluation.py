@@ -94,16 +94,32 @@ def world_test_points(world, scans, gt_times: np.ndarray, gt_poses: np.ndarray,
     return P[keep], (d[keep] <= occupied_within).astype(float)
 
 
+MAX_TEST_SCANS = 500  # scans whose test points score a map against its world, at most
+# (~5,000 test points a scan: the AUC of a long log then sorts a bounded array)
+TEST_CHUNK = 64  # scans turned into test points (and scored) at a time
+
+
 def world_auc(occupancy, world, scans, gt_times: np.ndarray, gt_poses: np.ndarray,
               every: int = 5, seed: int = 0, occupied_within: float = 0.1,
               free_beyond: float = 0.25) -> float:
     """AUC of a map against a simulated world's true occupancy, on the test points of
-    every ``every``-th scan (``world_test_points``)."""
+    every ``every``-th scan (``world_test_points``), or of ``MAX_TEST_SCANS`` evenly
+    spread ones on a long log. The points are made and scored ``TEST_CHUNK`` scans at a
+    time (one random stream, so the same points as all at once): memory stays bounded
+    by the chunk, not the log."""
     from .metrics import roc_auc
 
-    P, y = world_test_points(world, scans[::every], gt_times, gt_poses,
-                             np.random.default_rng(seed), occupied_within, free_beyond)
-    return roc_auc(y, occupancy(P))
+    chosen = scans[:: max(every, -(-len(scans) // MAX_TEST_SCANS))]
+    if not len(chosen):
+        raise InputError("no scans to evaluate")
+    rng = np.random.default_rng(seed)
+    labels, scores = [], []
+    for s in range(0, len(chosen), TEST_CHUNK):
+        P, y = world_test_points(world, chosen[s : s + TEST_CHUNK], gt_times, gt_poses, rng,
+                                 occupied_within, free_beyond)
+        labels.append(y)
+        scores.append(occupancy(P))
+    return roc_auc(np.concatenate(labels), np.concatenate(scores))
 
 
 BLANK_MAP_AUC = 0.6  # a map that ranks its own training samples no better is nearly blank

@@ -12,7 +12,7 @@ import numpy as np
 from .config import AdaptationConfig, RunConfig, SamplesConfig
 from .features import make_features
 from .features.base import stack_rows
-from .geometry import between
+from .geometry import between, transform_points
 from .hilbert_map import HilbertMap
 from .scan import BeamSamples, LaserScan, SamplingConfig, sample_beams
 from .slam.keyframes import Keyframe
@@ -36,6 +36,25 @@ def make_map(cfg: RunConfig) -> HilbertMap:
 
 ADAPT_CHUNK = 1 << 18  # inputs featurised and presented at a time: bounds memory
 MAX_QUEUED_INPUTS = 1 << 20  # samples waiting for the map thread at most (~100 MB)
+
+
+def _chunked(parts, size: int):
+    """Rows of the ``(X, y)`` pairs of ``parts`` regrouped into consecutive chunks of
+    ``size`` rows (the last one shorter): the chunks a single stacked array would be cut
+    into, without ever stacking it."""
+    xs: list[np.ndarray] = []
+    ys: list[np.ndarray] = []
+    held = 0
+    for X, y in parts:
+        xs.append(X)
+        ys.append(y)
+        held += len(X)
+        while held >= size:
+            X_all, y_all = np.concatenate(xs), np.concatenate(ys)
+            yield X_all[:size], y_all[:size]
+            xs, ys, held = [X_all[size:]], [y_all[size:]], held - size
+    if held:
+        yield np.concatenate(xs), np.concatenate(ys)
 
 
 def wide_inputs(covs: np.ndarray, max_sigma: float) -> np.ndarray:
@@ -194,28 +213,29 @@ class MapUpdater:
             if budget > 0:
                 moved = self._within_budget(moved, d, budget * self._mapped_since_adaptation)
             self._mapped_since_adaptation = 0
-            use_marginals = distribution and self.covariances is not None
-            covs_pose = (self.covariances(np.asarray(moved)) if use_marginals
-                         else np.zeros((len(moved), 3, 3)))
-            X, C, y = [], [], []
-            for k, pc in zip(moved, covs_pose, strict=True):
-                kf = self.keyframes[k]
-                means, covs = sample_covariances(poses[k], pc, kf.mount, kf.samples,
-                                                 c.range_sigma)
-                X.append(means)
-                C.append(covs)
-                y.append(kf.samples.labels)
+            for k in moved:
                 self._trained_at[k] = poses[k].copy()
-            X, C, y = np.vstack(X), np.concatenate(C), np.concatenate(y)
-            wide = wide_inputs(C, c.max_sigma) if distribution else np.ones(len(X), bool)
-            if distribution and wide.any():
-                self.counts[Count.ADAPTATION_INPUTS_AS_POINTS] += int(wide.sum())
             self.counts[Count.ADAPTED_KEYFRAMES] += len(moved)
+            if distribution:
+                inputs = self._gaussian_inputs(moved, poses)
+                n_inputs = len(inputs[0])
+            else:  # points: built chunk by chunk on the map thread (bounded memory)
+                frozen = [(k, poses[k].copy()) for k in moved]
+                n_inputs = sum(len(self.keyframes[k].samples) for k in moved)
+
+        def chunks():
+            if distribution:
+                X, C, y, wide = inputs
+                for s in range(0, len(X), ADAPT_CHUNK):
+                    yield (a[s : s + ADAPT_CHUNK] for a in (X, C, y, wide))
+                return
+            for xs, ys in _chunked(((self._points_at(k, pose), self.keyframes[k].samples.labels)
+                                    for k, pose in frozen), ADAPT_CHUNK):
+                yield xs, None, ys, np.ones(len(xs), bool)
 
         def present(hmap: HilbertMap) -> None:
             # in chunks of inputs (each shuffled), so memory stays bounded on long logs
-            for s in range(0, len(X), ADAPT_CHUNK):
-                xs, cs, ys, points = (a[s : s + ADAPT_CHUNK] for a in (X, C, y, wide))
+            for xs, cs, ys, points in chunks():
                 rows = [hmap.featurize(xs[points])] if points.any() else []
                 if not points.all():
                     rows.append(hmap.featurize(xs[~points], cs[~points]))
@@ -224,8 +244,34 @@ class MapUpdater:
                 hmap.rewarm(phi, c.rewarm_clock)
                 hmap.partial_fit_features(phi, labels, np.ones(len(labels)), passes=passes)
 
-        self._run(Stage.ADAPTATION, present, len(X))
+        self._run(Stage.ADAPTATION, present, n_inputs)
         return len(moved)
+
+    def _points_at(self, k: int, pose: np.ndarray) -> np.ndarray:
+        """Keyframe ``k``'s samples in the map frame with the base at ``pose`` (the means
+        of ``sample_covariances``, computed the same way)."""
+        kf = self.keyframes[k]
+        return transform_points(pose, transform_points(kf.mount, kf.samples.points))
+
+    def _gaussian_inputs(self, moved: list[int], poses: np.ndarray) -> tuple:
+        """Means, covariances, labels and the too-wide mask of the moved keyframes'
+        samples (pose marginal + sensor noise), all at once: the marginals are read now."""
+        c = self.cfg
+        covs_pose = (self.covariances(np.asarray(moved)) if self.covariances is not None
+                     else np.zeros((len(moved), 3, 3)))
+        X, C, y = [], [], []
+        for k, pc in zip(moved, covs_pose, strict=True):
+            kf = self.keyframes[k]
+            means, covs = sample_covariances(poses[k], pc, kf.mount, kf.samples,
+                                             c.range_sigma)
+            X.append(means)
+            C.append(covs)
+            y.append(kf.samples.labels)
+        X, C, y = np.vstack(X), np.concatenate(C), np.concatenate(y)
+        wide = wide_inputs(C, c.max_sigma)
+        if wide.any():
+            self.counts[Count.ADAPTATION_INPUTS_AS_POINTS] += int(wide.sum())
+        return X, C, y, wide
 
     def _within_budget(self, moved: list[int], shifts: np.ndarray, allowance: float
                        ) -> list[int]:
@@ -253,16 +299,18 @@ class MapUpdater:
         """Retrain the map from scratch: one pass over all keyframes at their current poses
         (the baseline that loop-closure adaptation is measured against)."""
         poses = self.poses()
-        batches = []
+        jobs = []  # the inputs are made on the map thread, one keyframe at a time
         for k, kf in enumerate(self.keyframes):
             self._trained_at[k] = poses[k].copy()
             if len(kf.samples):
-                batches.append((kf.samples_in_map(poses[k]), kf.samples.labels))
-        self._fitted = bool(batches)
+                jobs.append((k, poses[k].copy()))
+        self._fitted = bool(jobs)
+        keyframes = self.keyframes
 
         def retrain(hmap: HilbertMap) -> None:
             hmap.reset()
-            for X, y in batches:
-                hmap.partial_fit(X, y)
+            for k, pose in jobs:
+                kf = keyframes[k]
+                hmap.partial_fit(kf.samples_in_map(pose), kf.samples.labels)
 
-        self._run(Stage.MAPPING, retrain, sum(len(X) for X, _ in batches))
+        self._run(Stage.MAPPING, retrain, sum(len(keyframes[k].samples) for k, _ in jobs))

@@ -93,6 +93,24 @@ def rasterize(occupancy, bounds: tuple[float, float, float, float], resolution: 
     return Raster(prob, np.array([xmin, ymin]), resolution)
 
 
+PICTURE_CMAP = "RdBu_r"  # occupancy 0 (free, blue) … 1 (occupied, red)
+COLOUR_ROWS = 64  # raster rows colour-mapped (and composed) at a time
+
+
+def coloured(prob: np.ndarray, cmap: str) -> np.ndarray:
+    """Probabilities in [0, 1] ``(rows, cols)`` as RGBA bytes through ``cmap``, a band of
+    rows at a time: 4 bytes a pixel, where handing matplotlib the floats costs ~100 (the
+    picture of a large map would need half a gigabyte)."""
+    import matplotlib
+
+    lut = matplotlib.colormaps[cmap]
+    out = np.empty((*prob.shape, 4), np.uint8)
+    for r in range(0, len(prob), COLOUR_ROWS):
+        out[r : r + COLOUR_ROWS] = lut(np.clip(prob[r : r + COLOUR_ROWS], 0.0, 1.0),
+                                       bytes=True)
+    return out
+
+
 # margins around the map in pixels: left (axis labels), right (colour bar), bottom, top
 _MARGINS = (75, 115, 55, 40)
 _DPI = 100
@@ -102,7 +120,12 @@ def save_png(raster: Raster, path: str | Path, title: str = "",
              trajectory: np.ndarray | None = None) -> None:
     """A picture of the occupancy probability, one raster cell per pixel (so the render
     resolution is the pixel size), with a colour bar and axes in metres. The format
-    follows the file's suffix (PNG for ``.png``); written atomically."""
+    follows the file's suffix (PNG for ``.png``); written atomically.
+
+    Bitmap formats are composed by hand: matplotlib draws the frame (axes, labels, colour
+    bar, trajectory) over a transparent map area, and the colour-mapped raster is laid
+    under it band by band, so a picture costs ~10 bytes a pixel instead of the ~100 that
+    matplotlib's own image path takes. Vector formats embed the image through matplotlib."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -114,29 +137,69 @@ def save_png(raster: Raster, path: str | Path, title: str = "",
     if max(h, w) > MAX_IMAGE_SIDE:
         raise InputError(f"{w} x {h} pixels is too large (at most {MAX_IMAGE_SIDE})")
     fmt = check_picture_suffix(path)
+    bitmap = fmt in BITMAP_FORMATS
     left, right, bottom, top = _MARGINS
     W, H = w + left + right, h + bottom + top
     fig = plt.figure(figsize=(W / _DPI, H / _DPI), dpi=_DPI)
     try:
         ax = fig.add_axes((left / W, bottom / H, w / W, h / H))
         cax = fig.add_axes(((left + w + 15) / W, bottom / H, 15 / W, h / H))
-        im = ax.imshow(raster.prob, origin="lower", extent=raster.extent, cmap="RdBu_r",
-                       vmin=0, vmax=1, interpolation="nearest", aspect="auto")
+        if bitmap:
+            fig.patch.set_alpha(0.0)
+            ax.patch.set_alpha(0.0)
+        else:
+            ax.imshow(coloured(raster.prob, PICTURE_CMAP), origin="lower",
+                      extent=raster.extent, interpolation="nearest", aspect="auto")
+        ax.set_xlim(raster.extent[:2])
+        ax.set_ylim(raster.extent[2:])
         if trajectory is not None and len(trajectory):
             ax.plot(trajectory[:, 0], trajectory[:, 1], "-", color="gold", lw=0.8,
                     label="trajectory")
-            ax.set_xlim(raster.extent[:2])
-            ax.set_ylim(raster.extent[2:])
             ax.legend(loc="upper right", fontsize=8)
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
         if title:
             ax.set_title(title, fontsize=10)
-        fig.colorbar(im, cax=cax, label="p(occupied)")
-        with atomic_open(path, "wb") as fh:
-            fig.savefig(fh, dpi=_DPI, format=fmt)
+        scale = matplotlib.cm.ScalarMappable(matplotlib.colors.Normalize(0, 1), PICTURE_CMAP)
+        fig.colorbar(scale, cax=cax, label="p(occupied)")
+        if not bitmap:
+            with atomic_open(path, "wb") as fh:
+                fig.savefig(fh, dpi=_DPI, format=fmt)
+            return
+        fig.canvas.draw()
+        picture = _under(np.asarray(fig.canvas.buffer_rgba()), raster.prob, top, left)
     finally:
         plt.close(fig)
+    from PIL import Image
+
+    with atomic_open(path, "wb") as fh:
+        Image.fromarray(picture).save(fh, format=BITMAP_FORMATS[fmt])
+
+
+# the bitmap suffixes save_png composes itself, and their Pillow format names
+BITMAP_FORMATS = {"png": "PNG", "jpg": "JPEG", "jpeg": "JPEG", "tif": "TIFF",
+                  "tiff": "TIFF", "webp": "WEBP"}
+
+
+def _under(overlay: np.ndarray, prob: np.ndarray, top: int, left: int) -> np.ndarray:
+    """RGB bytes of the drawn frame ``overlay`` (RGBA, straight alpha, top row first)
+    over a white page with the colour-mapped ``prob`` (row 0 at the bottom) in the map
+    area whose top-left pixel is (``top``, ``left``); composed a band of rows at a time."""
+    H, W = overlay.shape[:2]
+    h, w = prob.shape
+    out = np.empty((H, W, 3), np.uint8)
+    for r in range(0, H, COLOUR_ROWS):
+        band = overlay[r : r + COLOUR_ROWS]
+        page = np.full((len(band), W, 3), 255.0)
+        lo, hi = max(r, top), min(r + len(band), top + h)
+        if lo < hi:  # rows of the map area in this band (the raster is stored upside down)
+            rows = prob[::-1][lo - top : hi - top]
+            rgba = coloured(rows, PICTURE_CMAP)  # NaN cells are transparent: white
+            alpha = rgba[..., 3:4] / 255.0
+            page[lo - r : hi - r, left : left + w] = rgba[..., :3] * alpha + 255.0 * (1 - alpha)
+        a = band[..., 3:4] / 255.0
+        out[r : r + len(band)] = np.rint(band[..., :3] * a + page * (1.0 - a))
+    return out
 
 
 def check_picture_suffix(path: str | Path) -> str:

@@ -68,30 +68,80 @@ class SamplingConfig:
             raise InputError("sampling lengths and densities must be non-negative")
 
 
-@dataclass
 class BeamSamples:
     """Labelled samples of one scan, kept in the laser frame so they can be re-projected.
 
     ``range`` and ``bearing`` give each sample's position along its beam (polar, laser
-    frame); ``points`` is the same in Cartesian laser coordinates ``(N, 2)``.
+    frame); ``points`` is the same in Cartesian laser coordinates ``(N, 2)``; ``labels``
+    are 1 (the return) or 0 (free). A keyframe keeps its samples for the whole log, so
+    they are stored compactly (13 bytes a sample: float64 range, int32 beam, a bool): the
+    bearings of a scan's samples are its beams' angles (``from_beams``), recomputed
+    exactly when asked for. Arbitrary polar samples keep their bearings.
     """
 
-    range: np.ndarray
-    bearing: np.ndarray
-    labels: np.ndarray
-    beam: np.ndarray
+    __slots__ = ("_angles", "_bearing", "_hit", "beam", "range")
+
+    def __init__(self, range: np.ndarray, bearing: np.ndarray, labels: np.ndarray,
+                 beam: np.ndarray) -> None:
+        self.range = np.asarray(range, dtype=np.float64)
+        self.beam = np.asarray(beam, dtype=np.int32)
+        self._hit = _binary(labels)
+        self._bearing: np.ndarray | None = np.asarray(bearing, dtype=np.float64)
+        self._angles: tuple[float, float] = (0.0, 0.0)
+
+    @classmethod
+    def from_beams(cls, range: np.ndarray, beam: np.ndarray, hit: np.ndarray,
+                   angle_min: float, angle_increment: float) -> BeamSamples:
+        """Samples on the beams of one scan: beam ``i`` points at
+        ``angle_min + i * angle_increment``."""
+        out = cls.__new__(cls)
+        out.range = np.asarray(range, dtype=np.float64)
+        out.beam = np.asarray(beam, dtype=np.int32)
+        out._hit = np.asarray(hit, dtype=bool)
+        out._bearing = None
+        out._angles = (float(angle_min), float(angle_increment))
+        return out
+
+    @property
+    def bearing(self) -> np.ndarray:
+        if self._bearing is not None:
+            return self._bearing
+        angle_min, increment = self._angles
+        return angle_min + increment * self.beam.astype(np.int64)
+
+    @property
+    def labels(self) -> np.ndarray:
+        return self._hit.astype(np.float64)
 
     @property
     def points(self) -> np.ndarray:
-        return np.column_stack(
-            [self.range * np.cos(self.bearing), self.range * np.sin(self.bearing)]
-        )
+        b = self.bearing
+        return np.column_stack([self.range * np.cos(b), self.range * np.sin(b)])
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the sample arrays."""
+        extra = 0 if self._bearing is None else self._bearing.nbytes
+        return self.range.nbytes + self.beam.nbytes + self._hit.nbytes + extra
 
     def __len__(self) -> int:
-        return len(self.labels)
+        return len(self._hit)
 
     def select(self, mask: np.ndarray) -> BeamSamples:
-        return BeamSamples(self.range[mask], self.bearing[mask], self.labels[mask], self.beam[mask])
+        out = BeamSamples.from_beams(self.range[mask], self.beam[mask], self._hit[mask],
+                                     *self._angles)
+        if self._bearing is not None:
+            out._bearing = self._bearing[mask]
+        return out
+
+
+def _binary(labels: np.ndarray) -> np.ndarray:
+    """Labels 0 / 1 as booleans (anything else is refused: it would be lost)."""
+    y = np.asarray(labels)
+    hit = y > 0.5
+    if not np.array_equal(hit, y.astype(bool)) or not np.all((y == 0) | (y == 1)):
+        raise InputError("sample labels must be 0 (free) or 1 (occupied)")
+    return hit
 
 
 def free_along_rays(lengths: np.ndarray, per_metre: float, rng: np.random.Generator
@@ -116,7 +166,6 @@ def sample_beams(
     r_all = np.asarray(scan.ranges, dtype=np.float64)
     idx = np.arange(len(r_all)) if beams is None else np.asarray(beams, dtype=np.int64)
     r = r_all[idx]
-    ang = scan.angle_min + scan.angle_increment * idx
     with np.errstate(invalid="ignore"):
         hit = np.isfinite(r) & (r >= scan.range_min) & (r <= scan.range_max)
     free_len = np.where(
@@ -128,5 +177,6 @@ def sample_beams(
     hits = np.flatnonzero(hit)
     rng_all = np.concatenate([r[hits], dist_free])
     beam_all = np.concatenate([hits, beam_free])
-    labels = np.concatenate([np.ones(len(hits)), np.zeros(len(beam_free))])
-    return BeamSamples(rng_all, ang[beam_all], labels, idx[beam_all])
+    hit_all = np.concatenate([np.ones(len(hits), bool), np.zeros(len(beam_free), bool)])
+    return BeamSamples.from_beams(rng_all, idx[beam_all], hit_all, scan.angle_min,
+                                  scan.angle_increment)

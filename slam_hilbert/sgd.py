@@ -51,9 +51,10 @@ class SGDState:
     def grow(self, n_features: int) -> None:
         """Extend the per-feature arrays with zeros to ``n_features`` entries.
 
-        The arrays are views of zero-filled buffers with room to spare (at least doubling),
-        so a lattice that grows a block at a time, as online mapping does, copies its
-        weights O(log n) times instead of at every new block."""
+        The arrays are views of zero-filled buffers with room to spare (growing by a
+        quarter at least), so a lattice that grows a block at a time, as online mapping
+        does, copies its weights O(log n) times instead of at every new block (4 n entries
+        copied in all) while holding at most a quarter more than it uses."""
         n = self.n_features
         if n_features <= n:
             return
@@ -62,7 +63,7 @@ class SGDState:
             current = getattr(self, name)
             buf = buffers.get(name)
             if buf is None or current.base is not buf or len(buf) < n_features:
-                buf = np.zeros(max(n_features, 2 * n, 1024))
+                buf = np.zeros(max(n_features, n + n // 4, 1024))
                 buf[:n] = current
                 buffers[name] = buf
             setattr(self, name, buf[:n_features])

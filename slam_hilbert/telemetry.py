@@ -48,6 +48,7 @@ class Count:
     FAILED_MATCHES = "failed_matches_odometry_only"
     TOO_FEW_POINTS = "too_few_points_to_match"
     LOOP_CANDIDATES = "loop_candidates"
+    SEARCHES_SETTLED = "loop_searches_skipped_stretch_closed"  # see settled_spacing
     CLOSURES_INCONSISTENT = "closures_rejected_inconsistent_with_graph"
     CLOSURES_AWAITING_AGREEMENT = "closures_awaiting_agreement"
     CLOSURES_WITHOUT_AGREEMENT = "closures_refused_without_agreement"

@@ -41,3 +41,33 @@ def test_a_blank_map_is_flagged_by_its_own_training_samples():
     auc, warning = fit_warning(HilbertMap().fit(X, y, epochs=1).occupancy, X, y)
     assert auc > 0.95 and warning is None
     assert fit_warning(lambda P: np.zeros(len(P)), X, np.ones(len(y))) == (None, None)
+
+
+def test_world_auc_in_chunks_equals_all_at_once_and_scores_the_true_world(monkeypatch):
+    """The world AUC makes and scores its test points a chunk of scans at a time (bounded
+    memory on long logs): the same points and the same AUC as all at once; the world's
+    own occupancy scores 1, a map that knows nothing 0.5."""
+    from itertools import islice
+
+    from slam_hilbert import evaluation
+    from slam_hilbert.demo import demo_log
+    from slam_hilbert.io import index_log, read_log, read_world
+    from slam_hilbert.sim import World
+
+    idx = index_log(demo_log())
+    world = World.from_json(read_world(idx))
+    scans = list(islice(read_log(demo_log(), index=idx), 400))
+    gt = idx.ground_truth_times, idx.ground_truth_poses
+    rng = np.random.default_rng(3)
+
+    def noisy_truth(P):  # the true distance field, blurred by noise: an imperfect map
+        return np.exp(-world.distance(P) / 0.1) + rng.normal(0, 0.2, len(P))
+
+    monkeypatch.setattr(evaluation, "TEST_CHUNK", 7)
+    chunked = evaluation.world_auc(noisy_truth, world, scans, *gt)
+    rng = np.random.default_rng(3)
+    monkeypatch.setattr(evaluation, "TEST_CHUNK", 10**9)
+    whole = evaluation.world_auc(noisy_truth, world, scans, *gt)
+    assert chunked == whole and 0.8 < whole < 0.999
+    assert evaluation.world_auc(lambda P: -world.distance(P), world, scans, *gt) == 1.0
+    assert evaluation.world_auc(lambda P: np.full(len(P), 0.5), world, scans, *gt) == 0.5

@@ -40,6 +40,24 @@ def test_slam_on_simulated_worlds_beats_raw_odometry(tmp_path, world, duration):
 
 
 @pytest.mark.slow
+def test_a_closed_place_stops_drawing_closures_and_the_trajectory_holds(tmp_path):
+    """``[loop_closure] settled_spacing``: on laps of one route, a place closed
+    ``settled_closures`` times before and closed again by less than a centimetre waits
+    ``settled_spacing`` m for the next search, so closures follow the area revisited;
+    the trajectory stays as close to the simulator's truth."""
+    log = tmp_path / "laps.mcap"
+    simulate(log, SimConfig(world="office", seed=1, duration=300.0))  # ~3 laps
+    every = _replay(tmp_path, log, name="every")
+    cfg = RunConfig()
+    cfg.loop_closure.settled_spacing = 20.0
+    cfg.loop_closure.settled_closures = 4
+    settled = run_replay(log, tmp_path / "settled", cfg)
+    assert settled["slam_counts"]["loop_searches_skipped_stretch_closed"] > 0
+    assert settled["loop_closures"] <= 0.6 * every["loop_closures"]
+    assert settled["ate_rms_m"] <= max(0.01, 1.5 * every["ate_rms_m"])
+
+
+@pytest.mark.slow
 def test_identical_rooms_give_nofalse_closures(tmp_path):
     for seed in (2, 3):
         log = tmp_path / f"twins{seed}.mcap"

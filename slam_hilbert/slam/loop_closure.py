@@ -9,7 +9,14 @@ outside the covariance by construction, so instead of the Mahalanobis test it wa
 ``agreement_size`` closures (it included) agree pairwise (consistency of the loops, as
 in PCM), and is refused when none do within ``agreement_window`` keyframes. Verification
 takes the match's information from normals fitted over ``information_radius`` (see
-``scan_matching.span_information``): a corridor closure is degenerate and refused."""
+``scan_matching.span_information``): a corridor closure is degenerate and refused.
+
+Closures grow with the area revisited, not with the time spent there: a place that
+``settled_closures`` closures have reached before, closed again with a correction below
+``settled_correction``, is closed — the graph already agrees with it — so the next search
+waits until the robot has travelled ``settled_spacing`` (a robot circling one building
+for hours would otherwise close a loop every few keyframes, each one re-eliminating a
+growing part of the graph)."""
 
 from __future__ import annotations
 
@@ -185,6 +192,7 @@ class LoopCloser:
         self.closures: list[LoopClosure] = []
         self._cooldown = 0
         self._travelled = 0.0  # m along the keyframes since the last accepted closure
+        self._settled_for = 0.0  # m still to travel before searching (a closed stretch)
         self._pending: list[Hypothesis] = []
 
     def drift_window(self) -> float:
@@ -198,12 +206,17 @@ class LoopCloser:
         if not s.enabled:
             return []
         g = self.graph
-        if s.wide_search and k > 0:
-            self._travelled += float(np.hypot(*(g.pose(k)[:2] - g.pose(k - 1)[:2])))
+        step = float(np.hypot(*(g.pose(k)[:2] - g.pose(k - 1)[:2]))) if k > 0 else 0.0
+        if s.wide_search:
+            self._travelled += step
+        self._settled_for -= step
         if not len(self.keyframes[k].points):
             return []
         if self._cooldown > 0:
             self._cooldown -= 1
+            return []
+        if self._settled_for > 0.0:
+            self.counts[Count.SEARCHES_SETTLED] += 1
             return []
         self._expire(k)
         poses = g.poses()
@@ -295,8 +308,24 @@ class LoopCloser:
     def _accepted(self, closures: list[LoopClosure]) -> None:
         self.closures.extend(closures)
         self._cooldown = self.cfg.cooldown
+        if self._settled(closures):
+            self._settled_for = self.cfg.settled_spacing
         self._travelled = 0.0
         self._pending.clear()
+
+    def _settled(self, closures: list[LoopClosure]) -> bool:
+        """Whether the place just closed is closed already: ``settled_closures`` earlier
+        closures reached keyframes within ``radius`` of it, and these moved the graph by
+        less than ``settled_correction``."""
+        s = self.cfg
+        if max(c.correction for c in closures) >= s.settled_correction:
+            return False
+        earlier = np.array([c.j for c in self.closures[: -len(closures)]], dtype=np.int64)
+        if len(earlier) < s.settled_closures:
+            return False
+        poses = self.graph.poses()
+        d = np.hypot(*(poses[earlier, :2] - poses[closures[-1].j, :2]).T)
+        return int(np.count_nonzero(d <= s.radius)) >= s.settled_closures
 
     def _wide(self, k: int, poses: np.ndarray) -> list[LoopClosure]:
         """The wide search (module docstring): a hypothesis for ``k``, accepted once it

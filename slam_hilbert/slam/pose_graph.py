@@ -1,7 +1,14 @@
 """The pose graph: GTSAM ``Pose2`` keyframes, odometry / scan-match / loop factors, iSAM2.
 
-Covariances are GTSAM's: body frame, ordered (x, y, θ). Marginal covariances are cached
-until the graph changes.
+Covariances are GTSAM's: body frame, ordered (x, y, θ).
+
+Work per keyframe stays small as the graph grows (a log of hours): an update that only
+extends the graph as a tree (new keyframes hanging off the old ones, each by factors to
+one keyframe) changes neither the old poses nor their marginals, so it reads the
+estimate of the keys its factors touched and keeps the cached marginals; an update that
+closes a loop, removes factors or relinearises older keys (a correction settling)
+re-reads everything, as does every eighth of growth. Relinearisation runs every
+``relinearize_skip`` updates, and at every update that closes a loop or removes factors.
 """
 
 from __future__ import annotations
@@ -32,10 +39,10 @@ class PoseGraph:
 
     def __init__(self, relinearize_threshold: float = 0.01, robust: str = "cauchy",
                  robust_k: float = 1.0, match_cov_scale: float = 1.0,
-                 closure_iterations: int = 0) -> None:
+                 closure_iterations: int = 0, relinearize_skip: int = 1) -> None:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(relinearize_threshold)
-        params.relinearizeSkip = 1
+        params.relinearizeSkip = relinearize_skip  # updates that close loops: every time
         params.setFactorization("QR")  # robust to the ill-conditioning of corridor matches
         self.isam = gtsam.ISAM2(params)
         if robust not in ("cauchy", "huber"):
@@ -47,21 +54,30 @@ class PoseGraph:
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         self._pending_tags: list = []  # per pending factor: its tag (see add_between) or None
+        self._pending_keys: list[tuple[int, ...]] = []  # per pending factor: its keys
+        self._new_keys: list[tuple[int, ...]] = []  # ... of the last update's factors
         self._removals: list[int] = []
         self._tagged: dict = {}  # tag -> index of the factor inside iSAM2
         self._estimate: np.ndarray = np.zeros((0, 3))
         self._marginals: dict[int, np.ndarray] = {}
+        self._fresh_at = 0  # graph size at the last full refresh of the estimate
         self.n_factors = 0
         self.revision = 0  # counts updates: anything derived from the estimate keys on it
 
     @classmethod
     def from_config(cls, cfg: GraphConfig) -> PoseGraph:
         return cls(robust=cfg.robust, match_cov_scale=cfg.match_cov_scale,
-                   closure_iterations=cfg.extra_iterations)
+                   closure_iterations=cfg.extra_iterations,
+                   relinearize_skip=cfg.relinearize_skip)
 
     @property
     def size(self) -> int:
         return len(self._estimate)
+
+    @property
+    def pending_size(self) -> int:
+        """Keyframes inserted but not yet folded in by ``update``."""
+        return self._values.size()
 
     def add_keyframe(self, k: int, initial: np.ndarray, prior_cov: np.ndarray | None = None):
         """Insert keyframe ``k`` at ``initial``; the first keyframe gets a prior (anchor)."""
@@ -71,6 +87,7 @@ class PoseGraph:
         if prior_cov is not None:
             self._graph.add(gtsam.PriorFactorPose2(k, _pose(initial), gaussian(prior_cov)))
             self._pending_tags.append(None)
+            self._pending_keys.append((k,))
             self.n_factors += 1
 
     def add_between(self, i: int, j: int, measured: np.ndarray, cov: np.ndarray,
@@ -85,6 +102,7 @@ class PoseGraph:
             noise = gtsam.noiseModel.Robust.Create(est, noise)
         self._graph.add(gtsam.BetweenFactorPose2(i, j, _pose(measured), noise))
         self._pending_tags.append(tag)
+        self._pending_keys.append((i, j))
         self.n_factors += 1
 
     def replace(self, tag: object, i: int, j: int, measured: np.ndarray,
@@ -104,24 +122,77 @@ class PoseGraph:
 
     def update(self, extra_iterations: int = 0) -> None:
         """Fold pending factors and values into iSAM2 (plus extra relinearisation steps)."""
+        extends_tree = self._extends_tree() and not extra_iterations
         try:
-            result = self.isam.update(self._graph, self._values, self._removals)
+            result = self.isam.update(self._graph, self._values, self._removals,
+                                      force_relinearize=not extends_tree)
             for _ in range(extra_iterations):
-                self.isam.update()
+                self.isam.update(force_relinearize=True)
         except RuntimeError as exc:  # indeterminant system and similar
             raise SlamHilbertError(f"pose-graph optimisation failed: {exc}") from exc
         for tag, index in zip(self._pending_tags, result.getNewFactorsIndices(), strict=True):
             if tag is not None:
                 self._tagged[tag] = index
+        n_new = self._values.size()
+        self._new_keys = self._pending_keys
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         self._pending_tags = []
+        self._pending_keys = []
         self._removals = []
+        if extends_tree:
+            self._refresh_touched(n_new, result.getMarkedKeys())
+        else:
+            self.refresh()
+            self._marginals.clear()
+        self.revision += 1
+
+    def _extends_tree(self) -> bool:
+        """Whether the pending factors only hang new keyframes off the graph (each new
+        keyframe joined to the rest by factors to one keyframe; no loop, prior or
+        removal): then no old pose or marginal changes."""
+        old = self.size
+        if self._removals or not old:
+            return False
+        parent = {}  # union-find over the new keys and one node (-1) for the whole old graph
+
+        def root(key: int) -> int:
+            key = -1 if key < old else key
+            while parent.get(key, key) != key:
+                key = parent[key]
+            return key
+
+        for i, j in {tuple(sorted(keys)) for keys in self._pending_keys if len(keys) == 2}:
+            a, b = root(i), root(j)
+            if a == b:
+                return False  # this factor closes a loop
+            parent[a] = b
+        return all(len(keys) == 2 for keys in self._pending_keys)
+
+    def _refresh_touched(self, n_new: int, marked) -> None:
+        """Read the estimate of the new keys and of the keys their factors touched: the
+        others stayed where they were. Everything when iSAM2 also relinearised older keys
+        (a closure's correction still settling: the keys below them move too, unreported)
+        or when the graph has grown an eighth since the last full refresh (bounds what
+        moved below iSAM2's wildfire threshold; O(1) amortised per keyframe)."""
+        old, size = self.size, self.size + n_new
+        touched = {k for keys in self._new_keys for k in keys}
+        keys = {int(k) for k in marked}
+        if not keys <= touched or size - self._fresh_at > max(32, size // 8):
+            self.refresh()
+            return
+        est = np.vstack([self._estimate, np.zeros((n_new, 3))])
+        for k in keys | set(range(old, size)):
+            p = self.isam.calculateEstimatePose2(k)
+            est[k] = (p.x(), p.y(), p.theta())
+        self._estimate = est
+
+    def refresh(self) -> None:
+        """Read every pose from iSAM2 (the exact current estimate)."""
         est = self.isam.calculateEstimate()
         # keys are the keyframe indices 0 … n−1, so key order is keyframe order
         self._estimate = np.asarray(gtsam.utilities.extractPose2(est)).reshape(-1, 3)
-        self._marginals.clear()
-        self.revision += 1
+        self._fresh_at = self.size
 
     def pose(self, k: int) -> np.ndarray:
         return self._estimate[k].copy()
@@ -130,7 +201,8 @@ class PoseGraph:
         return self._estimate.copy()
 
     def marginal(self, k: int) -> np.ndarray:
-        """Marginal covariance of keyframe ``k`` (body frame), cached until the next update."""
+        """Marginal covariance of keyframe ``k`` (body frame), cached until an update that
+        changes it (one that closes a loop or removes factors)."""
         if k not in self._marginals:
             self._marginals[k] = np.asarray(self.isam.marginalCovariance(k))
         return self._marginals[k]

@@ -152,7 +152,9 @@ class SlamSystem:
             self.scan_track[row] = (stamp, k, delta)
 
     def finish(self) -> None:
-        """End of log (see ``MapUpdater.finish``); then ``close``."""
+        """End of log: the exact final estimate, then ``MapUpdater.finish``, then ``close``."""
+        if self.graph is not None:
+            self.graph.refresh()
         self.mapper.finish(slam=self.graph is not None)
         self.close()
 
