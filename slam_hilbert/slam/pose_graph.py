@@ -5,9 +5,10 @@ Covariances are GTSAM's: body frame, ordered (x, y, θ).
 Work per keyframe stays small as the graph grows (a log of hours): an update that only
 extends the graph as a tree (new keyframes hanging off the old ones, each by factors to
 one keyframe) changes neither the old poses nor their marginals, so it reads the
-estimate of the keys its factors touched and keeps the cached marginals; an update that
-closes a loop, removes factors or relinearises older keys (a correction settling)
-re-reads everything, as does every eighth of growth. Relinearisation runs every
+estimate of the keys its factors touched (in graphs of ``EXACT_BELOW`` keyframes or more)
+and keeps the cached marginals; an update that closes a loop, removes factors or
+relinearises older keys (a correction settling) re-reads everything, as does every
+eighth of growth. Relinearisation runs every
 ``relinearize_skip`` updates, and at every update that closes a loop or removes factors.
 """
 
@@ -22,6 +23,11 @@ from ..config import GraphConfig
 from ..errors import SlamHilbertError
 
 log = logging.getLogger(__name__)
+
+# Below this many keyframes every update re-reads all poses (under ~1.5 ms, less than a
+# keyframe's scan match, and the estimate stays the exact one); beyond it the read grows
+# to 7.7 ms at 8,000 keyframes, so tree-extending updates read what they touched.
+EXACT_BELOW = 2048
 
 
 def _pose(p: np.ndarray) -> gtsam.Pose2:
@@ -39,7 +45,8 @@ class PoseGraph:
 
     def __init__(self, relinearize_threshold: float = 0.01, robust: str = "cauchy",
                  robust_k: float = 1.0, match_cov_scale: float = 1.0,
-                 closure_iterations: int = 0, relinearize_skip: int = 1) -> None:
+                 closure_iterations: int = 0, relinearize_skip: int = 1,
+                 exact_below: int = EXACT_BELOW) -> None:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(relinearize_threshold)
         params.relinearizeSkip = relinearize_skip  # updates that close loops: every time
@@ -61,6 +68,7 @@ class PoseGraph:
         self._estimate: np.ndarray = np.zeros((0, 3))
         self._marginals: dict[int, np.ndarray] = {}
         self._fresh_at = 0  # graph size at the last full refresh of the estimate
+        self.exact_below = exact_below  # keyframes: smaller graphs re-read every pose
         self.n_factors = 0
         self.revision = 0  # counts updates: anything derived from the estimate keys on it
 
@@ -140,7 +148,7 @@ class PoseGraph:
         self._pending_tags = []
         self._pending_keys = []
         self._removals = []
-        if extends_tree:
+        if extends_tree and self.size + n_new >= self.exact_below:
             self._refresh_touched(n_new, result.getMarkedKeys())
         else:
             self.refresh()

@@ -51,7 +51,7 @@ def test_incremental_estimate_and_cached_marginals_match_a_batch_solution(skip):
     import gtsam
 
     rng = np.random.default_rng(4)
-    g = PoseGraph(relinearize_skip=skip)
+    g = PoseGraph(relinearize_skip=skip, exact_below=0)  # the incremental reads from the start
     refreshes = []
     full = g.refresh
     g.refresh = lambda: (refreshes.append(g.size), full())[1]
