@@ -118,12 +118,6 @@ class BeamSamples:
         b = self.bearing
         return np.column_stack([self.range * np.cos(b), self.range * np.sin(b)])
 
-    @property
-    def nbytes(self) -> int:
-        """Bytes held by the sample arrays."""
-        extra = 0 if self._bearing is None else self._bearing.nbytes
-        return self.range.nbytes + self.beam.nbytes + self._hit.nbytes + extra
-
     def __len__(self) -> int:
         return len(self._hit)
 
@@ -138,10 +132,9 @@ class BeamSamples:
 def _binary(labels: np.ndarray) -> np.ndarray:
     """Labels 0 / 1 as booleans (anything else is refused: it would be lost)."""
     y = np.asarray(labels)
-    hit = y > 0.5
-    if not np.array_equal(hit, y.astype(bool)) or not np.all((y == 0) | (y == 1)):
+    if not np.all((y == 0) | (y == 1)):
         raise InputError("sample labels must be 0 (free) or 1 (occupied)")
-    return hit
+    return y == 1
 
 
 def free_along_rays(lengths: np.ndarray, per_metre: float, rng: np.random.Generator

@@ -62,7 +62,6 @@ class PoseGraph:
         self._values = gtsam.Values()
         self._pending_tags: list = []  # per pending factor: its tag (see add_between) or None
         self._pending_keys: list[tuple[int, ...]] = []  # per pending factor: its keys
-        self._new_keys: list[tuple[int, ...]] = []  # ... of the last update's factors
         self._removals: list[int] = []
         self._tagged: dict = {}  # tag -> index of the factor inside iSAM2
         self._estimate: np.ndarray = np.zeros((0, 3))
@@ -81,11 +80,6 @@ class PoseGraph:
     @property
     def size(self) -> int:
         return len(self._estimate)
-
-    @property
-    def pending_size(self) -> int:
-        """Keyframes inserted but not yet folded in by ``update``."""
-        return self._values.size()
 
     def add_keyframe(self, k: int, initial: np.ndarray, prior_cov: np.ndarray | None = None):
         """Insert keyframe ``k`` at ``initial``; the first keyframe gets a prior (anchor)."""
@@ -142,17 +136,17 @@ class PoseGraph:
             if tag is not None:
                 self._tagged[tag] = index
         n_new = self._values.size()
-        self._new_keys = self._pending_keys
+        touched = {k for keys in self._pending_keys for k in keys}
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         self._pending_tags = []
         self._pending_keys = []
         self._removals = []
-        if extends_tree and self.size + n_new >= self.exact_below:
-            self._refresh_touched(n_new, result.getMarkedKeys())
-        else:
+        if not extends_tree or self.size + n_new < self.exact_below:  # small graphs: exact
             self.refresh()
             self._marginals.clear()
+        else:
+            self._refresh_touched(n_new, touched, result.getMarkedKeys())
         self.revision += 1
 
     def _extends_tree(self) -> bool:
@@ -177,14 +171,13 @@ class PoseGraph:
             parent[a] = b
         return all(len(keys) == 2 for keys in self._pending_keys)
 
-    def _refresh_touched(self, n_new: int, marked) -> None:
+    def _refresh_touched(self, n_new: int, touched: set[int], marked) -> None:
         """Read the estimate of the new keys and of the keys their factors touched: the
         others stayed where they were. Everything when iSAM2 also relinearised older keys
         (a closure's correction still settling: the keys below them move too, unreported)
         or when the graph has grown an eighth since the last full refresh (bounds what
         moved below iSAM2's wildfire threshold; O(1) amortised per keyframe)."""
         old, size = self.size, self.size + n_new
-        touched = {k for keys in self._new_keys for k in keys}
         keys = {int(k) for k in marked}
         if not keys <= touched or size - self._fresh_at > max(32, size // 8):
             self.refresh()
