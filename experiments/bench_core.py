@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import bz2
 import copy
+import os
 import resource
 import time
 
@@ -94,6 +95,7 @@ def main() -> None:
 
     print(table(rows, ["feature", "samples", "train_s", "train_samples_per_s",
                        "query_1000x1000_s", "features"]))
+    tiled_rates = per_scan_rates(split, {"sparse": hm, "nystroem_tiled": tiled}, grid_pts)
     slam_path = keyframe_batches(split, hm)
     print(f"\nonline training, the SLAM path (one keyframe's {slam_path['batch']} samples per "
           f"partial_fit, warm map): {slam_path['samples_per_s']:,.0f} samples/s (target >= "
@@ -115,7 +117,51 @@ def main() -> None:
     save_result("bench_core", {"rows": rows, "grid_raycast_s": t_grid,
                                "grid_samples_s": t_grid_pts, "sparse_over_grid": ratio,
                                "peak_rss_mib": rss_mb, "slam_path": slam_path,
-                               "query_points_per_s": query_rate, "octomap_3d": three_d})
+                               "query_points_per_s": query_rate, "octomap_3d": three_d,
+                               "per_scan": tiled_rates})
+
+
+def per_scan_rates(split: Split, warm: dict[str, HilbertMap], grid_pts: np.ndarray,
+                   sigma: float = 0.05, repeats: int = 3) -> dict:
+    """Per-scan rates of warm maps (trained once on the log), each the best of
+    ``repeats`` alternating runs so a busy machine's pauses do not pick the winner: one
+    scan per ``partial_fit`` as points and as Gaussian inputs N(x, σ² I), and a 1000 × 1000
+    grid query on every core."""
+    n = split.n_train
+    covs = [np.broadcast_to(sigma**2 * np.eye(2), (len(X), 2, 2)) for X, _ in split.train]
+    best: dict[str, dict[str, float]] = {k: {} for k in warm}
+
+    def timed(kind: str, what: str, fn) -> None:
+        t = time.perf_counter()
+        fn()
+        dt = time.perf_counter() - t
+        best[kind][what] = min(best[kind].get(what, np.inf), dt)
+
+    for _ in range(repeats):
+        for kind, hmap in warm.items():
+            m = copy.deepcopy(hmap)
+            timed(kind, "points", lambda m=m: [m.partial_fit(X, y) for X, y in split.train])
+            m = copy.deepcopy(hmap)
+            timed(kind, "gaussian", lambda m=m: [m.partial_fit(X, y, covariances=c) for
+                                                 (X, y), c in zip(split.train, covs,
+                                                                  strict=True)])
+            timed(kind, "query", lambda h=hmap: h.occupancy(grid_pts))
+    out = {}
+    for kind, t in best.items():
+        out[kind] = {"points_samples_per_s": n / t["points"],
+                     "gaussian_samples_per_s": n / t["gaussian"],
+                     "gaussian_over_points": t["gaussian"] / t["points"],
+                     "query_points_per_s": len(grid_pts) / t["query"]}
+        print(f"{kind}, warm, one scan per partial_fit: points "
+              f"{out[kind]['points_samples_per_s']:,.0f} samples/s, Gaussian inputs "
+              f"(σ = {sigma} m) {out[kind]['gaussian_samples_per_s']:,.0f} samples/s "
+              f"({out[kind]['gaussian_over_points']:.2f}× the time); query "
+              f"{out[kind]['query_points_per_s']:,.0f} points/s on {os.cpu_count()} cores")
+    ratio = out["nystroem_tiled"]["points_samples_per_s"] / out["sparse"]["points_samples_per_s"]
+    print(f"tiled Nyström / sparse training rate, same process: {ratio:.2f} (targets: tiled "
+          f">= 1,000,000 samples/s, queries >= 5,000,000 points/s, Gaussian <= 1.6× points)")
+    out["tiled_over_sparse_training"] = ratio
+    return out
 
 
 def keyframe_batches(split: Split, warm: HilbertMap, batch: int = 660) -> dict:

@@ -112,6 +112,9 @@ class FeatureConfig:
                              "fourier (4) / nystroem (2) / nystroem_tiled (25): exp(-γ|x-x'|²)")
     tile: int = _f(4, _between(1, 12, "a tile's kernel matrix has tile^(2·dim) entries"),
                    "nystroem_tiled: centres per tile and axis")
+    whitening: str = _f("symmetric", _one_of("symmetric", "eigen"),
+                        "nystroem_tiled: K^-1/2 per tile (factorises, faster) or the "
+                        "eigenbasis D^-1/2 V^T of earlier maps")
 
 
 @dataclass

@@ -57,8 +57,9 @@ class HilbertMap(ParamsMixin):
         Averaged SGD (default); queries then use the averaged weights. On the Intel
         protocol it adds 0.01–0.02 AUC for dense features and 0.001 for sparse ones.
     fit_intercept:
-        Learn a bias b. Off by default: with it, space with no data nearby would answer
-        σ(b) (biased towards the majority class, usually free) instead of 0.5.
+        Learn a bias b (the prior log-odds of mapped space). It applies only where a point
+        reaches a feature that data touched (``known_features_``), so space with no data
+        nearby still answers 0.5 rather than σ(b).
     t0:
         Learning-rate offset; ``None`` calibrates it on a small sample of the first batch
         (Bottou 2012).
@@ -369,18 +370,37 @@ class HilbertMap(ParamsMixin):
         X = as_points(X, self.features.dim_)
         if covariances is not None:
             covariances = as_covariances(covariances, len(X), X.shape[1])
+        b = self.intercept_
+        touched = self.known_features_ if b != 0.0 else None
         out = np.empty(len(X))
         step = self._batch_rows()
         for s in range(0, len(X), step):
+            xs = X[s : s + step]
             if covariances is None:
-                out[s : s + step] = self.features.dot(X[s : s + step], w)
+                out[s : s + step] = self.features.dot(xs, w)
+                if touched is not None:
+                    out[s : s + step] += b * self.features.known(xs, touched)
+                else:
+                    out[s : s + step] += b
                 continue
-            phi = self.features.transform_gaussian(X[s : s + step], covariances[s : s + step],
+            phi = self.features.transform_gaussian(xs, covariances[s : s + step],
                                                    method=gaussian_method,
                                                    random_state=self._feature_rng())
             n = min(phi.shape[1], len(w))  # weights past either end count as zero
             out[s : s + step] = np.asarray(phi[:, :n] @ w[:n]).ravel()
-        return out + self.intercept_
+            if touched is not None and sp.issparse(phi):
+                reach = abs(phi[:, :n]) @ touched[:n].astype(np.float64) > 0.0
+                out[s : s + step] += b * np.asarray(reach).ravel()
+            else:  # dense features reach every point
+                out[s : s + step] += b
+        return out
+
+    @property
+    def known_features_(self) -> np.ndarray:
+        """Which features training data has touched (``(n_features,)`` bool): SGD advances a
+        feature's clock whenever a sample reaches it. The intercept b applies only where a
+        point reaches one of them, so unexplored space answers 0.5, not σ(b)."""
+        return self.sgd_.clock > 0.0
 
     def _batch_rows(self) -> int:
         """Query rows per batch: ``query_batch``, fewer for dense features (~128 MB each)."""

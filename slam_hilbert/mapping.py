@@ -24,7 +24,8 @@ def make_map(cfg: RunConfig) -> HilbertMap:
     """The Hilbert map of ``cfg.features`` and ``cfg.map`` (seeded by ``map.seed``)."""
     f, m = cfg.features, cfg.map
     params = {"sparse": {"radius": f.radius, "spacing_ratio": f.spacing_ratio},
-              "nystroem_tiled": {"gamma": f.gamma, "tile": f.tile}}.get(
+              "nystroem_tiled": {"gamma": f.gamma, "tile": f.tile,
+                                 "whitening": f.whitening}}.get(
                   f.kind, {"n_components": f.n_components, "gamma": f.gamma})
     features = make_features(f.kind, random_state=m.seed, **params)
     return HilbertMap(features, alpha=m.alpha, l1_ratio=m.l1_ratio, schedule=m.schedule,

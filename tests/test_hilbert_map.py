@@ -53,6 +53,30 @@ def test_unexplored_space_answers_one_half():
         np.testing.assert_allclose(m.occupancy(far), 0.5, atol=1e-9)
 
 
+@pytest.mark.parametrize("kind", ["sparse", "nystroem_tiled"])
+def test_with_an_intercept_unexplored_space_still_answers_one_half(kind, tmp_path):
+    """The learnt bias is the prior of mapped space only: 10 m outside the data the map
+    reads 0.5 (directly, as a Gaussian query, and after a save / load), while inside
+    it the bias applies."""
+    X, y = disc_world(8000, seed=4)
+    m = HilbertMap(MAKERS[kind](), fit_intercept=True)
+    for s in range(0, len(X), 500):
+        m.partial_fit(X[s : s + 500], y[s : s + 500])
+    assert m.intercept_ < -0.5  # most samples are free: the prior leans free
+    edge = np.abs(X).max()
+    outside = np.array([[edge + 10.0, 0.0], [0.0, -edge - 10.0]])
+    np.testing.assert_allclose(m.occupancy(outside), 0.5, atol=1e-12)
+    np.testing.assert_allclose(m.occupancy(outside, covariances=0.01 * np.eye(2)), 0.5,
+                               atol=1e-12)
+    free_inside = X[y == 0][:200]
+    assert m.features.known(free_inside, m.known_features_).all()
+    assert np.all(m.occupancy(free_inside) < 0.5)
+    m.save(tmp_path / "m.npz")
+    back = load_map(tmp_path / "m.npz")
+    np.testing.assert_array_equal(back.occupancy(outside), m.occupancy(outside))
+    np.testing.assert_array_equal(back.log_odds(free_inside), m.log_odds(free_inside))
+
+
 def test_l1_makes_weights_exactly_zero():
     X, y = disc_world(5000, seed=5)
     dense_l2 = HilbertMap(SparseFeatures(radius=1.0), l1_ratio=0.0).fit(X, y, epochs=2)

@@ -148,6 +148,12 @@ class Features(ParamsMixin, ABC):
             phi = phi[:, : len(w)]
         return np.asarray(phi @ w[: phi.shape[1]]).ravel()
 
+    def known(self, X: np.ndarray, touched: np.ndarray) -> np.ndarray:
+        """Whether each point of validated ``X`` reaches a feature that training data
+        touched (``touched`` (n,) bool per feature; past its end: untouched): ``(N,)``.
+        Dense features reach every point, so everything is known to them."""
+        return np.ones(len(X), dtype=bool)
+
     @abstractmethod
     def _transform(self, X: np.ndarray, allocate: bool) -> np.ndarray | sp.csr_matrix: ...
 

@@ -69,6 +69,24 @@ def lattice_column(cell, bc, shift, sorted_keys, sorted_ids, cache):
     return key, -1 - lin
 
 
+@jit
+def block_of_cell(c0, c1, c2, dim, shift, mask):
+    """(packed block key, offset in block, block-coordinate parity 0…7) of lattice cell
+    (c0, c1[, c2]) with blocks of 2**shift cells per axis (``mask`` = 2**shift − 1).
+    Scalars only: compiled into its callers' loops without reference counting."""
+    q0 = c0 >> shift
+    q1 = c1 >> shift
+    key = ((q0 + KEY_OFFSET) << KEY_BITS) | (q1 + KEY_OFFSET)
+    lin = ((c0 & mask) << shift) | (c1 & mask)
+    slot = (q0 & 1) | ((q1 & 1) << 1)
+    if dim == 3:
+        q2 = c2 >> shift
+        key = (key << KEY_BITS) | (q2 + KEY_OFFSET)
+        lin = (lin << shift) | (c2 & mask)
+        slot |= (q2 & 1) << 2
+    return key, lin, slot
+
+
 def padded_to_3d(stencil: np.ndarray, omega: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The stencil ``(S, D)`` and metric ``(D, D)`` padded with zeros to three axes, the
     form ``lattice_rows`` and ``lattice_log_odds`` take for D = 2 and 3 alike."""
@@ -118,16 +136,7 @@ def _point_support(X, i, spacing, stencil3, omega3, shift, sorted_keys, sorted_i
             r2 = d0 * o00 * d0 + d0 * o01 * d1 + d1 * o10 * d0 + d1 * o11 * d1
         if r2 >= 1.0:
             continue
-        q0 = c0 >> shift
-        q1 = c1 >> shift
-        key = ((q0 + KEY_OFFSET) << KEY_BITS) | (q1 + KEY_OFFSET)
-        lin = ((c0 & mask) << shift) | (c1 & mask)
-        slot = (q0 & 1) | ((q1 & 1) << 1)
-        if dim == 3:
-            q2 = c2 >> shift
-            key = (key << KEY_BITS) | (q2 + KEY_OFFSET)
-            lin = (lin << shift) | (c2 & mask)
-            slot |= (q2 & 1) << 2
+        key, lin, slot = block_of_cell(c0, c1, c2, dim, shift, mask)
         if block_cache[0, slot] != key:
             block_cache[0, slot] = key
             j = np.searchsorted(sorted_keys, key)

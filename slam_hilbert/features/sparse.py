@@ -10,9 +10,6 @@ only centres with r < 1, so feature rows are short and the output is CSR.
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
-from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -32,18 +29,13 @@ from .kernels import (
     padded_to_3d,
     sparse_kernel_dr_over_r,
 )
+from .parallel import map_chunks, rows_on_cores, thread_pool
 
 _CHUNK = 65536  # rows per neighbour-search batch: bounds temporary memory
 _QUERY_CHUNK = 16384  # query rows per compiled call (calls share the cores)
-_CORES = os.cpu_count() or 1
 _ROWS_PER_THREAD = 1024  # training rows are searched on several cores from 2 x this many
 _GAUSSIAN_CHUNK = 4096  # Gaussian inputs per compiled-kernel call (one thread each) ...
 _GAUSSIAN_BUFFER = 1 << 22  # ... fewer when their output buffer would exceed this
-
-
-@lru_cache(maxsize=1)
-def _thread_pool() -> ThreadPoolExecutor:
-    return ThreadPoolExecutor(max_workers=_CORES)
 
 
 def _indptr_of(rows: np.ndarray, n_rows: int) -> np.ndarray:
@@ -115,6 +107,11 @@ class _SparseKernelFeatures(Features):
         blocks = [sp.csr_matrix((vals, cols, indptr), shape=(n_rows, n))
                   for n_rows, (indptr, cols, vals) in parts]
         return blocks[0] if len(blocks) == 1 else stack_rows(blocks, n)
+
+    def known(self, X: np.ndarray, touched: np.ndarray) -> np.ndarray:
+        # the kernel is positive inside its support: a point reaches a touched centre
+        # exactly when the sum of its kernel values over touched centres is
+        return self.dot(X, touched.astype(np.float64)) > 0.0
 
     def gradient_dot(self, X: np.ndarray, w: np.ndarray) -> np.ndarray:
         X = self._check(X)
@@ -224,17 +221,9 @@ class SparseFeatures(_SparseKernelFeatures):
         blocks they reach are allocated (in sorted key order, as ``LatticeIndex`` does),
         otherwise nodes in unallocated blocks are left out."""
         args = (*self._search_args(), not allocate)
-        parts = min(_CORES, len(X) // _ROWS_PER_THREAD)
-        if parts > 1:  # the compiled kernel releases the GIL: row ranges on all cores
-            bounds = np.linspace(0, len(X), parts + 1).astype(int)
-            done = list(_thread_pool().map(lambda a, b: lattice_rows(X[a:b], *args),
-                                           bounds[:-1], bounds[1:]))
-            ends = np.cumsum([0] + [p[0][-1] for p in done])
-            indptr = np.concatenate([p[0][:-1] + e for p, e in zip(done, ends[:-1], strict=True)]
-                                    + [ends[-1:]])
-            keys, cols, vals = (np.concatenate([p[i] for p in done]) for i in (1, 2, 3))
-        else:
-            indptr, keys, cols, vals = lattice_rows(X, *args)
+        # the compiled kernel releases the GIL: row ranges on all cores
+        indptr, keys, cols, vals = rows_on_cores(lambda a, b: lattice_rows(X[a:b], *args),
+                                                 len(X), _ROWS_PER_THREAD)
         missing = cols < 0
         if allocate and missing.any():
             cols[missing] = self.lattice_.lookup_keys(keys[missing], -1 - cols[missing], True)
@@ -264,12 +253,7 @@ class SparseFeatures(_SparseKernelFeatures):
             lattice_log_odds(X[sl], w, *args, out[sl])
 
         # the compiled kernel releases the GIL: chunks of a large query run on all cores
-        starts = range(0, len(X), _QUERY_CHUNK)
-        if len(X) > _QUERY_CHUNK:
-            list(_thread_pool().map(run, starts))
-        else:
-            for s in starts:
-                run(s)
+        map_chunks(run, len(X), _QUERY_CHUNK)
         return out
 
     def _expected_rows(self, means, factors, rule_of, rule_start, nodes, weights, allocate):
@@ -299,7 +283,7 @@ class SparseFeatures(_SparseKernelFeatures):
 
         # the compiled kernel releases the GIL: chunks run on all cores; allocation of new
         # lattice blocks happens afterwards, in input order, so results do not depend on it
-        chunks = list(_thread_pool().map(run, range(0, len(means), chunk)))
+        chunks = list(thread_pool().map(run, range(0, len(means), chunk)))
         rows, keys, cols, vals = (np.concatenate(a) for a in zip(*chunks, strict=True))
         missing = cols < 0
         if missing.any():
