@@ -6,7 +6,10 @@ withheld as test data at their corrected poses. Maps: the one built before the c
 that map plus 1/2/3/5 passes over the corrected data (point or Gaussian inputs from the
 marginals), and a map from the corrected data only (5 passes).
 
-    python experiments/table4_adaptation.py [--quick]
+    python experiments/table4_adaptation.py [--quick] [--kind nystroem_tiled]
+
+``--kind`` maps with another feature kind (the SLAM runs are the same): with tiled
+Nyström the Gaussian column uses the closed-form mean map instead of quadrature.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import numpy as np
 from common import figure, require, result_paths, save_result, table
 
 from slam_hilbert.config import RunConfig
+from slam_hilbert.features import CONFIGURABLE_KINDS
 from slam_hilbert.geometry import compose, transform_points
 from slam_hilbert.io import read_log
 from slam_hilbert.io.convert import carmen_to_mcap
@@ -51,6 +55,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true", help="first 5,000 scans only")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--kind", default="sparse", choices=CONFIGURABLE_KINDS,
+                    help="feature kind of the maps (default: the library's, sparse)")
     args = ap.parse_args()
     clf = require("intel/intel.clf.bz2")
     with tempfile.TemporaryDirectory() as tmp:
@@ -74,6 +80,7 @@ def main() -> None:
     Xt = np.vstack([pts(k, ka) for k in np.flatnonzero(test)])
     yt = np.concatenate([kfs[k].samples.labels for k in np.flatnonzero(test)])
     cfg = RunConfig()
+    cfg.features.kind = args.kind
     stale = make_map(cfg)
     for k in train:
         stale.partial_fit(pts(k, kb), kfs[k].samples.labels)
@@ -104,10 +111,11 @@ def main() -> None:
     print(f"{len(kfs)} keyframes, {len(after.closures)} loop closures; test: "
           f"{test.sum()} keyframes, {len(yt)} samples")
     print(table(rows, ["map", "auc", "paper", "seconds"]))
-    save_result(result_paths("table4_adaptation", args.quick).name,
-                {"seed": args.seed, "rows": rows, "keyframes": len(kfs),
+    name = "table4_adaptation" + ("" if args.kind == "sparse" else f"_{args.kind}")
+    save_result(result_paths(name, args.quick).name,
+                {"seed": args.seed, "kind": args.kind, "rows": rows, "keyframes": len(kfs),
                  "closures": len(after.closures)})
-    _plot(rows, result_paths("table4_adaptation").png)
+    _plot(rows, result_paths(name, args.quick).png)
 
 
 def _plot(rows: list[dict], path: Path) -> None:

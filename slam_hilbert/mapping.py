@@ -36,6 +36,9 @@ def make_map(cfg: RunConfig) -> HilbertMap:
 
 
 ADAPT_CHUNK = 1 << 18  # inputs featurised and presented at a time: bounds memory
+# Gaussian inputs make wider rows (tiled Nyström ~100 nonzeros, quadrature more): fewer
+# at a time keep a chunk's rows near 50 MB instead of 400
+GAUSSIAN_ADAPT_CHUNK = 1 << 15
 MAX_QUEUED_INPUTS = 1 << 20  # samples waiting for the map thread at most (~100 MB)
 
 
@@ -227,8 +230,8 @@ class MapUpdater:
         def chunks():
             if distribution:
                 X, C, y, wide = inputs
-                for s in range(0, len(X), ADAPT_CHUNK):
-                    yield (a[s : s + ADAPT_CHUNK] for a in (X, C, y, wide))
+                for s in range(0, len(X), GAUSSIAN_ADAPT_CHUNK):
+                    yield (a[s : s + GAUSSIAN_ADAPT_CHUNK] for a in (X, C, y, wide))
                 return
             for xs, ys in _chunked(((self._points_at(k, pose), self.keyframes[k].samples.labels)
                                     for k, pose in frozen), ADAPT_CHUNK):
