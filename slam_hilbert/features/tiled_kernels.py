@@ -286,13 +286,32 @@ def _whiten_factorised(kvec, factor, dim, out, k, scratch):
 
 @jit(inline=True)
 def _whiten(kvec, proj, out, k):
-    """out[k : k + r] = P kvec, with ``proj`` = P (r, m)."""
+    """out[k : k + r] = P kvec, with ``proj`` = P (r, m): four rows at a time, so four
+    independent sums share each load of kvec (each sum in the same order as one row's)."""
+    r = proj.shape[0]
     m = kvec.shape[0]
-    for i in range(proj.shape[0]):
+    i = 0
+    while i + 4 <= r:
+        v0 = 0.0
+        v1 = 0.0
+        v2 = 0.0
+        v3 = 0.0
+        for c in range(m):
+            kc = kvec[c]
+            v0 += proj[i, c] * kc
+            v1 += proj[i + 1, c] * kc
+            v2 += proj[i + 2, c] * kc
+            v3 += proj[i + 3, c] * kc
+        out[k + i] = v0
+        out[k + i + 1] = v1
+        out[k + i + 2] = v2
+        out[k + i + 3] = v3
+        i += 4
+    for j in range(i, r):
         v = 0.0
         for c in range(m):
-            v += proj[i, c] * kvec[c]
-        out[k + i] = v
+            v += proj[j, c] * kvec[c]
+        out[k + j] = v
 
 
 @jit
