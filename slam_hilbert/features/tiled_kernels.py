@@ -93,6 +93,8 @@ def _reach_tiles(x0, x1, x2, o0, o1, o2, dim, side, reach, stencil3, shift, bloc
             gap2 += g * g
         if not gap2 < reach2:
             continue
+        # the cache lookup is written out here and in kernels._point_support: as a helper
+        # taking the three arrays, once per tile, it doubled the query time
         key, lin, slot = block_of_cell(c0, c1, c2, dim, shift, mask)
         if block_cache[0, slot] != key:
             block_cache[0, slot] = key
@@ -423,6 +425,8 @@ def tiled_log_odds(X, centre_w, side, spacing, tile, gamma, reach_m, stencil3, s
         found = _reach_tiles(x0, x1, x2, o0, o1, o2, dim, side, reach_m, stencil3, shift,
                              block_cache, sorted_keys, sorted_ids, True, offsets, near_tiles,
                              near_keys)
+        # the products of _point_values, summed against the centre weights as they come:
+        # through _point_values and a buffer the query took 1.6x as long
         f = 0.0
         for t in range(found):
             col = near_tiles[t]
