@@ -91,21 +91,37 @@ def export_extent(bounds: tuple[float, ...], resolution: float,
     return lo, hi
 
 
+def weights_extent(hmap) -> tuple[float, ...]:
+    """(min, max) per axis of the centres of a map's nonzero weights, widened by the
+    kernel's width (its support radius for the sparse lattice, ℓ for RBF kinds): where
+    the map can say anything."""
+    nonzero = np.flatnonzero(hmap.coef_[: hmap.features.n_features_])
+    if not len(nonzero) or not hasattr(hmap.features, "center_positions"):
+        raise InputError("the map has no nonzero weights to take its extent from; pass "
+                         "bounds")
+    pos = hmap.features.center_positions(nonzero)
+    pad = 1.0 / hmap.features._kernel_scale()
+    return tuple(float(v) for d in range(pos.shape[1])
+                 for v in (pos[:, d].min() - pad, pos[:, d].max() + pad))
+
+
 def export_bt(hmap, path: str | Path, resolution: float,
               bounds: tuple[float, ...] | None = None, unknown_band: float = 0.05,
               chunk: int = 1 << 20) -> dict:
     """Write a 3D Hilbert map as an OctoMap ``.bt`` at ``resolution`` m: every cell centre
-    of ``bounds`` (xmin xmax ymin ymax zmin zmax; default the map's stored bounds) whose
-    log-odds is beyond ±``unknown_band`` becomes an occupied (> 0) or free leaf. Returns
-    counts and the file size."""
+    of ``bounds`` (xmin xmax ymin ymax zmin zmax; default the map's stored bounds, else
+    the extent of its nonzero weights widened by the kernel's width, so a map trained
+    only through ``partial_fit`` exports too) whose log-odds is beyond ±``unknown_band``
+    becomes an occupied (> 0) or free leaf. Returns counts and the file size."""
     from .render3d import voxel_centres
 
     if getattr(hmap.features, "dim_", None) != 3:
         raise InputError("only 3D maps can be written as OctoMap trees")
     if bounds is None:
-        bounds = hmap.map_metadata_.get("bounds") if hasattr(hmap, "map_metadata_") else None
-    if bounds is None or len(bounds) != 6:
-        raise InputError("the map has no stored 3D bounds; pass bounds")
+        bounds = getattr(hmap, "map_metadata_", {}).get("bounds") or weights_extent(hmap)
+    if len(bounds) != 6:
+        raise InputError(f"bounds must be 6 numbers (xmin xmax ymin ymax zmin zmax), got "
+                         f"{len(bounds)}")
     lo, hi = export_extent(bounds, resolution)
     tree = _octomap().OcTree(float(resolution))
     C = voxel_centres(tuple(v for pair in zip(lo, hi, strict=True) for v in pair), resolution)

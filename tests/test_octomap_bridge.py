@@ -48,6 +48,27 @@ def test_exported_bt_reads_back_with_the_maps_occupied_and_free_space(tmp_path):
         tree.search(np.array([-0.4, 2.4, 2.4])).getOccupancy()
 
 
+def test_a_map_trained_only_through_partial_fit_exports(tmp_path):
+    """No stored bounds: the tree covers the nonzero weights' extent (plus the kernel's
+    width), through the API and through ``export`` on a plainly saved map; the wall
+    reads occupied and the space before it free, as in the map itself."""
+    X, y, _ = ray_samples(wall_scan(), np.eye(4), rng=np.random.default_rng(1))
+    hm = HilbertMap(SparseFeatures(radius=0.3))
+    for s in range(0, len(X), 2000):
+        hm.partial_fit(X[s : s + 2000], y[s : s + 2000])
+    info = export_bt(hm, tmp_path / "api.bt", 0.1)
+    assert info["occupied_cells"] > 0 and info["free_cells"] > 0
+    hm.save(tmp_path / "m.npz")
+    assert main(["export", str(tmp_path / "m.npz"), "--bt", str(tmp_path / "cli.bt"),
+                 "--resolution", "0.1"]) == 0
+    probe = np.array([[3.0, 0.0, 0.0], [1.0, 0.5, -0.5], [2.0, -1.0, 1.0]])
+    expect = (hm.occupancy(probe) > 0.5).tolist()
+    assert expect == [True, False, False]
+    for name in ("api.bt", "cli.bt"):
+        tree = read_bt(tmp_path / name)
+        assert [tree.isNodeOccupied(tree.search(p)) for p in probe] == expect
+
+
 def test_export_refuses_2d_maps(tmp_path):
     X = np.random.default_rng(0).uniform(-1, 1, (200, 2))
     hm = HilbertMap(SparseFeatures()).fit(X, (X[:, 0] > 0).astype(float), epochs=1)
