@@ -91,20 +91,6 @@ def export_extent(bounds: tuple[float, ...], resolution: float,
     return lo, hi
 
 
-def weights_extent(hmap) -> tuple[float, ...]:
-    """(min, max) per axis of the centres of a map's nonzero weights, widened by the
-    kernel's width (its support radius for the sparse lattice, ℓ for RBF kinds): where
-    the map can say anything."""
-    nonzero = np.flatnonzero(hmap.coef_[: hmap.features.n_features_])
-    if not len(nonzero) or not hasattr(hmap.features, "center_positions"):
-        raise InputError("the map has no nonzero weights to take its extent from; pass "
-                         "bounds")
-    pos = hmap.features.center_positions(nonzero)
-    pad = 1.0 / hmap.features._kernel_scale()
-    return tuple(float(v) for d in range(pos.shape[1])
-                 for v in (pos[:, d].min() - pad, pos[:, d].max() + pad))
-
-
 def export_bt(hmap, path: str | Path, resolution: float,
               bounds: tuple[float, ...] | None = None, unknown_band: float = 0.05,
               chunk: int = 1 << 20) -> dict:
@@ -113,12 +99,17 @@ def export_bt(hmap, path: str | Path, resolution: float,
     the extent of its nonzero weights widened by the kernel's width, so a map trained
     only through ``partial_fit`` exports too) whose log-odds is beyond ±``unknown_band``
     becomes an occupied (> 0) or free leaf. Returns counts and the file size."""
+    from .render import weights_extent
     from .render3d import voxel_centres
 
     if getattr(hmap.features, "dim_", None) != 3:
         raise InputError("only 3D maps can be written as OctoMap trees")
+    if bounds is None:  # the kernel's width (the sparse radius, ℓ for RBF kinds) as margin
+        bounds = (getattr(hmap, "map_metadata_", {}).get("bounds")
+                  or weights_extent(hmap, pad=1.0 / hmap.features._kernel_scale()))
     if bounds is None:
-        bounds = getattr(hmap, "map_metadata_", {}).get("bounds") or weights_extent(hmap)
+        raise InputError("the map has no nonzero weights to take its extent from; pass "
+                         "bounds")
     if len(bounds) != 6:
         raise InputError(f"bounds must be 6 numbers (xmin xmax ymin ymax zmin zmax), got "
                          f"{len(bounds)}")

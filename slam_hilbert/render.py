@@ -217,6 +217,19 @@ def check_picture_suffix(path: str | Path) -> str:
 PICTURE_FORMATS = ("png", "pdf", "svg", "jpg", "jpeg", "tif", "tiff", "webp", "eps", "ps")
 
 
+def weights_extent(hmap, pad: float = 0.0) -> tuple[float, ...] | None:
+    """(min, max) per axis of the centres of a map's nonzero weights, widened by ``pad``
+    metres: where the map can say anything. None when it has none (or no centres)."""
+    if not hasattr(hmap.features, "center_positions"):
+        return None
+    nonzero = np.flatnonzero(hmap.coef_[: hmap.features.n_features_])
+    if not len(nonzero):
+        return None
+    pos = hmap.features.center_positions(nonzero)
+    return tuple(float(v) for d in range(pos.shape[1])
+                 for v in (pos[:, d].min() - pad, pos[:, d].max() + pad))
+
+
 def saved_map_bounds(hmap, map_path: str | Path) -> tuple[float, ...]:
     """A saved map's bounds (stored, else the extent of its nonzero features): 4 numbers
     in 2D, 6 in 3D."""
@@ -224,11 +237,9 @@ def saved_map_bounds(hmap, map_path: str | Path) -> tuple[float, ...]:
 
     b = hmap.map_metadata_.get("bounds")
     if b is None:
-        pos = (hmap.features.center_positions(hmap.coef_.nonzero()[0])
-               if hasattr(hmap.features, "center_positions") else None)
-        if pos is None or not len(pos):
+        b = weights_extent(hmap)
+        if b is None:
             raise SlamHilbertError(f"{map_path}: cannot infer the map's extent")
-        b = tuple(v for d in range(pos.shape[1]) for v in (pos[:, d].min(), pos[:, d].max()))
     return tuple(float(v) for v in b)
 
 

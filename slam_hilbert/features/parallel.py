@@ -26,8 +26,9 @@ def thread_pool() -> ThreadPoolExecutor:
 def rows_on_cores(kernel: Callable[[int, int], tuple[np.ndarray, ...]], n_rows: int,
                   rows_per_thread: int) -> tuple[np.ndarray, ...]:
     """``kernel(a, b)`` → (indptr ``(b − a + 1,)``, arrays…) for rows a … b − 1, run on up
-    to ``CORES`` threads of at least ``rows_per_thread`` rows each, joined in row order.
-    ``indptr`` counts entries of the first array after it (its last entry: their total)."""
+    to ``CORES`` threads of at least ``rows_per_thread`` rows each, joined in row order:
+    each part's indptr is shifted by the totals (last entries) of the parts before it, the
+    other arrays are concatenated."""
     parts = min(CORES, n_rows // rows_per_thread)
     if parts <= 1:
         return kernel(0, n_rows)

@@ -104,7 +104,7 @@ class TiledNystroemFeatures(Features):
             for _ in range(dim - 1):  # row-major centre order: first axis slowest
                 self.projection_ = np.kron(self.projection_, self.axis_factor_)
         else:
-            self.projection_ = (evecs[:, keep] / np.sqrt(evals[keep])).T  # (r, m)
+            self.projection_ = np.ascontiguousarray((evecs[:, keep] / np.sqrt(evals[keep])).T)
         self.side_ = self.tile * self.spacing
         reach_m = self.reach * self.length_scale
         k = int(np.ceil(reach_m / self.side_))
@@ -142,8 +142,7 @@ class TiledNystroemFeatures(Features):
         keys, ids = self.tiles_.search_arrays()
         args = (self.side_, self.spacing, self.tile, self.gamma,
                 self.reach * self.length_scale, self._stencil3,
-                np.ascontiguousarray(self.projection_), self.axis_factor_, self._shift, keys,
-                ids, not allocate)
+                self.projection_, self.axis_factor_, self._shift, keys, ids, not allocate)
 
         def kernel(a: int, b: int) -> tuple[np.ndarray, ...]:
             return tiled_rows(X[a:b], covs[a:b] if len(covs) else covs, *args)

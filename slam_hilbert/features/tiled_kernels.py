@@ -54,7 +54,9 @@ def _axis_kernels(xa, oa, span, side, spacing, gamma, factor, scratch, out):
         ratio *= q
         out[u] = ev
     tile = factor.shape[0]
-    for t0 in range(0, n if tile else 0, max(tile, 1)):
+    if tile == 0:
+        return
+    for t0 in range(0, n, tile):
         for i in range(tile):
             v = 0.0
             for g in range(tile):
@@ -117,28 +119,27 @@ def _point_values(ak0, ak1, ak2, dim, offsets, n_tiles, span, tile, proj, factor
                   out, k):
     """Feature values of a point at each of its ``n_tiles`` tiles (``offsets`` from its own
     tile) into ``out[k:]``: products of the per-axis factors ``ak0``, ``ak1``, ``ak2``
-    (``_axis_kernels``; already whitened when ``factorised``), else P times them."""
+    (``_axis_kernels``; already whitened when ``factorised``, then written straight to
+    ``out``), else P times them (the products go to ``kvec`` first)."""
     r = proj.shape[0]
     for p in range(n_tiles):
         u0 = (offsets[p, 0] + span) * tile
         u1 = (offsets[p, 1] + span) * tile
         u2 = (offsets[p, 2] + span) * tile
-        c = 0
+        target = out if factorised else kvec
+        c = k if factorised else 0
         for g0 in range(tile):
             e0 = ak0[u0 + g0]
             for g1 in range(tile):
                 e01 = e0 * ak1[u1 + g1]
                 if dim == 2:
-                    kvec[c] = e01
+                    target[c] = e01
                     c += 1
                 else:
                     for g2 in range(tile):
-                        kvec[c] = e01 * ak2[u2 + g2]
+                        target[c] = e01 * ak2[u2 + g2]
                         c += 1
-        if factorised:
-            for c in range(kvec.shape[0]):
-                out[k + c] = kvec[c]
-        else:
+        if not factorised:
             _whiten(kvec, proj, out, k)
         k += r
 
