@@ -67,6 +67,18 @@ def _axis_kernels(xa, oa, span, side, spacing, gamma, factor, scratch, out):
 
 
 @jit
+def _point_and_tile(X, i, dim, side):
+    """Point i of ``X`` as three coordinates (a zero third in 2D) and its own tile's."""
+    x0 = X[i, 0]
+    x1 = X[i, 1]
+    x2 = X[i, 2] if dim == 3 else 0.0
+    o0 = np.int64(np.floor(x0 / side))
+    o1 = np.int64(np.floor(x1 / side))
+    o2 = np.int64(np.floor(x2 / side)) if dim == 3 else np.int64(0)
+    return x0, x1, x2, o0, o1, o2
+
+
+@jit
 def _reach_tiles(x0, x1, x2, o0, o1, o2, dim, side, reach, stencil3, shift, block_cache,
                  sorted_keys, sorted_ids, skip_unallocated, offsets, tiles, keys):
     """The tiles of the stencil around tile (o0, o1, o2) whose box lies within ``reach``
@@ -355,12 +367,7 @@ def tiled_rows(X, covs, side, spacing, tile, gamma, reach_m, stencil3, proj, axi
     indptr[0] = 0
     p = 0
     for i in range(n):
-        x0 = X[i, 0]
-        x1 = X[i, 1]
-        x2 = X[i, 2] if dim == 3 else 0.0
-        o0 = np.int64(np.floor(x0 / side))
-        o1 = np.int64(np.floor(x1 / side))
-        o2 = np.int64(np.floor(x2 / side)) if dim == 3 else np.int64(0)
+        x0, x1, x2, o0, o1, o2 = _point_and_tile(X, i, dim, side)
         if gaussian:
             # the mean map of N(μ, Σ) is an RBF of variance ℓ² + σ² along each principal
             # axis, so the reach (``reach_m`` = reach × ℓ) grows to reach × √(ℓ² + λ_max)
@@ -413,12 +420,7 @@ def tiled_log_odds(X, centre_w, side, spacing, tile, gamma, reach_m, stencil3, s
     scratch = np.empty(0)
     block_cache = np.full((2, 8), -1, np.int64)
     for i in range(n):
-        x0 = X[i, 0]
-        x1 = X[i, 1]
-        x2 = X[i, 2] if dim == 3 else 0.0
-        o0 = np.int64(np.floor(x0 / side))
-        o1 = np.int64(np.floor(x1 / side))
-        o2 = np.int64(np.floor(x2 / side)) if dim == 3 else np.int64(0)
+        x0, x1, x2, o0, o1, o2 = _point_and_tile(X, i, dim, side)
         _axis_kernels(x0, o0, span, side, spacing, gamma, no_factor, scratch, ak0)
         _axis_kernels(x1, o1, span, side, spacing, gamma, no_factor, scratch, ak1)
         if dim == 3:
