@@ -8,7 +8,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from slam_hilbert.evaluation import grid_auc, hilbert_auc, intel_quick_auc, simulated_split
+from slam_hilbert.evaluation.protocols import (
+    grid_auc,
+    hilbert_auc,
+    intel_quick_auc,
+    simulated_split,
+)
 
 TESTS = Path(__file__).resolve().parent.parent / "tests"
 

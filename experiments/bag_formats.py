@@ -18,12 +18,11 @@ from bench_io import throughput
 from common import require, save_result, table
 
 from slam_hilbert.config import RunConfig
-from slam_hilbert.io.bags import mcap_to_bag
+from slam_hilbert.evaluation.metrics import relations_error
 from slam_hilbert.io.carmen import read_relations
-from slam_hilbert.io.convert import carmen_to_mcap
+from slam_hilbert.io.convert import carmen_to_mcap, mcap_to_bag
 from slam_hilbert.io.tum import read_tum
-from slam_hilbert.metrics import relations_error
-from slam_hilbert.pipeline import run_replay
+from slam_hilbert.pipeline.run import run_replay
 
 
 def main() -> None:

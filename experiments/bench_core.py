@@ -23,8 +23,8 @@ import numpy as np
 from common import grid_counts, make_features, require, save_result, table, train_online
 
 from slam_hilbert import HilbertMap
-from slam_hilbert.cloud import ray_samples
-from slam_hilbert.evaluation import Split, load_carmen_posed, paper_split
+from slam_hilbert.evaluation.protocols import Split, load_carmen_posed, paper_split
+from slam_hilbert.sensors.cloud import ray_samples
 
 
 def main() -> None:

@@ -17,11 +17,10 @@ from pathlib import Path
 
 from common import save_result
 
-from slam_hilbert.evaluation import data_root
+from slam_hilbert.evaluation.protocols import data_root
 from slam_hilbert.io import ReadStats, index_log, read_log
-from slam_hilbert.io.bags import mcap_to_bag
-from slam_hilbert.io.convert import carmen_to_mcap
-from slam_hilbert.sim import SimConfig, simulate
+from slam_hilbert.io.convert import carmen_to_mcap, mcap_to_bag
+from slam_hilbert.sim.world2d import SimConfig, simulate
 
 
 def throughput(path: Path) -> dict:

@@ -22,7 +22,7 @@ from common import save_result
 CASE = r"""
 import json, sys, tempfile
 import numpy as np
-from slam_hilbert.render import Raster, save_png
+from slam_hilbert.viz.render2d import Raster, save_png
 side = int(float(sys.argv[2]) ** 0.5)
 prob = np.random.default_rng(0).random((side, side))
 raster = Raster(prob, np.zeros(2), 0.05)

@@ -30,11 +30,11 @@ from pathlib import Path
 from common import require, save_result
 
 from slam_hilbert.config import RunConfig, to_toml
+from slam_hilbert.evaluation.metrics import relations_error
 from slam_hilbert.io.carmen import read_relations
 from slam_hilbert.io.convert import carmen_to_mcap
 from slam_hilbert.io.tum import read_tum
-from slam_hilbert.metrics import relations_error
-from slam_hilbert.pipeline import run_replay
+from slam_hilbert.pipeline.run import run_replay
 from slam_hilbert.slam.system import SlamSystem
 from slam_hilbert.telemetry import MAP_THREAD
 

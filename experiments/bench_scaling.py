@@ -23,7 +23,7 @@ from bench_replay import replay_process
 from common import result_paths, save_result
 
 from slam_hilbert.config import RunConfig, load_config, to_toml
-from slam_hilbert.sim import SimConfig, simulate
+from slam_hilbert.sim.world2d import SimConfig, simulate
 
 
 def log_for(world: str, duration: float, seed: int, cache: Path) -> Path:

@@ -6,7 +6,7 @@ committed figures.
 
 Real logs (``$SLAM_HILBERT_DATA``: Intel, Freiburg 079) are converted to MCAP once and
 replayed with the default configuration; their relations error (Kümmerle et al. 2009)
-is printed. Stress logs (``slam_hilbert.stress_logs``: biased odometry on a 300 m ring,
+is printed. Stress logs (``slam_hilbert.sim.stress_logs``: biased odometry on a 300 m ring,
 a late return, sensors of 180–1,080 beams and 30–80 m, a hall where scans see little)
 are simulated from their seeds and scored against their truth: ATE, AUC against the true
 world, loop closures and false closures (measured relative pose off the ground truth by
@@ -30,13 +30,13 @@ from pathlib import Path
 from common import require, save_result
 
 from slam_hilbert.config import RunConfig, load_config
-from slam_hilbert.evaluation import false_closures
+from slam_hilbert.evaluation.metrics import relations_error
+from slam_hilbert.evaluation.protocols import false_closures
 from slam_hilbert.io.carmen import read_relations
 from slam_hilbert.io.convert import carmen_to_mcap
 from slam_hilbert.io.tum import read_tum
-from slam_hilbert.metrics import relations_error
-from slam_hilbert.pipeline import run_replay
-from slam_hilbert.stress_logs import STRESS_LOGS, stress_log
+from slam_hilbert.pipeline.run import run_replay
+from slam_hilbert.sim.stress_logs import STRESS_LOGS, stress_log
 
 REAL = {"intel": ("intel/intel.clf.bz2", "intel/intel.relations"),
         "fr079": ("fr079/fr079.clf.bz2", "fr079/fr079.relations")}

@@ -24,7 +24,7 @@ CHILD = r"""
 import json, sys, time
 t0 = time.perf_counter()
 from numba.core import event
-from slam_hilbert.cli import main
+from slam_hilbert.cli.main import main
 compiled, open_ = [], []
 class Compiles(event.Listener):
     def on_start(self, ev):  # compilations nest (a kernel compiles the kernels it calls)

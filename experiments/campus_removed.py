@@ -28,8 +28,8 @@ from common import (
 )
 
 from slam_hilbert import HilbertMap, SparseFeatures, TiledNystroemFeatures
-from slam_hilbert.evaluation import load_carmen_posed, paper_split
-from slam_hilbert.render import rasterize
+from slam_hilbert.evaluation.protocols import load_carmen_posed, paper_split
+from slam_hilbert.viz.render2d import rasterize
 
 # (label, features, HilbertMap keywords); "old" and "new" are drawn side by side
 HILBERT_MAPS = (

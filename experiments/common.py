@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from slam_hilbert import HilbertMap, OccupancyGrid, features
-from slam_hilbert.evaluation import Split, data_root
-from slam_hilbert.geometry import transform_points
-from slam_hilbert.metrics import roc_auc
+from slam_hilbert.evaluation.metrics import roc_auc
+from slam_hilbert.evaluation.protocols import Split, data_root
+from slam_hilbert.geometry.se2 import transform_points
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -114,7 +114,7 @@ def save_result(name: str, payload: dict) -> Path:
 
 def table(rows: list[dict], cols: list[str]) -> str:
     """An aligned Markdown table of ``rows`` restricted to ``cols`` (the batch summary's)."""
-    from slam_hilbert.batch import markdown_table
+    from slam_hilbert.pipeline.batch import markdown_table
 
     return markdown_table(rows, cols)
 

@@ -22,7 +22,7 @@ import numpy as np
 from common import figure, grid_counts, require, result_paths, save_result, table, timed_auc
 
 from slam_hilbert import HilbertMap, SparseFeatures
-from slam_hilbert.evaluation import load_carmen_posed, paper_split
+from slam_hilbert.evaluation.protocols import load_carmen_posed, paper_split
 
 FRACTIONS = tuple(np.round(np.arange(0.1, 1.01, 0.1), 2))
 RESOLUTIONS = (0.05, 0.1, 0.15, 0.2, 0.3, 0.5)

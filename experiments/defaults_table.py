@@ -22,8 +22,8 @@ import numpy as np
 from common import grid_counts, require, save_result, table
 
 from slam_hilbert import HilbertMap, SparseFeatures, TiledNystroemFeatures
-from slam_hilbert.evaluation import load_carmen_posed, paper_split, simulated_split
-from slam_hilbert.metrics import roc_auc
+from slam_hilbert.evaluation.metrics import roc_auc
+from slam_hilbert.evaluation.protocols import load_carmen_posed, paper_split, simulated_split
 
 
 def one_pass_auc(make, train, Xt, yt, covariances=None) -> float:

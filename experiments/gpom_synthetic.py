@@ -27,8 +27,8 @@ from common import (
 )
 
 from slam_hilbert import HilbertMap, OccupancyGrid
-from slam_hilbert.evaluation import simulated_split
-from slam_hilbert.metrics import roc_auc
+from slam_hilbert.evaluation.metrics import roc_auc
+from slam_hilbert.evaluation.protocols import simulated_split
 
 PAPER = {"gpom": (1.00, 38.0), "sparse": (1.00, 3.2), "fourier": (0.98, 1.2),
          "nystroem": (0.98, 6.9)}

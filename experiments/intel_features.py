@@ -25,7 +25,7 @@ from common import (
 )
 
 from slam_hilbert import HilbertMap
-from slam_hilbert.evaluation import Split, load_carmen_posed, paper_split
+from slam_hilbert.evaluation.protocols import Split, load_carmen_posed, paper_split
 
 
 def run(split: Split, kinds: list[str]) -> list[dict]:

@@ -21,11 +21,11 @@ from common import add_pool_args, figure, result_paths, run_pool, save_result, t
 
 from slam_hilbert import HilbertMap, NystroemFeatures, OccupancyGrid
 from slam_hilbert.demo import demo_log
-from slam_hilbert.evaluation import ground_truth_samples, world_test_points
+from slam_hilbert.evaluation.metrics import roc_auc
+from slam_hilbert.evaluation.protocols import ground_truth_samples, world_test_points
 from slam_hilbert.io import index_log, read_log, read_world
-from slam_hilbert.metrics import roc_auc
-from slam_hilbert.scan import SamplingConfig
-from slam_hilbert.sim import World
+from slam_hilbert.sensors.scan import SamplingConfig
+from slam_hilbert.sim.world2d import World
 
 DEMO = demo_log()
 

@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 from common import require, save_result, table
 
+from slam_hilbert.evaluation.metrics import odometry_offset_errors
 from slam_hilbert.io import index_log, read_log
 from slam_hilbert.io.carmen import read_relations
 from slam_hilbert.io.convert import carmen_to_mcap
-from slam_hilbert.metrics import odometry_offset_errors
 from slam_hilbert.slam.odom_lag import estimate_odom_time_offset
 
 LOGS = {"intel": ("intel/intel.clf.bz2", "intel/intel.relations"),

@@ -23,10 +23,10 @@ import gtsam
 import numpy as np
 from common import figure
 
-from slam_hilbert.geometry import between
+from slam_hilbert.evaluation.metrics import relations_error
+from slam_hilbert.geometry.se2 import between
 from slam_hilbert.io.carmen import read_relations
 from slam_hilbert.io.tum import read_tum
-from slam_hilbert.metrics import relations_error
 
 
 def fit_reference(times: np.ndarray, poses: np.ndarray, relations: np.ndarray,

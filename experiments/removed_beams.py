@@ -33,8 +33,8 @@ from common import (
 )
 
 from slam_hilbert import HilbertMap
-from slam_hilbert.evaluation import load_carmen_posed, paper_split
-from slam_hilbert.render import rasterize
+from slam_hilbert.evaluation.protocols import load_carmen_posed, paper_split
+from slam_hilbert.viz.render2d import rasterize
 
 LEVELS = (0.0, 0.1, 0.3, 0.5, 0.7, 0.9)
 QUICK_LEVELS = (0.0, 0.5, 0.9)

@@ -29,8 +29,8 @@ from common import (
 )
 
 from slam_hilbert import HilbertMap
-from slam_hilbert.evaluation import load_carmen_posed, paper_split
-from slam_hilbert.metrics import roc_auc
+from slam_hilbert.evaluation.metrics import roc_auc
+from slam_hilbert.evaluation.protocols import load_carmen_posed, paper_split
 
 ALPHAS = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1)
 L1_RATIOS = (0.0, 0.15, 0.3, 0.5, 0.7, 0.9, 1.0)

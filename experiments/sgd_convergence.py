@@ -29,9 +29,9 @@ from common import (
 )
 
 from slam_hilbert import HilbertMap
-from slam_hilbert.evaluation import load_carmen_posed, paper_split
-from slam_hilbert.metrics import roc_auc
-from slam_hilbert.sgd import logistic_objective
+from slam_hilbert.evaluation.metrics import roc_auc
+from slam_hilbert.evaluation.protocols import load_carmen_posed, paper_split
+from slam_hilbert.maps.sgd import logistic_objective
 
 ITERATIONS = 80
 PAPER_S = {("nystroem", "full"): 21.0, ("sparse", "full"): 1.0,

@@ -24,14 +24,14 @@ import numpy as np
 from common import figure, require, result_paths, save_result, table
 
 from slam_hilbert.config import RunConfig
+from slam_hilbert.evaluation.metrics import roc_auc
 from slam_hilbert.features import CONFIGURABLE_KINDS
-from slam_hilbert.geometry import compose, transform_points
+from slam_hilbert.geometry.se2 import compose, transform_points
 from slam_hilbert.io import read_log
 from slam_hilbert.io.convert import carmen_to_mcap
-from slam_hilbert.mapping import make_map
-from slam_hilbert.metrics import roc_auc
+from slam_hilbert.maps.mapping import make_map
+from slam_hilbert.sensors.uncertainty import sample_covariances
 from slam_hilbert.slam.system import SlamSystem
-from slam_hilbert.uncertainty import sample_covariances
 
 PAPER = {"before": 0.54, "1 pass": 0.86, "2 passes": 0.89, "3 passes": 0.90,
          "5 passes": 0.91, "only after, 5 passes": 0.93}

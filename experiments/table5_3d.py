@@ -30,11 +30,11 @@ import numpy as np
 from common import figure, require, result_paths, save_result, table
 
 from slam_hilbert import HilbertMap
-from slam_hilbert.cloud import ray_samples
 from slam_hilbert.config import RunConfig
+from slam_hilbert.evaluation.metrics import roc_auc
 from slam_hilbert.features import make_features
-from slam_hilbert.metrics import roc_auc
-from slam_hilbert.octomap_bridge import OctoMapBaseline, export_bt, have_octomap
+from slam_hilbert.sensors.cloud import ray_samples
+from slam_hilbert.viz.octomap_export import OctoMapBaseline, export_bt, have_octomap
 
 RESOLUTIONS = (0.05, 0.1, 0.2, 0.3)
 BATCH = 2000
@@ -163,9 +163,9 @@ def scan_table(quick: bool, tmp: Path) -> tuple[list[dict], dict]:
 
 def sim_table(quick: bool, tmp: Path) -> list[dict]:
     from slam_hilbert.io.cloud_log import WORLD3D_ATTACHMENT, index_cloud_log, read_clouds
-    from slam_hilbert.pipeline import run_replay
-    from slam_hilbert.pipeline3d import sampling_of, world_test_points
-    from slam_hilbert.sim3d import LidarSimConfig, World3D, simulate_3d
+    from slam_hilbert.pipeline.clouds import sampling_of, world_test_points
+    from slam_hilbert.pipeline.run import run_replay
+    from slam_hilbert.sim.world3d import LidarSimConfig, World3D, simulate_3d
 
     log_path = tmp / "warehouse.mcap"
     simulate_3d(log_path, LidarSimConfig(duration=30.0 if quick else 60.0))

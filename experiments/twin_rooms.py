@@ -19,9 +19,9 @@ import numpy as np
 from common import add_pool_args, result_paths, run_pool, save_result, table
 
 from slam_hilbert.config import RunConfig
-from slam_hilbert.evaluation import false_closures
-from slam_hilbert.pipeline import run_replay
-from slam_hilbert.sim import SimConfig, simulate
+from slam_hilbert.evaluation.protocols import false_closures
+from slam_hilbert.pipeline.run import run_replay
+from slam_hilbert.sim.world2d import SimConfig, simulate
 
 
 def job(world: str, seed: int, duration: float) -> dict:

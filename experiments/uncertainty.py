@@ -37,15 +37,22 @@ from common import add_pool_args, figure, result_paths, run_pool, save_result, t
 from scipy import stats
 
 from slam_hilbert import HilbertMap, SparseFeatures, TiledNystroemFeatures
-from slam_hilbert.evaluation import data_root, load_carmen_posed, paper_split
-from slam_hilbert.geometry import between, compose, inverse, transform_points
-from slam_hilbert.mapping import wide_inputs
-from slam_hilbert.metrics import roc_auc
-from slam_hilbert.render import rasterize
-from slam_hilbert.scan import BeamSamples, LaserScan, SamplingConfig, sample_beams
-from slam_hilbert.sim import SimConfig, World, campus_world, laser_ranges, office_world, route_poses
-from slam_hilbert.sim import _box as box
-from slam_hilbert.uncertainty import sample_covariances, sensor_covariances
+from slam_hilbert.evaluation.metrics import roc_auc
+from slam_hilbert.evaluation.protocols import data_root, load_carmen_posed, paper_split
+from slam_hilbert.geometry.se2 import between, compose, inverse, transform_points
+from slam_hilbert.maps.mapping import wide_inputs
+from slam_hilbert.sensors.scan import BeamSamples, LaserScan, SamplingConfig, sample_beams
+from slam_hilbert.sensors.uncertainty import sample_covariances, sensor_covariances
+from slam_hilbert.sim.world2d import (
+    SimConfig,
+    World,
+    campus_world,
+    laser_ranges,
+    office_world,
+    route_poses,
+)
+from slam_hilbert.sim.world2d import _box as box
+from slam_hilbert.viz.render2d import rasterize
 
 REGIMES = ("drift", "noisy", "noisy_0.4", "noisy_0.4_sparse", "thin", "outdoor")
 KINDS = {"nystroem_tiled": lambda: TiledNystroemFeatures(), "sparse": lambda: SparseFeatures()}

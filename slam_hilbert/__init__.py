@@ -18,9 +18,10 @@ _EXPORTS = {
     "FourierFeatures": "features", "NystroemFeatures": "features",
     "SparseCentresFeatures": "features", "SparseFeatures": "features",
     "TiledNystroemFeatures": "features",
-    "OccupancyGrid": "grid_map", "HilbertMap": "hilbert_map", "load_map": "hilbert_map",
-    "mean_nll": "metrics", "roc_auc": "metrics",
-    "LaserScan": "scan", "SamplingConfig": "scan", "sample_beams": "scan",
+    "OccupancyGrid": "maps.grid_map",
+    "HilbertMap": "maps.hilbert_map", "load_map": "maps.hilbert_map",
+    "mean_nll": "evaluation.metrics", "roc_auc": "evaluation.metrics",
+    "LaserScan": "sensors.scan", "SamplingConfig": "sensors.scan", "sample_beams": "sensors.scan",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from slam_hilbert.evaluation import data_root
+from slam_hilbert.evaluation.protocols import data_root
 
 
 @pytest.fixture(scope="session")

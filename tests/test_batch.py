@@ -7,8 +7,8 @@ import csv
 
 import pytest
 
-from slam_hilbert.cli import main
-from slam_hilbert.sim import SimConfig, simulate
+from slam_hilbert.cli.main import main
+from slam_hilbert.sim.world2d import SimConfig, simulate
 
 
 @pytest.mark.slow
@@ -145,8 +145,8 @@ def test_batch_reports_a_truncated_log_and_survives_ctrl_c(tmp_path):
 
 def test_batch_says_where_it_runs_and_how_far_each_log_is(tmp_path):
     pytest.importorskip("distributed")
-    from slam_hilbert.batch import run_batch
     from slam_hilbert.config import RunConfig
+    from slam_hilbert.pipeline.batch import run_batch
 
     log = tmp_path / "a.mcap"
     simulate(log, SimConfig(seed=3, duration=60.0))

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from slam_hilbert import load_map
-from slam_hilbert.cli import main
+from slam_hilbert.cli.main import main
 from slam_hilbert.demo import demo_log
 from slam_hilbert.io.tum import read_tum
 
@@ -134,7 +134,7 @@ def demo_run(tmp_path_factory):
 
 def test_version_and_every_option_is_described(capsys):
     from slam_hilbert import __version__
-    from slam_hilbert.cli import build_parser
+    from slam_hilbert.cli.parser import build_parser
 
     with pytest.raises(SystemExit) as stop:
         main(["--version"])
@@ -179,7 +179,7 @@ def test_export_pgm_reads_back_in_map_server_terms(demo_run, tmp_path):
     assert np.abs(p_file.ravel() - p_map).max() <= 1.0 / 255 + 1e-9
     # in map_server's terms, against the simulator's walls
     from slam_hilbert.io import index_log, read_world
-    from slam_hilbert.sim import World
+    from slam_hilbert.sim.world2d import World
 
     world = World.from_json(read_world(index_log(demo_log())))
     d = world.distance(X)
@@ -240,7 +240,7 @@ def test_first_hour_mistakes_are_one_line_errors(demo_run, tmp_path, capsys):
 def test_a_3d_map_renders_as_slices_and_exports_as_bt(tmp_path, capsys):
     from PIL import Image
 
-    from slam_hilbert.sim3d import LidarSimConfig, simulate_3d
+    from slam_hilbert.sim.world3d import LidarSimConfig, simulate_3d
 
     log = tmp_path / "w.mcap"
     simulate_3d(log, LidarSimConfig(duration=4.0, azimuths=90))

@@ -13,10 +13,9 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from slam_hilbert.cli import main
-from slam_hilbert.cloud import CloudSamplingConfig, ray_samples, voxel_downsample
+from slam_hilbert.cli.main import main
 from slam_hilbert.errors import LogFormatError
-from slam_hilbert.geometry3d import (
+from slam_hilbert.geometry.se3 import (
     apply,
     euler_to_quaternion,
     interpolate_transform,
@@ -25,12 +24,13 @@ from slam_hilbert.geometry3d import (
     matrix_to_quaternion,
     quaternion_to_matrix,
 )
-from slam_hilbert.hilbert_map import load_map
 from slam_hilbert.io.cloud_files import read_ply, read_point_file, write_ply
 from slam_hilbert.io.cloud_log import TransformTree, index_cloud_log, read_clouds
 from slam_hilbert.io.mcap_writer import LogWriter
 from slam_hilbert.io.tum import read_tum
-from slam_hilbert.sim3d import LidarSimConfig, simulate_3d, warehouse_world
+from slam_hilbert.maps.hilbert_map import load_map
+from slam_hilbert.sensors.cloud import CloudSamplingConfig, ray_samples, voxel_downsample
+from slam_hilbert.sim.world3d import LidarSimConfig, simulate_3d, warehouse_world
 
 TILTED = LidarSimConfig(duration=12.0, mount_xyz=(0.3, 0.1, 0.8),
                         mount_rpy=(np.radians(6.0), np.radians(20.0), np.radians(30.0)),
@@ -284,7 +284,7 @@ def test_min_range_drops_the_robots_own_body_and_dense_clouds_are_thinned(tmp_pa
     """``[input] min_range`` drops returns from the robot's body (a ring at 0.3 m); a
     cloud whose rays would give more samples than the budget is thinned, counted, and
     the replay stays within it."""
-    import slam_hilbert.pipeline3d as p3
+    import slam_hilbert.pipeline.clouds as p3
 
     rng = np.random.default_rng(3)
     world = rng.uniform(-6, 6, (100_000, 3))

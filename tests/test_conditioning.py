@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slam_hilbert.conditioning import resign_reversing
 from slam_hilbert.io import ReadStats, index_log, read_log
 from slam_hilbert.io.carmen import read_relations
+from slam_hilbert.io.conditioning import resign_reversing
 from slam_hilbert.io.convert import carmen_to_mcap
 
 
@@ -62,7 +62,7 @@ def test_carmen_velocities_reach_the_repair(tmp_path):
 def test_fr079_reversing_repair_against_the_relations(shared_data, tmp_path):
     """FR079's odometry advances while the robot backs up: with the repair, no relation
     shorter than 3 s is off by more than 0.3 m under odometry alone (30 are without)."""
-    from slam_hilbert.geometry import between, interpolate_poses
+    from slam_hilbert.geometry.se2 import between, interpolate_poses
 
     out = tmp_path / "fr.mcap"
     carmen_to_mcap(shared_data / "fr079" / "fr079.clf.bz2", out)

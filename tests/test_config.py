@@ -8,10 +8,10 @@ import tomllib
 
 import pytest
 
-from slam_hilbert.cli import main
+from slam_hilbert.cli.main import main
 from slam_hilbert.config import RunConfig, config_from_dict, load_config, to_toml
 from slam_hilbert.errors import ConfigError
-from slam_hilbert.mapping import make_map
+from slam_hilbert.maps.mapping import make_map
 
 BAD_VALUES = [
     ("graph", "robust", '"nonsense"', "cauchy, huber"),
@@ -119,7 +119,7 @@ def test_files_of_the_previous_layout_still_read(tmp_path, caplog):
 
 def test_configs_built_in_python_are_checked_when_a_run_starts(tmp_path):
     from slam_hilbert.demo import demo_log
-    from slam_hilbert.pipeline import run_replay
+    from slam_hilbert.pipeline.run import run_replay
 
     cfg = RunConfig()
     cfg.frontend.local_window = 0

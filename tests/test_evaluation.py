@@ -11,7 +11,7 @@ from slam_hilbert import LaserScan
 def test_removed_beams_split_keeps_test_beams_out_of_training_scans():
     """With beams held out, the training scans a ray-casting baseline sees carry only the
     kept beams: no test return lies on any of their beams."""
-    from slam_hilbert.evaluation import PosedScan, paper_split
+    from slam_hilbert.evaluation.protocols import PosedScan, paper_split
 
     n = 90
     scans = [PosedScan(LaserScan(float(i), 2.0 + 0.01 * np.arange(n) + i, -1.0, 2.0 / n,
@@ -33,7 +33,7 @@ def test_a_blank_map_is_flagged_by_its_own_training_samples():
     from worlds import disc_world
 
     from slam_hilbert import HilbertMap
-    from slam_hilbert.evaluation import fit_warning
+    from slam_hilbert.evaluation.protocols import fit_warning
 
     X, y = disc_world(4000, 0)
     auc, warning = fit_warning(lambda P: np.full(len(P), 0.5), X, y)
@@ -49,10 +49,10 @@ def test_world_auc_in_chunks_equals_all_at_once_and_scores_the_true_world(monkey
     own occupancy scores 1, a map that knows nothing 0.5."""
     from itertools import islice
 
-    from slam_hilbert import evaluation
     from slam_hilbert.demo import demo_log
+    from slam_hilbert.evaluation import protocols as evaluation
     from slam_hilbert.io import index_log, read_log, read_world
-    from slam_hilbert.sim import World
+    from slam_hilbert.sim.world2d import World
 
     idx = index_log(demo_log())
     world = World.from_json(read_world(idx))

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from worlds import copy_log
 
 from slam_hilbert import HilbertMap, SparseFeatures, load_map
-from slam_hilbert.cli import main
+from slam_hilbert.cli.main import main
 from slam_hilbert.config import RunConfig, config_from_dict, to_toml
 from slam_hilbert.errors import ConfigError, LogFormatError, SlamHilbertError
 from slam_hilbert.io.carmen import read_carmen
@@ -28,7 +28,7 @@ from slam_hilbert.io.ros2_msgs import (
     encode_odometry,
     encode_tf,
 )
-from slam_hilbert.sim import SimConfig, simulate
+from slam_hilbert.sim.world2d import SimConfig, simulate
 
 FAST = settings(max_examples=200, deadline=None, derandomize=True)
 SLOW = settings(max_examples=12, deadline=None, derandomize=True,
@@ -233,7 +233,7 @@ def test_any_transform_tree_answers_lookups_without_looping(edges, t):
     """Random edges among five frames (cycles, two parents, self edges, NaN): adding
     either works or is a named error; every lookup returns None or a rigid transform whose
     inverse is the reverse lookup; ``root`` returns or names the cycle. Never loops."""
-    from slam_hilbert.geometry3d import euler_to_quaternion
+    from slam_hilbert.geometry.se3 import euler_to_quaternion
     from slam_hilbert.io.cloud_log import TransformTree
 
     tree = TransformTree()

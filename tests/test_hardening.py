@@ -18,14 +18,15 @@ import pytest
 from worlds import copy_log, write_small_log
 
 from slam_hilbert import load_map
-from slam_hilbert.cli import main
+from slam_hilbert.cli.main import main
 from slam_hilbert.config import RunConfig
 from slam_hilbert.demo import demo_log
 from slam_hilbert.errors import LogFormatError
 from slam_hilbert.io import ReadStats, index_log, read_log
 from slam_hilbert.io.carmen import read_carmen
-from slam_hilbert.pipeline import ReplayFailed, run_replay
-from slam_hilbert.sim import SimConfig, simulate
+from slam_hilbert.pipeline.replay import ReplayFailed
+from slam_hilbert.pipeline.run import run_replay
+from slam_hilbert.sim.world2d import SimConfig, simulate
 from slam_hilbert.slam.system import SlamSystem
 
 
@@ -247,7 +248,7 @@ def test_a_failed_convert_keeps_the_good_file(tmp_path, capsys):
 
 
 def test_evaluate_never_writes_nan(tmp_path, small_log, capsys):
-    from slam_hilbert.io.run_outputs import write_json
+    from slam_hilbert.io.files import write_json
 
     out = tmp_path / "run"
     run_replay(small_log, out, RunConfig())
@@ -282,7 +283,7 @@ def test_render_resolution_is_the_pixel_size(tmp_path, small_log, capsys):
 
 
 def test_render_with_position_uncertainty_blurs_the_map(tmp_path, small_log, capsys):
-    from slam_hilbert.render import render_map_file
+    from slam_hilbert.viz.render2d import render_map_file
 
     out = tmp_path / "run"
     run_replay(small_log, out, RunConfig())
@@ -308,7 +309,7 @@ def test_a_map_too_large_for_the_render_resolution_is_drawn_coarser(tmp_path, sm
     The limits are lowered here so that the small log exceeds them quickly."""
     from PIL import Image
 
-    from slam_hilbert import render
+    from slam_hilbert.viz import render2d as render
 
     monkeypatch.setattr(render, "MAX_IMAGE_SIDE", 1500)
     monkeypatch.setattr(render, "MAX_IMAGE_CELLS", 1_000_000)
@@ -381,7 +382,7 @@ def test_a_replay_with_tiled_nystroem_features_maps_saves_and_renders(tmp_path, 
     adaptation under ``distribution = "auto"``), the map scored against the simulator's
     world, saved, reloaded bit for bit, and rendered, also without stored bounds."""
     from slam_hilbert.features import TiledNystroemFeatures
-    from slam_hilbert.render import render_map_file
+    from slam_hilbert.viz.render2d import render_map_file
 
     cfg = RunConfig()
     cfg.features.kind = "nystroem_tiled"
@@ -402,7 +403,7 @@ def test_the_blurred_render_is_the_exact_predictive_occupancy(tmp_path, small_lo
     """The filtered log-odds raster equals the expectation E[f(x + u)] of each pixel —
     a 20,000-sample Monte Carlo average — within 0.01 (the per-point quadrature is off by
     ~0.013 there), and a wide σ renders in seconds, not minutes."""
-    from slam_hilbert.render import blurred_raster, saved_map_bounds
+    from slam_hilbert.viz.render2d import blurred_raster, saved_map_bounds
 
     out = tmp_path / "run"
     run_replay(small_log, out, RunConfig())

@@ -17,7 +17,7 @@ from slam_hilbert import (
     load_map,
     roc_auc,
 )
-from slam_hilbert.sgd import sgd_csr_pass
+from slam_hilbert.maps.sgd import sgd_csr_pass
 
 MAKERS = {
     "sparse": lambda: SparseFeatures(radius=1.0),

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from slam_hilbert.config import RunConfig
-from slam_hilbert.geometry import interpolate_poses
+from slam_hilbert.geometry.se2 import interpolate_poses
 from slam_hilbert.io import index_log
 from slam_hilbert.io.tum import write_tum
-from slam_hilbert.pipeline import run_replay
-from slam_hilbert.sim import SimConfig, simulate
+from slam_hilbert.pipeline.run import run_replay
+from slam_hilbert.sim.world2d import SimConfig, simulate
 
 
 def test_evo_reads_the_trajectories_and_agrees_on_the_ate(tmp_path):

@@ -15,8 +15,8 @@ from slam_hilbert import (
     TiledNystroemFeatures,
     load_map,
 )
-from slam_hilbert.hilbert_map import default_alpha
-from slam_hilbert.metrics import roc_auc
+from slam_hilbert.evaluation.metrics import roc_auc
+from slam_hilbert.maps.hilbert_map import default_alpha
 
 MAKERS = {
     "sparse": lambda: SparseFeatures(radius=0.8, spacing=0.4),

@@ -9,12 +9,12 @@ import pytest
 
 from slam_hilbert.config import RunConfig
 from slam_hilbert.demo import demo_log
-from slam_hilbert.evaluation import world_auc
-from slam_hilbert.geometry import compose, transform_points
+from slam_hilbert.evaluation.protocols import world_auc
+from slam_hilbert.geometry.se2 import compose, transform_points
 from slam_hilbert.io import index_log, read_log, read_world
-from slam_hilbert.mapping import make_map, wide_inputs
-from slam_hilbert.pipeline import run_replay
-from slam_hilbert.sim import World
+from slam_hilbert.maps.mapping import make_map, wide_inputs
+from slam_hilbert.pipeline.run import run_replay
+from slam_hilbert.sim.world2d import World
 from slam_hilbert.slam.system import SlamSystem
 
 DEMO = demo_log()
@@ -80,9 +80,9 @@ def test_adaptation_budget_presents_the_most_moved_keyframes_first():
     rotation × mean range) first, the rest deferred (and counted) to the next pass."""
     from collections import Counter
 
-    from slam_hilbert.mapping import MapUpdater
-    from slam_hilbert.scan import BeamSamples
-    from slam_hilbert.slam.keyframes import Keyframe
+    from slam_hilbert.maps.mapping import MapUpdater
+    from slam_hilbert.sensors.keyframes import Keyframe
+    from slam_hilbert.sensors.scan import BeamSamples
     from slam_hilbert.telemetry import StageTimer
 
     cfg = RunConfig()
@@ -123,7 +123,7 @@ def test_auto_distribution_uses_gaussian_inputs_only_with_closed_form_features(
     """``[adaptation] distribution = "auto"`` (the default) presents Gaussian inputs where
     the features have closed-form expected features (they paid there, at ≤ 2× the cost,
     experiments/uncertainty.py) and points for the sparse lattice (they never paid)."""
-    from slam_hilbert.hilbert_map import HilbertMap
+    from slam_hilbert.maps.hilbert_map import HilbertMap
 
     cfg = RunConfig()
     cfg.features.kind = kind

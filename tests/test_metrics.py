@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from slam_hilbert import InputError, roc_auc
-from slam_hilbert.evaluation import ate_rms
-from slam_hilbert.geometry import compose
-from slam_hilbert.metrics import relations_error
+from slam_hilbert.evaluation.metrics import relations_error
+from slam_hilbert.evaluation.protocols import ate_rms
+from slam_hilbert.geometry.se2 import compose
 
 
 def _brute_auc(y, s):

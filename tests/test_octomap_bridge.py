@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 
 from slam_hilbert import HilbertMap, SparseFeatures
-from slam_hilbert.cli import main
-from slam_hilbert.cloud import ray_samples
+from slam_hilbert.cli.main import main
 from slam_hilbert.errors import InputError
+from slam_hilbert.sensors.cloud import ray_samples
 
 octomap = pytest.importorskip("octomap")
 
-from slam_hilbert.octomap_bridge import OctoMapBaseline, export_bt, read_bt  # noqa: E402
+from slam_hilbert.viz.octomap_export import OctoMapBaseline, export_bt, read_bt  # noqa: E402
 
 
 def wall_scan(n: int = 4000, seed: int = 0) -> np.ndarray:

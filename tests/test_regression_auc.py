@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from slam_hilbert.evaluation import (
+from slam_hilbert.evaluation.protocols import (
     campus_quick_aucs,
     grid_auc,
     hilbert_auc,

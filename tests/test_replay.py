@@ -10,12 +10,13 @@ import pytest
 from worlds import copy_log
 
 from slam_hilbert.config import RunConfig
-from slam_hilbert.evaluation import false_closures
-from slam_hilbert.hilbert_map import HilbertMap
+from slam_hilbert.evaluation.metrics import relations_error
+from slam_hilbert.evaluation.protocols import false_closures
 from slam_hilbert.io import index_log
-from slam_hilbert.metrics import relations_error
-from slam_hilbert.pipeline import ReplayFailed, run_replay
-from slam_hilbert.sim import SimConfig, simulate
+from slam_hilbert.maps.hilbert_map import HilbertMap
+from slam_hilbert.pipeline.replay import ReplayFailed
+from slam_hilbert.pipeline.run import run_replay
+from slam_hilbert.sim.world2d import SimConfig, simulate
 
 
 def _replay(tmp_path, log, poses="slam", odom_topic=None, name="run"):

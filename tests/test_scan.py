@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from slam_hilbert import LaserScan, SamplingConfig
-from slam_hilbert.scan import sample_beams
+from slam_hilbert.sensors.scan import sample_beams
 
 
 def test_beam_sampling_density_margin_and_no_returns():
@@ -27,7 +27,7 @@ def test_beam_sampling_density_margin_and_no_returns():
 
 
 def test_one_stamp_interpolation_is_the_batch_one_bit_for_bit():
-    from slam_hilbert.geometry import interpolate_pose, interpolate_poses
+    from slam_hilbert.geometry.se2 import interpolate_pose, interpolate_poses
 
     rng = np.random.default_rng(3)
     times = np.cumsum(rng.uniform(0.01, 0.2, 300))

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from slam_hilbert.demo import demo_log
-from slam_hilbert.geometry import compose, interpolate_poses, transform_points
+from slam_hilbert.geometry.se2 import compose, interpolate_poses, transform_points
 from slam_hilbert.io import index_log, read_log, read_world
-from slam_hilbert.sim import WORLDS, SimConfig, World, simulate
+from slam_hilbert.sim.world2d import WORLDS, SimConfig, World, simulate
 
 DEMO = demo_log()
 

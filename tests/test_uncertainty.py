@@ -6,9 +6,9 @@ import gtsam
 import numpy as np
 import pytest
 
-from slam_hilbert.geometry import transform_points
-from slam_hilbert.scan import BeamSamples
-from slam_hilbert.uncertainty import sample_covariances
+from slam_hilbert.geometry.se2 import transform_points
+from slam_hilbert.sensors.scan import BeamSamples
+from slam_hilbert.sensors.uncertainty import sample_covariances
 
 
 def test_point_covariances_match_monte_carlo_through_retract():

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from .._jit import jit
-from ..lattice import KEY_BITS, KEY_OFFSET, pack_block_key
+from .lattice import KEY_BITS, KEY_OFFSET, pack_block_key
 
 
 def sparse_kernel(r: np.ndarray) -> np.ndarray:

@@ -17,7 +17,6 @@ import scipy.sparse as sp
 
 from .._jit import HAVE_NUMBA
 from ..errors import InputError
-from ..lattice import LatticeIndex
 from ..validation import as_points
 from .base import FeatureRows, Features, stack_rows
 from .kernels import (
@@ -29,6 +28,7 @@ from .kernels import (
     padded_to_3d,
     sparse_kernel_dr_over_r,
 )
+from .lattice import LatticeIndex
 from .parallel import map_chunks, rows_on_cores, thread_pool
 
 _CHUNK = 65536  # rows per neighbour-search batch: bounds temporary memory

@@ -26,10 +26,10 @@ import scipy.sparse as sp
 
 from .._jit import HAVE_NUMBA
 from ..errors import InputError
-from ..lattice import LatticeIndex
 from ..validation import as_points
 from .base import FeatureRows, Features, stack_rows
 from .dense import rbf
+from .lattice import LatticeIndex
 from .parallel import map_chunks, rows_on_cores
 from .tiled_kernels import tiled_log_odds, tiled_rows
 

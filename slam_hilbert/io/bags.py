@@ -111,88 +111,18 @@ def _ros1_to_cdr(bag: _Bag, msgtype: str, raw: bytes) -> bytes:
     ``seq``), so stamps, quaternions and ranges arrive bit for bit."""
     try:
         msg = bag.reader.deserialize(raw, msgtype)
-        return bytes(bag.ros2_store.serialize_cdr(_convert(msg, bag.ros2_store), msgtype))
+        return bytes(bag.ros2_store.serialize_cdr(convert_message(msg, bag.ros2_store), msgtype))
     except Exception:  # undecodable: an empty payload, counted by the decoder downstream
         return b""
 
 
-def bag_to_mcap(src: str | Path, out: str | Path, progress=None) -> dict:
-    """Copy a bag's scans, odometry (``nav_msgs/Odometry``, ``/ground_truth`` too) and TF
-    into an MCAP log in the project's input layout; ``progress(n)`` after each message."""
-    from .mcap_writer import LogWriter
-
-    channels = {t: m for t, m in bag_channels(src).items() if m in SUPPORTED}
-    if not {LASER_SCAN, POINT_CLOUD2} & set(channels.values()):
-        raise InputError(f"{src}: no {LASER_SCAN} or {POINT_CLOUD2} topic; topics: "
-                         + (", ".join(f"{t} [{m}]" for t, m in sorted(bag_channels(src).items()))
-                            or "(none)"))
-    counts: dict[str, int] = {}
-    with LogWriter(out) as w:
-        for topic, data, t in iter_bag_messages(src, set(channels), None, with_time=True):
-            w.write_raw(topic, channels[topic], t, data)
-            counts[topic] = counts.get(topic, 0) + 1
-            if progress:
-                progress(1)
-    return {"messages": counts, "scans": sum(n for t, n in counts.items()
-                                             if channels[t] in (LASER_SCAN, POINT_CLOUD2))}
-
-
-# ---- writing (tests, benchmarks, and users who need a bag) --------------------------------
-def mcap_to_bag(src: str | Path, dst: str | Path, fmt: str = "ros2",
-                rename: dict[str, str] | None = None, drop: tuple[str, ...] = ()) -> int:
-    """Write the scans, odometry and TF of an MCAP log in the input layout as a ROS 1 bag
-    (``fmt="ros1"``, ``dst`` a ``.bag`` file) or a ROS 2 bag folder (``"ros2"``: sqlite3,
-    ``"ros2-mcap"``: MCAP storage); topics in ``rename`` are written under their new
-    name, those in ``drop`` left out. Returns the number of messages written."""
-    from rosbags.typesys import Stores, get_typestore
-
-    from .mcap_index import GROUND_TRUTH_TOPIC
-    from .mcap_records import iter_messages, list_channels
-
-    channels = {t: s for t, s in list_channels(src).items() if s in SUPPORTED}
-    topics = set(channels) - {GROUND_TRUTH_TOPIC} - set(drop)
-    rename = rename or {}
-    if fmt == "ros1":
-        from rosbags.rosbag1 import Writer
-
-        typestore = get_typestore(Stores.ROS1_NOETIC)
-        if TF_MESSAGE not in typestore.types:  # not in rosbags' noetic store
-            from rosbags.typesys import get_types_from_msg
-
-            typestore.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms",
-                                                  TF_MESSAGE))
-        writer = Writer(dst)
-    elif fmt in ("ros2", "ros2-mcap"):
-        from rosbags.rosbag2 import StoragePlugin, Writer
-
-        typestore = get_typestore(Stores.ROS2_HUMBLE)
-        writer = Writer(dst, version=8, storage_plugin=StoragePlugin.MCAP
-                        if fmt == "ros2-mcap" else StoragePlugin.SQLITE3)
-    else:
-        raise InputError(f"bag format must be ros1, ros2 or ros2-mcap, not {fmt!r}")
-    ros2 = typestore if fmt != "ros1" else get_typestore(Stores.ROS2_HUMBLE)
-    n = 0
-    with writer:
-        conns = {t: writer.add_connection(rename.get(t, t), channels[t], typestore=typestore)
-                 for t in sorted(topics)}
-        for topic, data, t in iter_messages(src, topics, None, with_time=True):
-            if fmt != "ros1":
-                writer.write(conns[topic], round(t * 1e9), data)
-            else:
-                msg = _convert(ros2.deserialize_cdr(data, channels[topic]), typestore)
-                writer.write(conns[topic], round(t * 1e9),
-                             typestore.serialize_ros1(msg, channels[topic]))
-            n += 1
-    return n
-
-
-def _convert(obj: Any, store) -> Any:
+def convert_message(obj: Any, store) -> Any:
     """A message object as the type of the same name in ``store`` (ROS 1 ↔ ROS 2): fields
     copied recursively; a ROS 1 header's ``seq`` is dropped, or set to 0 when needed."""
     if isinstance(obj, list):
-        return [_convert(v, store) for v in obj]
+        return [convert_message(v, store) for v in obj]
     if isinstance(obj, np.ndarray) or not hasattr(obj, "__msgtype__"):
         return obj
     cls = store.types[obj.__msgtype__]
-    return cls(**{name: _convert(getattr(obj, name), store) if hasattr(obj, name) else 0
+    return cls(**{name: convert_message(getattr(obj, name), store) if hasattr(obj, name) else 0
                   for name in cls.__dataclass_fields__})

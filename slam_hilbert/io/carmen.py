@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import LogFormatError
-from ..geometry import between, compose
+from ..geometry.se2 import between, compose
 from .files import read_magic
 
 log = logging.getLogger(__name__)

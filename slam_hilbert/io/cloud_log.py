@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cloud import CloudRecord
 from ..errors import LogFormatError, SlamHilbertError, TopicError
-from ..geometry3d import interpolate_transform, invert
+from ..geometry.se3 import interpolate_transform, invert
+from ..sensors.cloud import CloudRecord
 from ..telemetry import Skip
 from .mcap_index import GROUND_TRUTH_TOPIC, _attachments, _listing, pick_topic
 from .mcap_records import ReadStats, in_stamp_order, iter_messages, list_channels

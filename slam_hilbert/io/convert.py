@@ -1,4 +1,5 @@
-"""CARMEN → MCAP conversion into the project's input layout."""
+"""Conversions into and out of the project's MCAP input layout: CARMEN → MCAP, ROS bag →
+MCAP, and MCAP → ROS 1 / ROS 2 bag (for tests, benchmarks and users who need a bag)."""
 
 from __future__ import annotations
 
@@ -8,9 +9,13 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..geometry import compose, inverse
+from ..geometry.se2 import compose, inverse
+from .bags import SUPPORTED, bag_channels, convert_message, iter_bag_messages
 from .carmen import read_carmen
+from .mcap_index import GROUND_TRUTH_TOPIC
+from .mcap_records import iter_messages, list_channels
 from .mcap_writer import LogWriter
+from .ros2_msgs import LASER_SCAN, POINT_CLOUD2, TF_MESSAGE
 
 log = logging.getLogger(__name__)
 
@@ -65,3 +70,66 @@ def carmen_to_mcap(src: str | Path, out: str | Path, pose_source: str = "auto",
     return {"scans": len(lg.scans), "odometry": pose_source, "synthetic_stamps": synthetic,
             "skipped_lines": dict(lg.skipped)}
 
+
+def bag_to_mcap(src: str | Path, out: str | Path, progress=None) -> dict:
+    """Copy a bag's scans, odometry (``nav_msgs/Odometry``, ``/ground_truth`` too) and TF
+    into an MCAP log in the project's input layout; ``progress(n)`` after each message."""
+    channels = {t: m for t, m in bag_channels(src).items() if m in SUPPORTED}
+    if not {LASER_SCAN, POINT_CLOUD2} & set(channels.values()):
+        raise InputError(f"{src}: no {LASER_SCAN} or {POINT_CLOUD2} topic; topics: "
+                         + (", ".join(f"{t} [{m}]" for t, m in sorted(bag_channels(src).items()))
+                            or "(none)"))
+    counts: dict[str, int] = {}
+    with LogWriter(out) as w:
+        for topic, data, t in iter_bag_messages(src, set(channels), None, with_time=True):
+            w.write_raw(topic, channels[topic], t, data)
+            counts[topic] = counts.get(topic, 0) + 1
+            if progress:
+                progress(1)
+    return {"messages": counts, "scans": sum(n for t, n in counts.items()
+                                             if channels[t] in (LASER_SCAN, POINT_CLOUD2))}
+
+
+def mcap_to_bag(src: str | Path, dst: str | Path, fmt: str = "ros2",
+                rename: dict[str, str] | None = None, drop: tuple[str, ...] = ()) -> int:
+    """Write the scans, odometry and TF of an MCAP log in the input layout as a ROS 1 bag
+    (``fmt="ros1"``, ``dst`` a ``.bag`` file) or a ROS 2 bag folder (``"ros2"``: sqlite3,
+    ``"ros2-mcap"``: MCAP storage); topics in ``rename`` are written under their new
+    name, those in ``drop`` left out. Returns the number of messages written."""
+    from rosbags.typesys import Stores, get_typestore
+
+    channels = {t: s for t, s in list_channels(src).items() if s in SUPPORTED}
+    topics = set(channels) - {GROUND_TRUTH_TOPIC} - set(drop)
+    rename = rename or {}
+    if fmt == "ros1":
+        from rosbags.rosbag1 import Writer
+
+        typestore = get_typestore(Stores.ROS1_NOETIC)
+        if TF_MESSAGE not in typestore.types:  # not in rosbags' noetic store
+            from rosbags.typesys import get_types_from_msg
+
+            typestore.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms",
+                                                  TF_MESSAGE))
+        writer = Writer(dst)
+    elif fmt in ("ros2", "ros2-mcap"):
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        typestore = get_typestore(Stores.ROS2_HUMBLE)
+        writer = Writer(dst, version=8, storage_plugin=StoragePlugin.MCAP
+                        if fmt == "ros2-mcap" else StoragePlugin.SQLITE3)
+    else:
+        raise InputError(f"bag format must be ros1, ros2 or ros2-mcap, not {fmt!r}")
+    ros2 = typestore if fmt != "ros1" else get_typestore(Stores.ROS2_HUMBLE)
+    n = 0
+    with writer:
+        conns = {t: writer.add_connection(rename.get(t, t), channels[t], typestore=typestore)
+                 for t in sorted(topics)}
+        for topic, data, t in iter_messages(src, topics, None, with_time=True):
+            if fmt != "ros1":
+                writer.write(conns[topic], round(t * 1e9), data)
+            else:
+                msg = convert_message(ros2.deserialize_cdr(data, channels[topic]), typestore)
+                writer.write(conns[topic], round(t * 1e9),
+                             typestore.serialize_ros1(msg, channels[topic]))
+            n += 1
+    return n

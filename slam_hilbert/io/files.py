@@ -7,11 +7,13 @@ file and a failed write never replaces a good file.
 
 from __future__ import annotations
 
+import json
+import math
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 from ..errors import InputError, LogFormatError
 
@@ -106,3 +108,18 @@ class McapFile:
             self.close()
         else:
             self.discard()
+
+
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    """JSON with non-finite numbers written as null (so the file stays valid JSON)."""
+    write_text_atomic(path, json.dumps(_finite(data), indent=2))
+
+
+def _finite(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_finite(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v

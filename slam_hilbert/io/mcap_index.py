@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 from mcap.reader import make_reader
 
-from ..conditioning import condition_odometry, sorted_track
 from ..errors import LogFormatError, TopicError
 from ..telemetry import Skip
 from .bags import is_bag
+from .conditioning import condition_odometry, sorted_track
 from .mcap_records import (
     ReadStats,
     file_ends_early,

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import LogFormatError
-from ..geometry import interpolate_pose
-from ..scan import LaserScan, ScanRecord
+from ..geometry.se2 import interpolate_pose
+from ..sensors.scan import LaserScan, ScanRecord
 from ..telemetry import Skip
 from .mcap_index import LogIndex, index_log
 from .mcap_records import ReadStats, in_stamp_order, iter_messages

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import LogFormatError
-from ..geometry import quaternion_to_yaw, yaw_to_quaternion
-from ..geometry3d import matrix_to_quaternion
+from ..geometry.se2 import quaternion_to_yaw, yaw_to_quaternion
+from ..geometry.se3 import matrix_to_quaternion
 from .files import atomic_open
 
 

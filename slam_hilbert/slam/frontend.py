@@ -9,10 +9,10 @@ from concurrent.futures import Future, ThreadPoolExecutor
 import numpy as np
 
 from ..config import FrontendConfig, KeyframeConfig
-from ..geometry import between, compose, transform_points
-from ..scan import ScanRecord
+from ..geometry.se2 import between, compose, transform_points
+from ..sensors.keyframes import Keyframe, points_in_map
+from ..sensors.scan import ScanRecord
 from ..telemetry import Count, Stage, StageTimer
-from .keyframes import Keyframe, points_in_map
 from .odometry_calibration import OdometryCalibration
 from .pose_graph import PoseGraph
 from .scan_matching import MIN_MATCH_POINTS, MatchResult, PointMap, correlative_match, icp

@@ -28,10 +28,10 @@ import numpy as np
 
 from ..config import LoopClosureConfig
 from ..errors import SlamHilbertError
-from ..geometry import between, compose
+from ..geometry.se2 import between, compose
+from ..sensors.keyframes import Keyframe, points_in_map
 from ..telemetry import Count, Stage, StageTimer
 from .branch_bound import PooledGrids, branch_and_bound
-from .keyframes import Keyframe, points_in_map
 from .pose_graph import PoseGraph
 from .scan_matching import MIN_MATCH_POINTS, MatchResult, PointMap, correlative_match, icp
 

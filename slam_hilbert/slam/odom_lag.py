@@ -13,11 +13,16 @@ import logging
 from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
-from ..geometry import between, interpolate_poses, transform_points, wrap_angle
-from ..scan import ScanRecord
+from ..config import InputConfig
+from ..geometry.se2 import between, interpolate_poses, transform_points, wrap_angle
+from ..io.mcap_index import LogIndex
+from ..io.mcap_reader import read_log
+from ..io.mcap_records import ReadStats
+from ..sensors.scan import ScanRecord
 from .scan_matching import PointMap, icp
 
 log = logging.getLogger(__name__)
@@ -133,3 +138,22 @@ def _odometry_rotation(t1: np.ndarray, t2: np.ndarray, times: np.ndarray,
     """Heading change (rad) of the odometry between stamps ``t1`` and ``t2``."""
     return wrap_angle(interpolate_poses(t2, times, poses)[:, 2]
                       - interpolate_poses(t1, times, poses)[:, 2])
+
+
+def resolve_odom_time_offset(log_path: str | Path, idx: LogIndex, cfg: InputConfig) -> float:
+    """``odom_time_offset`` in seconds: the configured number, or with ``"auto"`` the
+    estimate from the log's own scans , zero when it is not reliable."""
+    value = cfg.odom_time_offset
+    if not isinstance(value, str):
+        return float(value)
+    records = read_log(log_path, reorder_window=cfg.reorder_window,
+                       max_odom_gap=cfg.max_odom_gap, index=idx, max_range=cfg.max_range,
+                       max_beams=cfg.max_beams, stats=ReadStats(report_damage=False))
+    est = estimate_odom_time_offset(records, idx.odom_times, idx.odom_poses)
+    if not est.reliable:
+        log.info("odometry time offset: no clear estimate from %d scan pairs; using 0 s",
+                 est.pairs)
+        return 0.0
+    log.info("odometry time offset: %+.3f s (from %d scan pairs in turns)", est.offset,
+             est.pairs)
+    return est.offset

@@ -16,20 +16,22 @@ from scipy.ndimage import distance_transform_edt
 from scipy.spatial import cKDTree
 
 from .._jit import HAVE_NUMBA
-from ..geometry import transform_points
-from .matching_kernels import (
+from ..geometry.se2 import transform_points
+from .icp_kernels import (
     DEGENERATE_MIN,
     DEGENERATE_RATIO,
-    TIE_TOLERANCE,
-    cell_index,
-    fill_normals,
     icp_loop,
     likelihood_grid,
     match_covariance,
+    window_scores,
+)
+from .matching_kernels import (
+    TIE_TOLERANCE,
+    cell_index,
+    fill_normals,
     normals_buffers,
     sorted_cells,
     span_rows,
-    window_scores,
 )
 
 

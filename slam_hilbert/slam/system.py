@@ -16,13 +16,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import RunConfig
-from ..geometry import compose, transform_points
-from ..hilbert_map import HilbertMap
-from ..mapping import MapUpdater
-from ..scan import ScanRecord
+from ..geometry.se2 import compose, transform_points
+from ..maps.hilbert_map import HilbertMap
+from ..maps.mapping import MapUpdater
+from ..sensors.keyframes import Keyframe
+from ..sensors.scan import ScanRecord
 from ..telemetry import Stage, StageTimer
 from .frontend import FrontEnd
-from .keyframes import Keyframe
 from .loop_closure import LoopCloser, LoopClosure
 from .pose_graph import PoseGraph
 

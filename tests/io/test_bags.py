@@ -6,14 +6,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slam_hilbert.cli import main
+from slam_hilbert.cli.main import main
 from slam_hilbert.config import RunConfig
 from slam_hilbert.errors import LogFormatError, TopicError
 from slam_hilbert.io import index_log, read_log
-from slam_hilbert.io.bags import is_bag, mcap_to_bag
+from slam_hilbert.io.bags import is_bag
+from slam_hilbert.io.convert import mcap_to_bag
 from slam_hilbert.io.tum import read_tum
-from slam_hilbert.pipeline import run_replay
-from slam_hilbert.sim import SimConfig, simulate
+from slam_hilbert.pipeline.run import run_replay
+from slam_hilbert.sim.world2d import SimConfig, simulate
 
 FORMATS = {"ros1": "log.bag", "ros2": "log_db3", "ros2-mcap": "log_mcap"}
 
@@ -83,7 +84,7 @@ def test_a_bag_cut_part_way_is_a_named_error(sim, tmp_path, fmt):
 def test_a_3d_bag_maps_like_its_mcap_with_nothing_skipped(tmp_path, fmt):
     """PointCloud2 passes through the bag reader's topic filter: the 3D bag gives the
     MCAP's clouds and samples, and no message is counted undecodable."""
-    from slam_hilbert.sim3d import LidarSimConfig, simulate_3d
+    from slam_hilbert.sim.world3d import LidarSimConfig, simulate_3d
 
     log = tmp_path / "w.mcap"
     simulate_3d(log, LidarSimConfig(duration=6.0, azimuths=90))

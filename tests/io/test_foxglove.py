@@ -12,8 +12,8 @@ from mcap.reader import make_reader
 
 
 def test_foxglove_map_mcap_validates(tmp_path):
-    from slam_hilbert.cli import main
-    from slam_hilbert.sim import SimConfig, simulate
+    from slam_hilbert.cli.main import main
+    from slam_hilbert.sim.world2d import SimConfig, simulate
 
     simulate(tmp_path / "s.mcap", SimConfig(seed=4, duration=30.0))
     assert main(["replay", str(tmp_path / "s.mcap"), "--out", str(tmp_path / "d")]) == 0

@@ -7,8 +7,8 @@ import time
 
 import numpy as np
 
-from slam_hilbert.geometry import compose, transform_points
-from slam_hilbert.sim import WORLDS, SimConfig, laser_ranges
+from slam_hilbert.geometry.se2 import compose, transform_points
+from slam_hilbert.sim.world2d import WORLDS, SimConfig, laser_ranges
 from slam_hilbert.slam.branch_bound import PooledGrids, branch_and_bound
 from slam_hilbert.slam.scan_matching import _rotated, correlative_match
 
@@ -80,7 +80,7 @@ def test_a_loop_1_5_m_outside_the_3_sigma_window_is_found():
 
 def _hypothesis(j, k, truth, offset=(0.0, 0.0, 0.0)):
     """A loop hypothesis measuring k in j's frame as the truth says, plus ``offset``."""
-    from slam_hilbert.geometry import between
+    from slam_hilbert.geometry.se2 import between
     from slam_hilbert.slam.loop_closure import Hypothesis
     from slam_hilbert.slam.scan_matching import MatchResult
 

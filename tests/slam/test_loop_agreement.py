@@ -10,7 +10,7 @@ from collections import Counter
 import numpy as np
 
 from slam_hilbert.config import LoopClosureConfig
-from slam_hilbert.geometry import between, compose
+from slam_hilbert.geometry.se2 import between, compose
 from slam_hilbert.slam.loop_closure import Hypothesis, LoopCloser, near_threshold
 from slam_hilbert.slam.pose_graph import PoseGraph
 from slam_hilbert.slam.scan_matching import MatchResult

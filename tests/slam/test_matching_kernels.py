@@ -7,8 +7,8 @@ import pytest
 from scipy.spatial import cKDTree
 
 from slam_hilbert._jit import HAVE_NUMBA
-from slam_hilbert.geometry import transform_points
-from slam_hilbert.sim import SimConfig, laser_ranges, office_world
+from slam_hilbert.geometry.se2 import transform_points
+from slam_hilbert.sim.world2d import SimConfig, laser_ranges, office_world
 from slam_hilbert.slam.matching_kernels import (
     _nearest,
     cell_index,

@@ -9,15 +9,18 @@ import numpy as np
 import pytest
 from worlds import copy_log
 
-from slam_hilbert.conditioning import resolve_odom_time_offset
 from slam_hilbert.config import RunConfig
 from slam_hilbert.errors import ConfigError
+from slam_hilbert.evaluation.metrics import odometry_offset_errors
 from slam_hilbert.io import index_log, read_log
 from slam_hilbert.io.carmen import read_relations
 from slam_hilbert.io.convert import carmen_to_mcap
-from slam_hilbert.metrics import odometry_offset_errors
-from slam_hilbert.sim import SimConfig, simulate
-from slam_hilbert.slam.odom_lag import _PairPicker, estimate_odom_time_offset
+from slam_hilbert.sim.world2d import SimConfig, simulate
+from slam_hilbert.slam.odom_lag import (
+    _PairPicker,
+    estimate_odom_time_offset,
+    resolve_odom_time_offset,
+)
 
 
 def _shift_odometry(src, dst, shift: float) -> None:
@@ -105,7 +108,7 @@ def test_replay_applies_and_reports_the_estimated_offset(sim_log, tmp_path, caps
     as the original does (ATE and AUC against the simulator's truth) with the default
     "auto"; forced to zero, the map lands off the true world (the first keyframe is
     anchored at the odometry pose of 0.12 s earlier)."""
-    from slam_hilbert.cli import main
+    from slam_hilbert.cli.main import main
 
     log = tmp_path / "late.mcap"
     _shift_odometry(sim_log, log, 0.12)

@@ -10,9 +10,9 @@ import math
 import numpy as np
 
 from slam_hilbert.config import RunConfig
-from slam_hilbert.geometry import compose
-from slam_hilbert.pipeline import run_replay
-from slam_hilbert.sim import SimConfig, simulate
+from slam_hilbert.geometry.se2 import compose
+from slam_hilbert.pipeline.run import run_replay
+from slam_hilbert.sim.world2d import SimConfig, simulate
 from slam_hilbert.slam.odometry_calibration import OdometryCalibration
 
 COV_MATCH = np.diag([0.005**2, 0.005**2, 0.002**2])

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slam_hilbert.geometry import compose
+from slam_hilbert.geometry.se2 import compose
 from slam_hilbert.slam.pose_graph import PoseGraph
 
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from slam_hilbert.geometry import transform_points
-from slam_hilbert.sim import SimConfig, World, laser_ranges, office_world
+from slam_hilbert.geometry.se2 import transform_points
+from slam_hilbert.sim.world2d import SimConfig, World, laser_ranges, office_world
 from slam_hilbert.slam.scan_matching import PointMap, correlative_match, icp
 
 
@@ -108,7 +108,7 @@ def test_a_slipping_spin_is_recovered_when_the_rotational_search_follows_the_tur
     from collections import Counter
 
     from slam_hilbert.config import FrontendConfig, KeyframeConfig
-    from slam_hilbert.geometry import compose
+    from slam_hilbert.geometry.se2 import compose
     from slam_hilbert.slam.frontend import FrontEnd
     from slam_hilbert.slam.pose_graph import PoseGraph
     from slam_hilbert.telemetry import StageTimer

@@ -1,0 +1,1 @@
+"""The slam-hilbert command line."""

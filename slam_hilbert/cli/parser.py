@@ -1,0 +1,200 @@
+"""The ``slam-hilbert`` argument parser: sub-commands, their options and examples, and the
+argument types that reject bad numbers with a one-line message."""
+
+from __future__ import annotations
+
+import argparse
+
+from .commands import (
+    MAX_POSITION_SIGMA,
+    cmd_batch,
+    cmd_convert,
+    cmd_demo,
+    cmd_evaluate,
+    cmd_export,
+    cmd_render,
+    cmd_replay,
+    cmd_simulate,
+)
+
+
+def _number(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+
+
+def _positive_float(text: str) -> float:
+    value = _number(text)
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"{text} must be a finite number > 0")
+    return value
+
+
+def _non_negative_float(text: str) -> float:
+    value = _number(text)
+    if not 0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"{text} must be a finite number >= 0")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text} must be >= 1")
+    return value
+
+
+class _Help(argparse.RawDescriptionHelpFormatter):
+    """The default after every option that has one (and does not describe it already);
+    examples kept as written."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        shown = action.default is not None and action.default is not False \
+            and action.default != argparse.SUPPRESS
+        if action.option_strings and shown and "default" not in text:
+            text += " (default: %(default)s)"
+        return text
+
+
+EXAMPLES = """examples:
+  slam-hilbert demo                                   # the bundled log into runs/demo/
+  slam-hilbert simulate --out office.mcap --seed 3
+  slam-hilbert convert intel.clf.bz2 --out intel.mcap
+  slam-hilbert replay intel.mcap --out runs/intel
+  slam-hilbert evaluate runs/intel --relations intel.relations
+  slam-hilbert render runs/intel/map.npz --out map_2cm.png --resolution 0.02
+  slam-hilbert export runs/intel/map.npz --pgm map.pgm      # map_server / nav2
+  slam-hilbert batch logs/*.mcap --out runs/batch --workers 2
+
+slam-hilbert COMMAND --help describes each command's options."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .. import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="slam-hilbert", formatter_class=_Help, epilog=EXAMPLES,
+        description="SLAM-integrated Hilbert maps: continuous occupancy maps learned online "
+        "on a GTSAM pose graph, from MCAP, ROS bag and CARMEN logs.")
+    parser.add_argument("--version", action="version", version=f"slam-hilbert {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true",
+                        help="log progress details; full tracebacks on errors")
+    sub = parser.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+
+    def command(name: str, help: str, examples: str, func) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help, description=help, formatter_class=_Help,
+                           epilog="examples:\n" + examples)
+        p.set_defaults(func=func)
+        return p
+
+    overwrite = {"action": "store_true",
+                 "help": "write into a non-empty folder that is not a previous run"}
+    config = {"default": None, "metavar": "FILE.toml",
+              "help": "configuration overriding the built-in defaults (a run's "
+                      "config.toml reproduces it)"}
+
+    p = command("demo", "replay the bundled demo log (a simulated office) end to end",
+                "  slam-hilbert demo\n  slam-hilbert demo --out /tmp/demo --overwrite",
+                cmd_demo)
+    p.add_argument("--out", default="runs/demo", metavar="DIR", help="run folder to write")
+    p.add_argument("--config", **config)
+    p.add_argument("--overwrite", **overwrite)
+
+    p = command("simulate", "write a simulated MCAP log with its ground truth and world",
+                "  slam-hilbert simulate --out office.mcap --seed 3\n"
+                "  slam-hilbert simulate --out campus.mcap --world campus --duration 600\n"
+                "  slam-hilbert simulate --3d --out warehouse.mcap", cmd_simulate)
+    p.add_argument("--out", required=True, metavar="FILE.mcap", help="log file to write")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of every random draw (odometry noise, range noise, path)")
+    p.add_argument("--world", default=None,
+                   help="office, campus, twin_rooms, distinct_rooms; with --3d: warehouse "
+                        "(default: office, or warehouse with --3d)")
+    p.add_argument("--duration", type=_positive_float, default=None, metavar="S",
+                   help="seconds driven (default 180; 60 with --3d)")
+    p.add_argument("--3d", dest="three_d", action="store_true",
+                   help="a 3D world and a 16-ring lidar: PointCloud2 + TF + odometry")
+
+    p = command("convert", "convert a CARMEN log or a ROS bag to the project's MCAP layout",
+                "  slam-hilbert convert intel.clf.bz2 --out intel.mcap\n"
+                "  slam-hilbert convert log.bag --out log.mcap", cmd_convert)
+    p.add_argument("log", help="CARMEN file (.clf, .log, .gfs.log, .gz/.bz2), ROS 1 .bag or "
+                               "ROS 2 bag folder")
+    p.add_argument("--out", required=True, metavar="FILE.mcap", help="MCAP file to write")
+    p.add_argument("--pose-source", choices=["auto", "scan", "odom", "laser"], default="auto",
+                   help="CARMEN: where the odometry comes from (auto: the laser lines' "
+                        "odometry, else ODOM lines)")
+
+    p = command("replay", "SLAM and mapping of a log (MCAP, ROS 1 bag, ROS 2 bag folder)",
+                "  slam-hilbert replay intel.mcap --out runs/intel\n"
+                "  slam-hilbert replay corrected.mcap --out runs/c --poses given\n"
+                "  slam-hilbert replay log.bag --out runs/b --scan-topic /front/scan",
+                cmd_replay)
+    p.add_argument("log", help="MCAP file, ROS 1 .bag, or ROS 2 bag folder")
+    p.add_argument("--out", required=True, metavar="DIR", help="run folder to write")
+    p.add_argument("--config", **config)
+    p.add_argument("--poses", choices=["slam", "given"], default=None,
+                   help="slam: estimate the trajectory; given: map with the log's own "
+                        "poses (default: [poses] of the configuration, slam)")
+    p.add_argument("--scan-topic", default=None, metavar="TOPIC",
+                   help="scan or cloud topic (default: /scan or /points, else the only one)")
+    p.add_argument("--odom-topic", default=None, metavar="TOPIC",
+                   help="odometry topic (default: /odom, else the only one, else /tf)")
+    p.add_argument("--overwrite", **overwrite)
+
+    p = command("batch", "replay many logs as jobs on Dask distributed; exit 1 if any log "
+                         "failed or was cut short",
+                "  slam-hilbert batch a.mcap b.bag c_ros2/ --out runs/batch\n"
+                "  slam-hilbert batch logs/*.mcap --out runs/b --scheduler tcp://head:8786",
+                cmd_batch)
+    p.add_argument("logs", nargs="+", metavar="LOG", help="logs to replay, any input format")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="folder for one run folder per log and summary.csv / summary.md")
+    p.add_argument("--config", **config)
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="a running Dask scheduler, tcp://host:port (default: a local "
+                        "cluster on this machine)")
+    p.add_argument("--workers", type=_positive_int, default=None, metavar="N",
+                   help="worker processes of the local cluster (default: one per core)")
+    p.add_argument("--overwrite", **overwrite)
+
+    p = command("evaluate", "relations metric (Kümmerle et al. 2009) of a run's trajectory",
+                "  slam-hilbert evaluate runs/intel --relations intel.relations",
+                cmd_evaluate)
+    p.add_argument("dir", help="run folder holding trajectory.tum")
+    p.add_argument("--relations", required=True, metavar="FILE",
+                   help="relations file (id1 id2 x y z roll pitch yaw per line)")
+
+    p = command("render", "draw a trained map as a picture at any resolution",
+                "  slam-hilbert render runs/intel/map.npz --out map.png\n"
+                "  slam-hilbert render map.npz --out fine.png --resolution 0.02\n"
+                "  slam-hilbert render map.npz --out blur.png --position-sigma 0.2",
+                cmd_render)
+    p.add_argument("map", help="a run's map.npz (2D or 3D)")
+    p.add_argument("--out", required=True, metavar="FILE",
+                   help="picture to write: .png, .pdf, .svg, .jpg")
+    p.add_argument("--resolution", type=_positive_float, default=0.05, metavar="M",
+                   help="metres per pixel")
+    p.add_argument("--position-sigma", type=_non_negative_float, default=0.0, metavar="M",
+                   help="render the predictive occupancy of positions known to N(x, M² I) "
+                        f"(at most {MAX_POSITION_SIGMA:g} m)")
+
+    p = command("export", "write a map for other tools: an OctoMap tree (.bt, 3D) or a "
+                          "ROS map_server / nav2 map (.pgm + .yaml, 2D)",
+                "  slam-hilbert export runs/w/map.npz --bt w.bt --resolution 0.1\n"
+                "  slam-hilbert export runs/intel/map.npz --pgm intel.pgm", cmd_export)
+    p.add_argument("map", help="a run's map.npz")
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--bt", default=None, metavar="FILE.bt",
+                      help="OctoMap binary tree of a 3D map")
+    what.add_argument("--pgm", default=None, metavar="FILE.pgm",
+                      help="occupancy image of a 2D map, with FILE.yaml beside it")
+    p.add_argument("--resolution", type=_positive_float, default=None, metavar="M",
+                   help="cell size in metres (default: 0.1 for .bt, 0.05 for .pgm)")
+    return parser

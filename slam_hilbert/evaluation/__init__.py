@@ -1,0 +1,1 @@
+"""Scoring maps and trajectories: AUC, NLL, ATE, relations, and the AUC protocols."""

@@ -1,0 +1,1 @@
+"""A replay: read, condition, front end, graph, loop closure, map update, outputs."""

@@ -1,0 +1,245 @@
+"""Replay of a 3D log (PointCloud2 + TF / odometry) into a 3D Hilbert map with the log's
+own poses: the run folder, stages, signals and failure handling of ``ReplayPipeline``,
+with 3D stages and outputs.
+
+Writes ``map.npz`` (with 3D bounds), ``trajectory.tum`` (base_link, full 3D),
+``map.png`` (slices at a few heights and a 3D overview), ``map.mcap`` (occupied cells as
+``foxglove.PointCloud`` with the probability as a field on ``/map``, the trajectory on
+``/trajectory``), ``metrics.json`` (AUC against the true world for simulated logs) and
+``config.toml``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from typing import Any
+
+import numpy as np
+
+from ..errors import InputError, SlamHilbertError
+from ..evaluation.metrics import roc_auc
+from ..io.cloud_log import (
+    BASE_FRAME,
+    WORLD3D_ATTACHMENT,
+    CloudLogIndex,
+    ground_truth_transform,
+    index_cloud_log,
+    read_clouds,
+)
+from ..io.mcap_records import message_count
+from ..io.tum import write_tum3d
+from ..maps.mapping import make_map
+from ..sensors.cloud import CloudRecord, CloudSamplingConfig, ray_samples
+from ..sim.world3d import World3D
+from ..telemetry import Skip, Stage
+from ..viz.foxglove import FoxgloveWriter
+from ..viz.render3d import occupied_voxels, save_slices_png, slice_heights, voxel_resolution
+from .replay import ReplayPipeline
+
+log = logging.getLogger(__name__)
+
+TRAIN_BATCH = 1 << 16  # samples per partial_fit: clouds are gathered up to this many
+
+
+def sampling_of(cfg) -> CloudSamplingConfig:
+    """The 3D sampling rules of a run configuration."""
+    s = cfg.sampling
+    return CloudSamplingConfig(s.free_per_metre, s.hit_margin, s.no_return_length,
+                               cfg.input.max_range, cfg.input.min_range, voxel=s.voxel)
+
+
+MAX_CLOUD_SAMPLES = 4_000_000  # training samples one cloud may give (~100 MB); more: thinned
+
+
+def thin_points(points: np.ndarray, origin: np.ndarray, sampling: CloudSamplingConfig,
+                rng: np.random.Generator, budget: int | None = None) -> np.ndarray:
+    """The points of a cloud, a random subset when their rays would give more than
+    ``budget`` samples (a hit and ``free_per_metre`` free samples per metre of each ray),
+    so one dense cloud cannot exhaust memory; the subset keeps the points' order."""
+    budget = MAX_CLOUD_SAMPLES if budget is None else budget
+    reach = np.minimum(np.linalg.norm(points - origin, axis=1), sampling.max_range)
+    expected = len(points) + sampling.free_per_metre * float(reach.sum())
+    if expected <= budget:
+        return points
+    keep = max(1, int(len(points) * budget / expected))
+    return points[np.sort(rng.choice(len(points), keep, replace=False))]
+
+
+class CloudReplayPipeline(ReplayPipeline):
+    """A 3D log mapped with its own poses (``--poses given``); see the module docstring."""
+
+    index: CloudLogIndex | None
+
+    def index_log(self) -> None:
+        inp = self.cfg.input
+        self.index = index_cloud_log(self.log_path, inp.scan_topic, inp.odom_topic,
+                                     self.stats)
+        self.expected_scans = message_count(self.log_path, self.index.cloud_topic)
+        if self.cfg.poses != "given":
+            log.warning("%s: a 3D log is mapped with its own poses (3D SLAM is not part of "
+                        "this release); poses from %s", self.log_path, self.index.pose_source)
+            self.cfg.poses = "given"
+
+    def estimate_odometry_offset(self) -> None:
+        pass  # clouds are placed by the transform tree at their own stamps
+
+    def replay_scans(self) -> None:
+        self.hmap = make_map(self.cfg)
+        self.rng = np.random.default_rng(self.cfg.map.seed)
+        self.sampling = sampling_of(self.cfg)
+        self.times: list[float] = []
+        self.base_poses: list[np.ndarray] = []
+        self.hit_z: list[np.ndarray] = []
+        self.test_clouds: list[CloudRecord] = []
+        self.fit_X: list[np.ndarray] = []
+        self.fit_y: list[np.ndarray] = []
+        self.point_counts: Counter = Counter()
+        self.n_samples = 0
+        pending: list[tuple[np.ndarray, np.ndarray]] = []
+        n_pending = 0
+        try:
+            for i, rec in enumerate(read_clouds(self.log_path, self.index, self.stats,
+                                                self.cfg.input.reorder_window,
+                                                self.cfg.input.max_points)):
+                points = thin_points(rec.points, rec.sensor_pose[:3, 3], self.sampling,
+                                     self.rng)
+                if len(points) < len(rec.points):
+                    self.stats.skipped[Skip.THINNED_POINTS] += len(rec.points) - len(points)
+                X, y, counts = ray_samples(points, rec.sensor_pose, self.sampling, self.rng)
+                self.point_counts.update(counts)
+                self.times.append(rec.stamp)
+                self.base_poses.append(rec.base_pose)
+                self.hit_z.append(X[y == 1, 2][::10])
+                if i % 5 == 0:  # test rays, and a thin sample of the data for check_fit
+                    self.test_clouds.append(rec)
+                    self.fit_X.append(X[::50])
+                    self.fit_y.append(y[::50])
+                pending.append((X, y))
+                n_pending += len(y)
+                if n_pending >= TRAIN_BATCH:
+                    self._train(pending)
+                    n_pending = 0
+                if self.progress:
+                    self.progress(i + 1, self.expected_scans)
+                if self.stopped_by:
+                    break
+            self._train(pending)
+        except SlamHilbertError as exc:
+            log.error("replay stopped early: %s; writing what was computed", exc)
+            self.stats.skipped[Skip.STOPPED_EARLY] += 1
+        except Exception as exc:  # unexpected: kept for after the outputs are written
+            self.failure = exc
+            self.stats.skipped[Skip.STOPPED_EARLY] += 1
+        if self.point_counts["too_close"]:
+            self.stats.skipped[Skip.CLOSE_POINTS] += self.point_counts["too_close"]
+        if self.failure is None and not self.stopped_by and self.n_samples == 0:
+            self.failure = self._nothing_to_map()
+
+    def _nothing_to_map(self) -> InputError:
+        """The error for a log none of whose clouds gave a training sample."""
+        counts = ", ".join(f"{n} {why}" for why, n in sorted(self.stats.skipped.items()))
+        what = "cloud" if self.stats.scans == 0 else "point (every point was dropped)"
+        return InputError(f"{self.log_path}: no usable {what} in {self.stats.scans} clouds "
+                          f"placed (skipped: {counts or 'none'})")
+
+    def _train(self, pending: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        if not pending:
+            return
+        X = np.vstack([p[0] for p in pending])
+        y = np.concatenate([p[1] for p in pending])
+        pending.clear()
+        with self.timer.stage(Stage.MAPPING):
+            self.hmap.partial_fit(X, y)
+        self.n_samples += len(y)
+
+    # ---- outputs -------------------------------------------------------------------------
+    def bounds(self, margin: float = 0.5) -> tuple[float, ...]:
+        """(xmin, xmax, ymin, ymax, zmin, zmax): the occupied lattice nodes' extent (the
+        returns' reach), with ``margin``."""
+        f = self.hmap.features
+        pos = f.center_positions(np.flatnonzero(self.hmap.coef_ > 0)) if hasattr(
+            f, "center_positions") else np.zeros((0, 3))
+        traj = np.array([T[:3, 3] for T in self.base_poses]).reshape(-1, 3)
+        allp = np.vstack([pos, traj]) if len(pos) else traj
+        lo, hi = allp.min(0) - margin, allp.max(0) + margin
+        return tuple(float(v) for pair in zip(lo, hi, strict=True) for v in pair)
+
+    def write_outputs(self) -> None:
+        cfg = self.cfg
+        self.metrics = self._metrics()
+        if not self.times:
+            return
+        times = np.asarray(self.times)
+        poses = np.asarray(self.base_poses)
+        write_tum3d(self.out / "trajectory.tum", times, poses)
+        if not self.hmap.is_fitted:
+            return
+        self.check_fit(self.hmap.occupancy, np.vstack(self.fit_X), np.concatenate(self.fit_y))
+        self.metrics.update(self._truth_metrics())
+        bounds = self.bounds()
+        self.hmap.save(self.out / "map.npz", extra={"config": cfg.to_dict(), "bounds": bounds})
+        z = np.concatenate(self.hit_z) if self.hit_z else np.zeros(0)
+        res = save_slices_png(self.hmap.occupancy, bounds, slice_heights(z),
+                              cfg.output.render_resolution, self.out / "map.png",
+                              f"3D Hilbert map ({cfg.features.kind}, poses: given)",
+                              poses[:, :3, 3])
+        self.metrics["map_picture_resolution_m"] = res
+        vres = voxel_resolution(bounds, cfg.output.voxel_resolution)
+        pts, prob = occupied_voxels(self.hmap.occupancy, bounds, vres)
+        self.metrics["map_occupied_cells"] = len(pts)
+        self.metrics["map_cell_resolution_m"] = vres
+        with FoxgloveWriter(self.out / "map.mcap") as fw:
+            fw.point_cloud(float(times[-1]), pts, prob)
+            fw.poses(float(times[-1]), poses)
+
+    def _metrics(self) -> dict[str, Any]:
+        st = self.stats
+        return {"scans": int(st.scans), "keyframes": int(st.scans), "loop_closures": 0,
+                "samples": int(self.n_samples), "dimension": 3, "poses": "given",
+                "pose_source": self.index.pose_source if self.index else None,
+                "no_returns_as_free": int(self.point_counts["no_return"]),
+                "skipped": dict(st.skipped), "repaired": dict(st.repaired),
+                "log_truncated": st.truncated}
+
+    def _truth_metrics(self) -> dict[str, Any]:
+        """AUC against the simulator's world, on test points along the true rays of every
+        fifth cloud: occupied within 0.1 m of a surface, free beyond 0.25 m."""
+        idx = self.index
+        data = idx.attachments.get(WORLD3D_ATTACHMENT)
+        if data is None or not len(idx.ground_truth_times):
+            return {}
+        try:
+            world = World3D.from_json(data.decode())
+        except (KeyError, TypeError, ValueError, UnicodeDecodeError) as exc:
+            log.warning("%s: the world attachment is malformed (%s)", self.log_path, exc)
+            return {}
+        P, y = world_test_points(world, self.test_clouds, idx, self.sampling)
+        if not len(y) or y.min() == y.max():
+            return {}
+        return {"auc": roc_auc(y, self.hmap.occupancy(P)), "auc_test_points": len(y)}
+
+
+def world_test_points(world: World3D, clouds: list[CloudRecord], index: CloudLogIndex,
+                      sampling: CloudSamplingConfig, seed: int = 0,
+                      occupied_within: float = 0.1, free_beyond: float = 0.25
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Points along the rays of ``clouds`` cast from the true sensor pose (ground truth ∘
+    the sensor's mounting), labelled by the world's signed distance."""
+    rng = np.random.default_rng(seed)
+    cfg = CloudSamplingConfig(2.0, 0.0, sampling.no_return_length, sampling.max_range,
+                              sampling.min_range)
+    parts = []
+    for rec in clouds:
+        gt = ground_truth_transform(index, rec.stamp)
+        mount = index.tree.lookup(BASE_FRAME, rec.frame_id, rec.stamp)
+        if gt is None or mount is None:
+            continue
+        X, _y, _ = ray_samples(rec.points, gt @ mount, cfg, rng)
+        parts.append(X)
+    if not parts:
+        return np.zeros((0, 3)), np.zeros(0)
+    P = np.vstack(parts)
+    d = world.signed_distance(P)
+    keep = (d <= occupied_within) | (d > free_beyond)
+    return P[keep], (d[keep] <= occupied_within).astype(float)

@@ -1,0 +1,142 @@
+"""The 2D sensor model of a replay: LaserScan logs through the SLAM system (front end,
+pose graph, loop closure, map updates), and their outputs."""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import numpy as np
+
+from ..errors import SlamHilbertError
+from ..evaluation.protocols import ate_rms, world_auc
+from ..io.mcap_index import LogIndex, index_log, read_world
+from ..io.mcap_reader import read_log
+from ..io.mcap_records import message_count
+from ..maps.mapping import make_map
+from ..sim.world2d import World
+from ..slam.odom_lag import resolve_odom_time_offset
+from ..slam.system import SlamSystem
+from ..telemetry import Skip, Stage
+from .outputs import write_ground_truth, write_map_files, write_trajectories
+from .replay import ReplayPipeline
+
+log = logging.getLogger(__name__)
+
+
+class ScanReplayPipeline(ReplayPipeline):
+    """A LaserScan log replayed through ``SlamSystem``: poses from SLAM, odometry or the
+    log (``cfg.poses``)."""
+
+    index: LogIndex | None
+    system: SlamSystem | None
+
+    def index_log(self) -> None:
+        inp = self.cfg.input
+        self.index = index_log(self.log_path, inp.scan_topic, inp.odom_topic, self.stats,
+                               repair_reversing=inp.odom_repair_reversing,
+                               max_odom_speed=inp.max_odom_speed,
+                               max_odom_turn_rate=inp.max_odom_turn_rate)
+        self.expected_scans = message_count(self.log_path, self.index.scan_topic)
+
+    def estimate_odometry_offset(self) -> None:
+        with self.timer.stage(Stage.ODOMETRY_OFFSET):
+            self.offset = resolve_odom_time_offset(self.log_path, self.index, self.cfg.input)
+
+    def replay_scans(self) -> None:
+        """Step the system through the log, then finish it (final map). A log damaged
+        part-way stops the loop early (counted); a stop signal ends it at a scan boundary
+        (no final rebuild); any other error is kept in ``failure`` for after the partial
+        outputs are written."""
+        inp = self.cfg.input
+        self.system = SlamSystem(self.cfg, make_map(self.cfg), self.timer)
+        records = read_log(self.log_path, reorder_window=inp.reorder_window,
+                           max_odom_gap=inp.max_odom_gap, stats=self.stats,
+                           index=self.index, odom_time_offset=self.offset,
+                           max_range=inp.max_range, max_beams=inp.max_beams)
+        try:
+            for i, rec in enumerate(records):
+                self.system.step(rec)
+                if self.progress:
+                    self.progress(i + 1, self.expected_scans)
+                if self.stopped_by:
+                    break
+            if not self.stopped_by:
+                self.failure = self._unusable_scans()
+                if self.failure is None:
+                    self.system.finish()
+        except SlamHilbertError as exc:
+            log.error("replay stopped early: %s; writing what was computed", exc)
+            self.stats.skipped[Skip.STOPPED_EARLY] += 1
+        except Exception as exc:  # unexpected: keep it for after the outputs are written
+            self.failure = exc
+            self.stats.skipped[Skip.STOPPED_EARLY] += 1
+        try:  # the threads' queued work (and their error, when the loop had none)
+            self.system.close()
+        except Exception as exc:
+            if self.failure is None:
+                self.failure = exc
+                self.stats.skipped[Skip.STOPPED_EARLY] += 1
+
+    def write_outputs(self) -> None:
+        system, cfg = self.system, self.cfg
+        times, poses = system.trajectory()
+        key_poses = system.keyframe_poses()
+        keyscans = [kf.record for kf in system.keyframes]
+        self.metrics = self._metrics()
+        write_trajectories(self.out, times, poses,
+                           np.array([kf.stamp for kf in system.keyframes]), key_poses)
+        if system.hmap.is_fitted:
+            self.check_fit(system.hmap.occupancy, *self._training_sample(key_poses))
+            truth = self._truth_metrics(times, poses, keyscans)
+            if truth:  # a simulated log: its true poses beside the trajectory, for evo
+                write_ground_truth(self.out, times, self.index.ground_truth_times,
+                                   self.index.ground_truth_poses)
+            self.metrics.update(truth)
+            self.metrics["map_picture_resolution_m"] = write_map_files(
+                self.out, system.hmap, cfg.to_dict(),
+                f"Hilbert map ({cfg.features.kind}, poses: {cfg.poses})",
+                cfg.output.render_resolution, times, poses, key_poses, keyscans)
+        self.metrics["odom_time_offset_s"] = self.offset
+
+    def _training_sample(self, key_poses: np.ndarray, target: int = 20000
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """Training samples of evenly spread keyframes at their final poses (map frame)."""
+        kfs = self.system.keyframes
+        step = max(1, sum(len(kf.samples) for kf in kfs) // target)  # keyframes apart
+        chosen = [i for i in range(0, len(kfs), step) if len(kfs[i].samples)]
+        if not chosen:
+            return np.zeros((0, 2)), np.zeros(0)
+        return (np.vstack([kfs[i].samples_in_map(key_poses[i]) for i in chosen]),
+                np.concatenate([kfs[i].samples.labels for i in chosen]))
+
+    def _metrics(self) -> dict[str, Any]:
+        system, stats = self.system, self.stats
+        return {"scans": int(stats.scans), "keyframes": len(system.keyframes),
+                "loop_closures": len(system.closures),
+                "samples": int(sum(len(kf.samples) for kf in system.keyframes)),
+                "skipped": dict(stats.skipped), "repaired": dict(stats.repaired),
+                "log_truncated": stats.truncated, "poses": self.cfg.poses,
+                "slam_counts": dict(system.counts),
+                "odometry_calibration": system.frontend.calibration_summary(),
+                "closures": [{"from": c.j, "to": c.k, "correction_m": round(c.correction, 4),
+                              "score": round(c.score, 3),
+                              "relative_pose": [round(float(v), 5) for v in c.relative]}
+                             for c in system.closures]}
+
+    def _truth_metrics(self, times: np.ndarray, poses: np.ndarray, keyscans) -> dict:
+        """AUC against the true world and ATE, for simulated logs that carry them."""
+        idx = self.index
+        world_json = read_world(idx)
+        if world_json is None or not len(idx.ground_truth_times):
+            return {}
+        try:
+            world = World.from_json(world_json)
+        except (KeyError, TypeError, ValueError) as exc:
+            log.warning("%s: the world attachment is malformed (%s); no ground-truth scores",
+                        self.log_path, exc)
+            return {}
+        return {"auc": world_auc(self.system.hmap.occupancy, world, keyscans,
+                                 idx.ground_truth_times, idx.ground_truth_poses),
+                "ate_rms_m": ate_rms(times, poses, idx.ground_truth_times,
+                                     idx.ground_truth_poses)}

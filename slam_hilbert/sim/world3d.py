@@ -1,0 +1,245 @@
+"""A 3D simulator: worlds of boxes, vertical cylinders and planes, a robot driving a loop
+with a rotating multi-beam lidar (16 rings by default), drifting odometry.
+
+The log it writes is a 3D log as robots record them: ``/points`` PointCloud2 (organised,
+rings × azimuths, NaN where a beam has no return, ``is_dense`` false), ``/tf`` map → odom
+→ base_link (the odometry, and the correction that makes map → base_link the true pose),
+``/tf_static`` base_link → lidar (offset and tilt), ``/odom`` and ``/ground_truth``
+Odometry, and the world as the ``world3d.json`` attachment: the independent truth of the
+tests (``World3D.occupied``).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..geometry.se3 import (
+    euler_to_quaternion,
+    invert,
+    make_transform,
+    matrix_to_quaternion,
+    planar_transform,
+)
+from .world2d import World, drifting_odometry, route_poses
+
+
+@dataclass
+class World3D:
+    """Solids in metres: ``boxes`` ``(B, 6)`` axis-aligned (x0 y0 z0 x1 y1 z1),
+    ``cylinders`` ``(C, 5)`` vertical (cx cy radius z0 z1), ``planes`` ``(P, 4)``
+    half-spaces n·x ≤ d (n a unit normal; the floor is n = (0, 0, 1), d = 0), and a
+    closed driving ``route`` ``(K, 2)`` on the floor."""
+
+    name: str
+    boxes: np.ndarray
+    cylinders: np.ndarray
+    planes: np.ndarray
+    route: np.ndarray
+
+    def to_json(self) -> str:
+        return json.dumps({"name": self.name, "boxes": self.boxes.tolist(),
+                           "cylinders": self.cylinders.tolist(),
+                           "planes": self.planes.tolist(), "route": self.route.tolist()})
+
+    @classmethod
+    def from_json(cls, text: str | dict) -> World3D:
+        d = json.loads(text) if isinstance(text, str) else text
+        return cls(d["name"], *(np.asarray(d[k], float).reshape(-1, n) for k, n in
+                                (("boxes", 6), ("cylinders", 5), ("planes", 4),
+                                 ("route", 2))))
+
+    def signed_distance(self, pts: np.ndarray) -> np.ndarray:
+        """Signed distance (m) from points ``(N, 3)`` to the nearest solid (negative
+        inside); exact for boxes, cylinders and half-spaces."""
+        out = np.full(len(pts), np.inf)
+        for s in range(0, len(pts), 8192):
+            p = pts[s : s + 8192]
+            d = [np.full(len(p), np.inf)]
+            if len(self.boxes):
+                lo, hi = self.boxes[:, :3], self.boxes[:, 3:]
+                c, h = 0.5 * (lo + hi), 0.5 * (hi - lo)
+                q = np.abs(p[:, None, :] - c[None]) - h[None]
+                outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
+                d.append((outside + np.minimum(q.max(-1), 0.0)).min(1))
+            if len(self.cylinders):
+                cy = self.cylinders
+                radial = np.hypot(p[:, None, 0] - cy[None, :, 0],
+                                  p[:, None, 1] - cy[None, :, 1]) - cy[None, :, 2]
+                zc, zh = 0.5 * (cy[:, 3] + cy[:, 4]), 0.5 * (cy[:, 4] - cy[:, 3])
+                axial = np.abs(p[:, None, 2] - zc[None]) - zh[None]
+                q = np.stack([radial, axial], -1)
+                d.append((np.linalg.norm(np.maximum(q, 0.0), axis=-1)
+                          + np.minimum(q.max(-1), 0.0)).min(1))
+            if len(self.planes):
+                d.append((p @ self.planes[:, :3].T - self.planes[:, 3]).min(1))
+            out[s : s + 8192] = np.min(d, axis=0)
+        return out
+
+    def occupied(self, pts: np.ndarray, within: float = 0.05) -> np.ndarray:
+        """True occupancy: inside a solid or within ``within`` m of its surface."""
+        return self.signed_distance(pts) <= within
+
+    def raycast(self, origin: np.ndarray, dirs: np.ndarray, max_range: float) -> np.ndarray:
+        """Exact range along unit directions ``(R, 3)`` from ``origin`` to the first
+        surface (inf beyond ``max_range`` or without a hit)."""
+        o = np.asarray(origin, float)
+        best = np.full(len(dirs), np.inf)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            if len(self.boxes):  # slabs
+                inv = 1.0 / dirs
+                t0 = (self.boxes[None, :, :3] - o) * inv[:, None, :]
+                t1 = (self.boxes[None, :, 3:] - o) * inv[:, None, :]
+                near = np.nanmax(np.minimum(t0, t1), axis=-1)
+                far = np.nanmin(np.maximum(t0, t1), axis=-1)
+                ok = (near <= far) & (near > 1e-9)
+                best = np.minimum(best, np.where(ok, near, np.inf).min(1))
+            if len(self.cylinders):
+                cy = self.cylinders
+                dx, dy = dirs[:, None, 0], dirs[:, None, 1]
+                ox, oy = o[0] - cy[None, :, 0], o[1] - cy[None, :, 1]
+                a = dx * dx + dy * dy
+                b = 2 * (ox * dx + oy * dy)
+                c = ox * ox + oy * oy - cy[None, :, 2] ** 2
+                disc = b * b - 4 * a * c
+                t = (-b - np.sqrt(disc)) / (2 * a)
+                z = o[2] + t * dirs[:, None, 2]
+                ok = (disc >= 0) & (t > 1e-9) & (z >= cy[None, :, 3]) & (z <= cy[None, :, 4])
+                best = np.minimum(best, np.where(ok, t, np.inf).min(1))
+                for zc in (3, 4):  # end caps
+                    t = (cy[None, :, zc] - o[2]) / dirs[:, None, 2]
+                    x = ox + t * dx
+                    y = oy + t * dy
+                    ok = (t > 1e-9) & (x * x + y * y <= cy[None, :, 2] ** 2)
+                    best = np.minimum(best, np.where(ok, t, np.inf).min(1))
+            if len(self.planes):
+                n, dd = self.planes[:, :3], self.planes[:, 3]
+                den = dirs @ n.T
+                t = (dd[None] - o @ n.T) / den
+                ok = (den < 0) & (t > 1e-9)
+                best = np.minimum(best, np.where(ok, t, np.inf).min(1))
+        return np.where(best <= max_range, best, np.inf)
+
+
+def _walls(x0, y0, x1, y1, height, thick=0.2) -> list[list[float]]:
+    return [[x0, y0, 0, x1, y0 + thick, height], [x0, y1 - thick, 0, x1, y1, height],
+            [x0, y0, 0, x0 + thick, y1, height], [x1 - thick, y0, 0, x1, y1, height]]
+
+
+def warehouse_world() -> World3D:
+    """A 24 × 16 m hall, 3 m high: outer walls, two rows of shelves, pillars, a table on
+    four thin legs, a low crate and a ramp-like step; the route loops round the shelves."""
+    boxes = _walls(0, 0, 24, 16, 3.0)
+    boxes += [[5, 6, 0, 11, 7, 2.2], [13, 6, 0, 19, 7, 1.6],  # shelf rows
+              [5, 9, 0, 11, 10, 1.2], [13, 9, 0, 19, 10, 2.6],
+              [2.0, 12.5, 0.72, 3.6, 13.5, 0.78],  # table top
+              [20.5, 2.0, 0, 21.5, 3.0, 0.5],  # crate
+              [11.5, 12.8, 0, 12.5, 13.2, 1.0]]  # box post
+    legs = [[2.05, 12.55], [3.55, 12.55], [2.05, 13.45], [3.55, 13.45]]
+    cylinders = [[x, y, 0.03, 0.0, 0.72] for x, y in legs]
+    cylinders += [[8, 3, 0.25, 0, 3.0], [16, 3, 0.25, 0, 3.0], [8, 13, 0.25, 0, 3.0],
+                  [16, 13, 0.25, 0, 3.0], [12, 8, 0.15, 0, 1.8]]
+    planes = [[0.0, 0.0, 1.0, 0.0], [0.0, 0.0, -1.0, -3.0]]  # floor, ceiling at 3 m
+    route = np.array([[3, 3], [21, 3], [21, 8], [21, 13], [3, 13], [3, 8]], float)
+    return World3D("warehouse", np.asarray(boxes, float), np.asarray(cylinders, float),
+                   np.asarray(planes, float), route)
+
+
+WORLDS_3D = {"warehouse": warehouse_world}
+
+
+@dataclass
+class LidarSimConfig:
+    """Robot, lidar and odometry noise (SI units, radians). The lidar sits at
+    ``mount_xyz`` on base_link, tilted by ``mount_rpy`` (roll, pitch, yaw)."""
+
+    world: str = "warehouse"
+    duration: float = 40.0
+    speed: float = 0.8
+    scan_rate: float = 2.0
+    odom_rate: float = 20.0
+    rings: int = 16
+    fov_up: float = np.radians(15.0)
+    fov_down: float = np.radians(-15.0)
+    azimuths: int = 360
+    max_range: float = 30.0
+    range_noise: float = 0.01
+    dropout: float = 0.01
+    odom_trans_noise: float = 0.02
+    odom_rot_noise: float = 0.02
+    odom_rot_per_metre: float = 0.005
+    heading_bias: float = 0.0015
+    mount_xyz: tuple[float, float, float] = (0.2, 0.0, 0.6)
+    mount_rpy: tuple[float, float, float] = (0.0, np.radians(8.0), 0.0)
+    seed: int = 0
+    smoothing: float = 1.0
+    wheel_radius_bias: float = 0.0  # fraction, as ``SimConfig.wheel_radius_bias``
+
+
+def lidar_directions(cfg: LidarSimConfig) -> np.ndarray:
+    """Unit beam directions ``(rings · azimuths, 3)`` in the lidar frame, ring-major."""
+    elev = np.linspace(cfg.fov_down, cfg.fov_up, cfg.rings)
+    az = 2 * np.pi * np.arange(cfg.azimuths) / cfg.azimuths
+    e, a = np.meshgrid(elev, az, indexing="ij")
+    return np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], -1).reshape(-1, 3)
+
+
+def lidar_points(world: World3D, sensor_pose: np.ndarray, dirs: np.ndarray,
+                 cfg: LidarSimConfig, rng: np.random.Generator) -> np.ndarray:
+    """One sweep ``(R, 3)`` in the lidar frame: noisy returns, NaN rows without one."""
+    r = world.raycast(sensor_pose[:3, 3], dirs @ sensor_pose[:3, :3].T, cfg.max_range)
+    r = r + rng.normal(0, cfg.range_noise, r.shape)
+    r[rng.random(r.shape) < cfg.dropout] = np.nan
+    r[~np.isfinite(r)] = np.nan
+    return dirs * r[:, None]
+
+
+def simulate_3d(out: str | Path, cfg: LidarSimConfig | None = None) -> dict:
+    """Drive the robot and write a 3D MCAP log (layout in the module docstring)."""
+    from ..io.cloud_log import WORLD3D_ATTACHMENT
+    from ..io.mcap_writer import LogWriter
+
+    cfg = cfg or LidarSimConfig()
+    if cfg.world not in WORLDS_3D:
+        raise InputError(f"unknown 3D world {cfg.world!r}; choose one of {sorted(WORLDS_3D)}")
+    if cfg.duration <= 0 or cfg.rings < 1 or cfg.azimuths < 1:
+        raise InputError("duration must be > 0, rings and azimuths >= 1")
+    world = WORLDS_3D[cfg.world]()
+    rng = np.random.default_rng(cfg.seed)
+    t_odom = np.arange(0, cfg.duration, 1.0 / cfg.odom_rate)
+    planar = World(world.name, np.zeros((0, 4)), world.route)
+    truth = route_poses(planar, cfg, t_odom)  # uses route, speed, smoothing
+    odom = drifting_odometry(truth, cfg, rng)
+    per = max(1, round(cfg.odom_rate / cfg.scan_rate))
+    mount_q = euler_to_quaternion(*cfg.mount_rpy)
+    mount = make_transform(np.asarray(cfg.mount_xyz, float), mount_q)
+    dirs = lidar_directions(cfg)
+    t0 = 1000.0
+    n_clouds = 0
+    with LogWriter(out) as w:
+        w.write_tf3d(t0, "base_link", "lidar", np.asarray(cfg.mount_xyz, float), mount_q,
+                     topic="/tf_static")
+        w.write_metadata("slam_hilbert.sim3d", {k: str(v) for k, v in asdict(cfg).items()})
+        w.write_attachment(WORLD3D_ATTACHMENT, world.to_json().encode(), stamp=t0)
+        for k, t in enumerate(t_odom):
+            T_odom = planar_transform(odom[k])
+            T_true = planar_transform(truth[k])
+            odom7, correction7 = _pose7(T_odom), _pose7(T_true @ invert(T_odom))
+            w.write_odometry(t0 + t, odom7)
+            w.write_tf3d(t0 + t, "odom", "base_link", odom7[:3], odom7[3:])
+            w.write_tf3d(t0 + t, "map", "odom", correction7[:3], correction7[3:])
+            if k % per == 0:
+                w.write_odometry(t0 + t, _pose7(T_true), topic="/ground_truth", frame_id="map")
+                pts = lidar_points(world, T_true @ mount, dirs, cfg, rng)
+                w.write_cloud(t0 + t, pts, frame_id="lidar", height=cfg.rings)
+                n_clouds += 1
+    return {"scans": n_clouds, "world": world.name, "duration_s": cfg.duration,
+            "rays_per_cloud": len(dirs)}
+
+
+def _pose7(T: np.ndarray) -> np.ndarray:
+    return np.concatenate([T[:3, 3], matrix_to_quaternion(T[:3, :3])])

@@ -1,0 +1,1 @@
+"""Pictures and exports of a map: PNG renders, 3D slices, Foxglove MCAP, OctoMap trees."""

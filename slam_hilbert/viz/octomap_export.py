@@ -1,0 +1,143 @@
+"""OctoMap through its Python binding (``octomap-python``, the optional ``octomap`` extra):
+the 3D baseline fed the same rays as a Hilbert map, and Hilbert maps written as OctoMap
+binary trees (``.bt``) that OctoMap's own tools and planners read.
+
+A ``.bt`` stores each known leaf as occupied or free (maximum likelihood); cells where
+the Hilbert map has no evidence (log-odds within ``unknown_band`` of 0) stay unknown.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+
+
+def _octomap():
+    try:
+        import octomap
+    except ImportError as exc:  # pragma: no cover - depends on the installation
+        raise InputError("OctoMap support needs octomap-python: pip install "
+                         "'slam_hilbert[octomap]'") from exc
+    return octomap
+
+
+def have_octomap() -> bool:
+    try:
+        _octomap()
+    except InputError:
+        return False
+    return True
+
+
+class OctoMapBaseline:
+    """An OctoMap ``OcTree`` of ``resolution`` m with OctoMap's default sensor model;
+    ``occupancy`` answers 0.5 for unknown space, like a Hilbert map without data."""
+
+    def __init__(self, resolution: float, max_range: float = -1.0) -> None:
+        if not resolution > 0:
+            raise InputError("OctoMap resolution must be > 0")
+        self.resolution = float(resolution)
+        self.max_range = float(max_range)
+        self.tree = _octomap().OcTree(self.resolution)
+
+    def insert(self, points: np.ndarray, origin: np.ndarray) -> None:
+        """One cloud: returns ``(N, 3)`` and the sensor origin (3,), fixed frame."""
+        self.tree.insertPointCloud(np.ascontiguousarray(points, dtype=np.float64),
+                                   np.asarray(origin, dtype=np.float64), maxrange=self.max_range)
+
+    def occupancy(self, X: np.ndarray) -> np.ndarray:
+        """p(occupied) of each point ``(N, 3)``: its leaf's probability, 0.5 if unknown."""
+        null = _octomap().NullPointerException
+        out = np.full(len(X), 0.5)
+        search = self.tree.search
+        for i, x in enumerate(np.asarray(X, dtype=np.float64)):
+            try:
+                out[i] = search(x).getOccupancy()
+            except null:
+                pass
+        return out
+
+    def write_bt(self, path: str | Path) -> int:
+        """The tree as ``.bt``; returns the file size in bytes."""
+        self.tree.writeBinary(str(path).encode())
+        return Path(path).stat().st_size
+
+
+MAX_EXPORT_CELLS = 50_000_000  # cells evaluated for one .bt (minutes, several GiB in OctoMap)
+
+
+def export_extent(bounds: tuple[float, ...], resolution: float,
+                  max_cells: int = MAX_EXPORT_CELLS) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) corners of OctoMap's grid (keys centred on multiples of the resolution)
+    covering ``bounds``; a resolution that gives more than ``max_cells`` cells, or that is
+    coarser than the map itself, is refused before any work."""
+    if not (np.isfinite(resolution) and resolution > 0):
+        raise InputError(f"resolution must be a finite number > 0, not {resolution}")
+    size = np.array(bounds[1::2], float) - np.array(bounds[0::2], float)
+    if resolution > size.max():
+        raise InputError(f"a resolution of {resolution:g} m is coarser than the whole map "
+                         f"({' x '.join(f'{v:.1f}' for v in size)} m)")
+    lo = np.floor(np.array(bounds[0::2]) / resolution) * resolution
+    hi = np.ceil(np.array(bounds[1::2]) / resolution) * resolution
+    cells = float(np.prod(np.maximum(1.0, np.round((hi - lo) / resolution))))
+    if cells > max_cells:
+        finest = float(np.cbrt(np.prod(size) / max_cells))
+        raise InputError(f"{resolution:g} m cells over {' x '.join(f'{v:.1f}' for v in size)} "
+                         f"m are {cells:.3g} cells (at most {max_cells:,}); use a resolution "
+                         f"of at least {finest:.3g} m")
+    return lo, hi
+
+
+def export_bt(hmap, path: str | Path, resolution: float,
+              bounds: tuple[float, ...] | None = None, unknown_band: float = 0.05,
+              chunk: int = 1 << 20) -> dict:
+    """Write a 3D Hilbert map as an OctoMap ``.bt`` at ``resolution`` m: every cell centre
+    of ``bounds`` (xmin xmax ymin ymax zmin zmax; default the map's stored bounds, else
+    the extent of its nonzero weights widened by the kernel's width, so a map trained
+    only through ``partial_fit`` exports too) whose log-odds is beyond ±``unknown_band``
+    becomes an occupied (> 0) or free leaf. Returns counts and the file size."""
+    from .render2d import weights_extent
+    from .render3d import voxel_centres
+
+    if getattr(hmap.features, "dim_", None) != 3:
+        raise InputError("only 3D maps can be written as OctoMap trees")
+    if bounds is None:  # the kernel's width (the sparse radius, ℓ for RBF kinds) as margin
+        bounds = (getattr(hmap, "map_metadata_", {}).get("bounds")
+                  or weights_extent(hmap, pad=1.0 / hmap.features._kernel_scale()))
+    if bounds is None:
+        raise InputError("the map has no nonzero weights to take its extent from; pass "
+                         "bounds")
+    if len(bounds) != 6:
+        raise InputError(f"bounds must be 6 numbers (xmin xmax ymin ymax zmin zmax), got "
+                         f"{len(bounds)}")
+    lo, hi = export_extent(bounds, resolution)
+    tree = _octomap().OcTree(float(resolution))
+    C = voxel_centres(tuple(v for pair in zip(lo, hi, strict=True) for v in pair), resolution)
+    n_occ = n_free = 0
+    for s in range(0, len(C), chunk):
+        c = C[s : s + chunk]
+        f = hmap.log_odds(c)
+        occ, free = c[f > unknown_band], c[f < -unknown_band]
+        if len(occ):
+            tree.updateNodes(occ, True, lazy_eval=True)
+        if len(free):
+            tree.updateNodes(free, False, lazy_eval=True)
+        n_occ += len(occ)
+        n_free += len(free)
+    if n_occ + n_free == 0:
+        raise InputError(f"no cell of the map is known at {resolution} m (every cell's "
+                         f"log-odds is within ±{unknown_band}); nothing written")
+    tree.updateInnerOccupancy()
+    tree.writeBinary(str(path).encode())
+    return {"occupied_cells": n_occ, "free_cells": n_free, "resolution": float(resolution),
+            "bytes": Path(path).stat().st_size}
+
+
+def read_bt(path: str | Path):
+    """An OctoMap tree read from ``.bt`` (for checks and tools)."""
+    if not Path(path).exists():
+        raise InputError(f"{path}: no such file")
+    return _octomap().OcTree(str(path).encode())
