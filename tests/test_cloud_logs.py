@@ -34,7 +34,7 @@ from slam_hilbert.sim.world3d import LidarSimConfig, simulate_3d, warehouse_worl
 
 TILTED = LidarSimConfig(duration=12.0, mount_xyz=(0.3, 0.1, 0.8),
                         mount_rpy=(np.radians(6.0), np.radians(20.0), np.radians(30.0)),
-                        azimuths=180)
+                        azimuths=180, scan_rate=2.0)
 
 
 def _rot(axis: int, a: float) -> np.ndarray:
@@ -293,7 +293,7 @@ def test_min_range_drops_the_robots_own_body_and_dense_clouds_are_thinned(tmp_pa
     path = _cloud_log(tmp_path / "body.mcap", [("map", "base_link"), ("base_link", "lidar")],
                       np.vstack([world, body]))
     cfg = tmp_path / "c.toml"
-    cfg.write_text("[input]\nmin_range = 0.5\n")
+    cfg.write_text("poses = \"given\"\n\n[input]\nmin_range = 0.5\n")  # every cloud sampled
     monkeypatch.setattr(p3, "MAX_CLOUD_SAMPLES", 150_000)
     assert main(["replay", str(path), "--out", str(tmp_path / "r"), "--config", str(cfg)]) == 0
     m = json.loads((tmp_path / "r" / "metrics.json").read_text())

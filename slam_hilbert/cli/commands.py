@@ -44,9 +44,13 @@ def _progress(desc: str, unit: str = "scan", total: int | None = None,
 
 def summary(metrics: dict, out: str | Path) -> str:
     """The aligned table printed after a replay."""
-    if metrics.get("dimension") == 3:
+    if metrics.get("dimension") == 3 and metrics.get("poses") == "given":
         rows = [("clouds", metrics["scans"]), ("samples", metrics["samples"]),
                 ("poses", f"given ({metrics.get('pose_source')})")]
+    elif metrics.get("dimension") == 3:
+        rows = [("clouds", metrics["scans"]), ("keyframes", metrics["keyframes"]),
+                ("loop closures", metrics["loop_closures"]), ("samples", metrics["samples"]),
+                ("poses", "slam (3D)")]
     else:
         rows = [("scans", metrics["scans"]), ("keyframes", metrics["keyframes"]),
                 ("loop closures", metrics["loop_closures"]), ("poses", metrics["poses"])]

@@ -114,12 +114,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0,
                    help="seed of every random draw (odometry noise, range noise, path)")
     p.add_argument("--world", default=None,
-                   help="office, campus, twin_rooms, distinct_rooms; with --3d: warehouse "
-                        "(default: office, or warehouse with --3d)")
+                   help="office, campus, twin_rooms, distinct_rooms; with --3d: warehouse, "
+                        "aisles (200 m loop) (default: office, or warehouse with --3d)")
     p.add_argument("--duration", type=_positive_float, default=None, metavar="S",
                    help="seconds driven (default 180; 60 with --3d)")
     p.add_argument("--3d", dest="three_d", action="store_true",
-                   help="a 3D world and a 16-ring lidar: PointCloud2 + TF + odometry")
+                   help="a 3D world and a 16-ring lidar at 10 Hz: PointCloud2 + TF + odometry")
 
     p = command("convert", "convert a CARMEN log or a ROS bag to the project's MCAP layout",
                 "  slam-hilbert convert intel.clf.bz2 --out intel.mcap\n"

@@ -10,6 +10,7 @@ from .sections import (
     GraphConfig,
     InputConfig,
     KeyframeConfig,
+    Lidar3DConfig,
     LoopClosureConfig,
     MapConfig,
     OutputConfig,
@@ -19,6 +20,6 @@ from .sections import (
 
 __all__ = [
     "AdaptationConfig", "FeatureConfig", "FrontendConfig", "GraphConfig", "InputConfig",
-    "KeyframeConfig", "LoopClosureConfig", "MapConfig", "OutputConfig", "RunConfig",
-    "SamplesConfig", "config_from_dict", "load_config", "to_toml",
+    "KeyframeConfig", "Lidar3DConfig", "LoopClosureConfig", "MapConfig", "OutputConfig",
+    "RunConfig", "SamplesConfig", "config_from_dict", "load_config", "to_toml",
 ]

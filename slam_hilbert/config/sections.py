@@ -231,6 +231,28 @@ class LoopClosureConfig:
 
 
 @dataclass
+class Lidar3DConfig:
+    """3D SLAM: the lidar front end, keyframes and loop closure (metres, radians)."""
+
+    voxel: float = setting(0.3, positive, "m: local map voxel; clouds registered at 1.5×, "
+                           "merged at 0.5× it")
+    max_per_voxel: int = setting(20, at_least(1), "points a local map voxel keeps")
+    map_radius: float = setting(40.0, positive, "m: local map kept around the sensor")
+    min_range: float = setting(0.5, non_negative, "m: closer returns (the robot) not matched")
+    initial_threshold: float = setting(0.5, positive, "m: correspondence distance before the "
+                                       "adaptive one has data")
+    max_threshold: float = setting(2.0, positive, "m: the adaptive distance's upper bound")
+    keyframe_distance: float = setting(1.0, positive, "m travelled between keyframes")
+    odometry_factors: bool = setting(True, None, "the log's odometry as graph factors on the "
+                                     "axes where it beats the front end")
+    keyframe_rotation: float = setting(0.35, positive, "rad turned between keyframes")
+    loop_min_travel: float = setting(15.0, positive, "m of path before a place can close")
+    loop_radius: float = setting(2.0, positive, "m: gate radius beyond 3 sigma")
+    loop_min_inliers: float = setting(0.7, ratio, "share of a cloud on the submap to close")
+    loop_max_rms: float = setting(0.06, positive, "m: fit a closure must reach")
+
+
+@dataclass
 class GraphConfig:
     """The iSAM2 pose graph."""
 
@@ -262,6 +284,7 @@ class RunConfig:
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
     loop_closure: LoopClosureConfig = field(default_factory=LoopClosureConfig)
     graph: GraphConfig = field(default_factory=GraphConfig)
+    lidar: Lidar3DConfig = field(default_factory=Lidar3DConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
 
     def to_dict(self) -> dict[str, Any]:

@@ -108,3 +108,64 @@ def interpolate_transform(t: float, times: np.ndarray, translations: np.ndarray,
     u = (t - times[i - 1]) / dt if dt > 0 else 0.0
     return make_transform(translations[i - 1] + u * (translations[i] - translations[i - 1]),
                           slerp(quaternions[i - 1], quaternions[i], u))
+
+
+def rotation_exp(omega: np.ndarray) -> np.ndarray:
+    """The rotation matrix of a rotation vector (axis × angle, radians; Rodrigues)."""
+    omega = np.asarray(omega, dtype=np.float64)
+    th = float(np.linalg.norm(omega))
+    K = np.array([[0, -omega[2], omega[1]], [omega[2], 0, -omega[0]],
+                  [-omega[1], omega[0], 0]])
+    if th < 1e-12:
+        return np.eye(3) + K
+    return np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th**2 * (K @ K)
+
+
+def rotation_log(R: np.ndarray) -> np.ndarray:
+    """The rotation vector of a rotation matrix (inverse of ``rotation_exp``)."""
+    c = float(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))
+    th = np.arccos(c)
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if th < 1e-9:
+        return 0.5 * w
+    if np.pi - th < 1e-6:  # near π: the axis from the symmetric part
+        axis = np.sqrt(np.maximum((np.diag(R) + 1) / 2, 0.0))
+        axis *= np.sign(w + (w == 0))
+        return th * axis / max(np.linalg.norm(axis), 1e-12)
+    return th / (2 * np.sin(th)) * w
+
+
+def increment(delta: np.ndarray) -> np.ndarray:
+    """The 4×4 transform of a small step ``(ω, v)`` (6,) applied on the left: a point p
+    goes to exp(ω) p + v (the parametrisation of the registration's Gauss–Newton)."""
+    T = np.eye(4)
+    T[:3, :3] = rotation_exp(delta[:3])
+    T[:3, 3] = delta[3:]
+    return T
+
+
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """The 6×6 adjoint of ``T`` for twists ordered (rotation, translation), as GTSAM's
+    Pose3: a body-frame twist ξ of T's child frame is Ad_T ξ in T's parent frame."""
+    R, t = T[:3, :3], T[:3, 3]
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    A = np.zeros((6, 6))
+    A[:3, :3] = R
+    A[3:, 3:] = R
+    A[3:, :3] = tx @ R
+    return A
+
+
+def transform_error(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
+    """Translation (m) and rotation (rad) of ``A⁻¹ B``: how far B is from A."""
+    D = invert(A) @ B
+    return float(np.linalg.norm(D[:3, 3])), float(np.linalg.norm(rotation_log(D[:3, :3])))
+
+
+def orthonormalised(T: np.ndarray) -> np.ndarray:
+    """``T`` with its rotation block projected back onto SO(3) (rounding accumulates in
+    long products of transforms)."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    out = T.copy()
+    out[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    return out

@@ -233,9 +233,14 @@ def read_clouds(path: str | Path, index: CloudLogIndex, stats: ReadStats | None 
             stats.skipped[Skip.NO_TRANSFORM] += 1
             return
         base = tree.lookup(fixed, BASE_FRAME, msg.stamp)
+        mount = tree.lookup(BASE_FRAME, frame, msg.stamp)
+        odom_frame = tree.parent(BASE_FRAME)
+        odom = (tree.lookup(odom_frame, BASE_FRAME, msg.stamp)
+                if odom_frame is not None and mount is not None else None)
         stats.scans += 1
         yield CloudRecord(msg.stamp, msg.points, frame, sensor,
-                          base if base is not None else sensor)
+                          base if base is not None else sensor,
+                          mount if mount is not None else np.eye(4), odom)
 
     def decoded() -> Iterator:
         for _topic, data in iter_messages(path, {index.cloud_topic}, stats):

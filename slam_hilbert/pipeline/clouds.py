@@ -19,6 +19,7 @@ import numpy as np
 
 from ..errors import InputError, SlamHilbertError
 from ..evaluation.metrics import roc_auc
+from ..geometry.se3 import invert, transform_error
 from ..io.cloud_log import (
     BASE_FRAME,
     WORLD3D_ATTACHMENT,
@@ -32,14 +33,17 @@ from ..io.tum import write_tum3d
 from ..maps.mapping import make_map
 from ..sensors.cloud import CloudRecord, CloudSamplingConfig, ray_samples
 from ..sim.world3d import World3D
+from ..slam.system3d import SlamSystem3D
 from ..telemetry import Skip, Stage
 from ..viz.foxglove import FoxgloveWriter
 from ..viz.render3d import occupied_voxels, save_slices_png, slice_heights, voxel_resolution
+from .cloud_mapping import CloudMapper
 from .replay import ReplayPipeline
 
 log = logging.getLogger(__name__)
 
 TRAIN_BATCH = 1 << 16  # samples per partial_fit: clouds are gathered up to this many
+TEST_RAYS_PER_CLOUD = 2000  # rays of a test cloud (every fifth) the truth AUC samples
 
 
 def sampling_of(cfg) -> CloudSamplingConfig:
@@ -76,10 +80,6 @@ class CloudReplayPipeline(ReplayPipeline):
         self.index = index_cloud_log(self.log_path, inp.scan_topic, inp.odom_topic,
                                      self.stats)
         self.expected_scans = message_count(self.log_path, self.index.cloud_topic)
-        if self.cfg.poses != "given":
-            log.warning("%s: a 3D log is mapped with its own poses (3D SLAM is not part of "
-                        "this release); poses from %s", self.log_path, self.index.pose_source)
-            self.cfg.poses = "given"
 
     def estimate_odometry_offset(self) -> None:
         pass  # clouds are placed by the transform tree at their own stamps
@@ -96,6 +96,10 @@ class CloudReplayPipeline(ReplayPipeline):
         self.fit_y: list[np.ndarray] = []
         self.point_counts: Counter = Counter()
         self.n_samples = 0
+        self.slam = (SlamSystem3D.from_config(self.cfg.lidar) if self.cfg.poses == "slam"
+                     else None)
+        self.mapper = CloudMapper(self.cfg) if self.slam is not None else None
+        self.system = self.slam  # what ``run_replay``'s on_finish gets in 3D
         pending: list[tuple[np.ndarray, np.ndarray]] = []
         n_pending = 0
         try:
@@ -106,25 +110,29 @@ class CloudReplayPipeline(ReplayPipeline):
                                      self.rng)
                 if len(points) < len(rec.points):
                     self.stats.skipped[Skip.THINNED_POINTS] += len(rec.points) - len(points)
-                X, y, counts = ray_samples(points, rec.sensor_pose, self.sampling, self.rng)
-                self.point_counts.update(counts)
-                self.times.append(rec.stamp)
-                self.base_poses.append(rec.base_pose)
-                self.hit_z.append(X[y == 1, 2][::10])
-                if i % 5 == 0:  # test rays, and a thin sample of the data for check_fit
+                if i % 5 == 0:  # test rays of the true world
                     self.test_clouds.append(rec)
-                    self.fit_X.append(X[::50])
-                    self.fit_y.append(y[::50])
-                pending.append((X, y))
-                n_pending += len(y)
-                if n_pending >= TRAIN_BATCH:
-                    self._train(pending)
-                    n_pending = 0
+                if self.slam is not None:
+                    self._slam_step(rec, points)
+                else:
+                    X, y, counts = ray_samples(points, rec.sensor_pose, self.sampling,
+                                               self.rng)
+                    self.point_counts.update(counts)
+                    self.times.append(rec.stamp)
+                    self.base_poses.append(rec.base_pose)
+                    self._keep_fit_sample(X, y, i)
+                    pending.append((X, y))
+                    n_pending += len(y)
+                    if n_pending >= TRAIN_BATCH:
+                        self._train(pending)
+                        n_pending = 0
                 if self.progress:
                     self.progress(i + 1, self.expected_scans)
                 if self.stopped_by:
                     break
             self._train(pending)
+            if self.slam is not None and not self.stopped_by:
+                self._slam_finish()
         except SlamHilbertError as exc:
             log.error("replay stopped early: %s; writing what was computed", exc)
             self.stats.skipped[Skip.STOPPED_EARLY] += 1
@@ -135,6 +143,40 @@ class CloudReplayPipeline(ReplayPipeline):
             self.stats.skipped[Skip.CLOSE_POINTS] += self.point_counts["too_close"]
         if self.failure is None and not self.stopped_by and self.n_samples == 0:
             self.failure = self._nothing_to_map()
+
+    def _keep_fit_sample(self, X: np.ndarray, y: np.ndarray, i: int) -> None:
+        """Heights of returns for the picture's slices; a thin sample for check_fit."""
+        self.hit_z.append(X[y == 1, 2][::10])
+        if i % 5 == 0:
+            self.fit_X.append(X[::50])
+            self.fit_y.append(y[::50])
+
+    def _slam_step(self, rec: CloudRecord, points: np.ndarray) -> None:
+        """One cloud through 3D SLAM; a keyframe's samples (base frame) go to the map at
+        its estimate, and a closure re-presents the keyframes it moved."""
+        with self.timer.stage(Stage.TRACKING):
+            k = self.slam.step(rec)
+        if k is None:
+            return
+        X_base, y, counts = ray_samples(points, rec.mount, self.sampling, self.rng)
+        self.point_counts.update(counts)
+        pose = self.slam.graph.pose(k)
+        self._keep_fit_sample(X_base @ pose[:3, :3].T + pose[:3, 3], y, k)
+        with self.timer.stage(Stage.MAPPING):
+            self.mapper.add(X_base, y, pose)
+        if self.slam.closed:
+            with self.timer.stage(Stage.ADAPTATION):
+                self.mapper.adapt(self.slam.keyframe_poses(), self.slam.graph.marginal)
+
+    def _slam_finish(self) -> None:
+        """The trajectory at the final estimate; the map rebuilt there when asked."""
+        self.times, poses = (list(v) for v in self.slam.trajectory())
+        self.base_poses = poses
+        if self.cfg.adaptation.final_map == "rebuild" and self.mapper.samples:
+            with self.timer.stage(Stage.MAPPING):
+                self.mapper.rebuild(self.slam.keyframe_poses())
+        self.hmap = self.mapper.hmap
+        self.n_samples = self.mapper.n_samples
 
     def _nothing_to_map(self) -> InputError:
         """The error for a log none of whose clouds gave a training sample."""
@@ -182,7 +224,7 @@ class CloudReplayPipeline(ReplayPipeline):
         z = np.concatenate(self.hit_z) if self.hit_z else np.zeros(0)
         res = save_slices_png(self.hmap.occupancy, bounds, slice_heights(z),
                               cfg.output.render_resolution, self.out / "map.png",
-                              f"3D Hilbert map ({cfg.features.kind}, poses: given)",
+                              f"3D Hilbert map ({cfg.features.kind}, poses: {cfg.poses})",
                               poses[:, :3, 3])
         self.metrics["map_picture_resolution_m"] = res
         vres = voxel_resolution(bounds, cfg.output.voxel_resolution)
@@ -195,8 +237,17 @@ class CloudReplayPipeline(ReplayPipeline):
 
     def _metrics(self) -> dict[str, Any]:
         st = self.stats
-        return {"scans": int(st.scans), "keyframes": int(st.scans), "loop_closures": 0,
-                "samples": int(self.n_samples), "dimension": 3, "poses": "given",
+        slam = self.slam
+        return {"scans": int(st.scans),
+                "keyframes": len(slam.kf_front) if slam else int(st.scans),
+                "loop_closures": len(slam.closures) if slam else 0,
+                "slam_counts": dict(slam.counts) if slam else {},
+                "frontend_failures": slam.frontend.failures if slam else 0,
+                "closures": [{"from": c.i, "to": c.j,
+                              "inliers": round(c.registration.inliers, 3),
+                              "rms_m": round(c.registration.rms, 4)}
+                             for c in slam.closures] if slam else [],
+                "samples": int(self.n_samples), "dimension": 3, "poses": self.cfg.poses,
                 "pose_source": self.index.pose_source if self.index else None,
                 "no_returns_as_free": int(self.point_counts["no_return"]),
                 "skipped": dict(st.skipped), "repaired": dict(st.repaired),
@@ -214,10 +265,37 @@ class CloudReplayPipeline(ReplayPipeline):
         except (KeyError, TypeError, ValueError, UnicodeDecodeError) as exc:
             log.warning("%s: the world attachment is malformed (%s)", self.log_path, exc)
             return {}
+        out = {"ate_rms_m": trajectory_error(np.asarray(self.times),
+                                             np.asarray(self.base_poses), idx)}
+        if self.slam is not None:
+            out["false_closures"] = false_closures_3d(self.slam, idx)
         P, y = world_test_points(world, self.test_clouds, idx, self.sampling)
-        if not len(y) or y.min() == y.max():
-            return {}
-        return {"auc": roc_auc(y, self.hmap.occupancy(P)), "auc_test_points": len(y)}
+        if len(y) and y.min() < y.max():
+            out.update(auc=roc_auc(y, self.hmap.occupancy(P)), auc_test_points=len(y))
+        return out
+
+
+def trajectory_error(times: np.ndarray, poses: np.ndarray, index: CloudLogIndex) -> float:
+    """RMS distance (m) between base_link's estimated and true positions, in the map
+    frame as they stand (no alignment: both start at the first odometry pose)."""
+    d = [np.linalg.norm(T[:3, 3] - gt[:3, 3]) for t, T in zip(times, poses, strict=True)
+         if (gt := ground_truth_transform(index, float(t))) is not None]
+    return float(np.sqrt(np.mean(np.square(d)))) if d else float("nan")
+
+
+def false_closures_3d(slam: SlamSystem3D, index: CloudLogIndex, max_error_m: float = 0.3,
+                      max_error_rad: float = np.radians(3.0)) -> int:
+    """Closures whose relative pose is off the true one by more than the bounds."""
+    stamps = slam.keyframe_stamps()
+    bad = 0
+    for c in slam.closures:
+        gi = ground_truth_transform(index, float(stamps[c.i]))
+        gj = ground_truth_transform(index, float(stamps[c.j]))
+        if gi is None or gj is None:
+            continue
+        dt, dr = transform_error(invert(gi) @ gj, c.relative)
+        bad += int(dt > max_error_m or dr > max_error_rad)
+    return bad
 
 
 def world_test_points(world: World3D, clouds: list[CloudRecord], index: CloudLogIndex,
@@ -235,7 +313,8 @@ def world_test_points(world: World3D, clouds: list[CloudRecord], index: CloudLog
         mount = index.tree.lookup(BASE_FRAME, rec.frame_id, rec.stamp)
         if gt is None or mount is None:
             continue
-        X, _y, _ = ray_samples(rec.points, gt @ mount, cfg, rng)
+        pts = rec.points[:: -(-len(rec.points) // TEST_RAYS_PER_CLOUD)]
+        X, _y, _ = ray_samples(pts, gt @ mount, cfg, rng)
         parts.append(X)
     if not parts:
         return np.zeros((0, 3)), np.zeros(0)

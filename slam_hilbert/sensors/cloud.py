@@ -10,7 +10,7 @@ direction up to ``no_return_length`` only, never obstacles. Returns closer than
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -22,13 +22,17 @@ from .scan import SamplingConfig, free_along_rays
 @dataclass
 class CloudRecord:
     """One cloud: finite points ``(N, 3)`` in the sensor frame, the sensor's pose
-    ``T_fixed_sensor`` (4×4) and base_link's ``T_fixed_base`` in the log's fixed frame."""
+    ``T_fixed_sensor`` (4×4) and base_link's ``T_fixed_base`` in the log's fixed frame;
+    for SLAM the sensor's mounting ``T_base_sensor`` and the odometry ``T_odom_base``
+    (base_link in its parent frame; None when the log has no base_link)."""
 
     stamp: float
     points: np.ndarray
     frame_id: str
     sensor_pose: np.ndarray
     base_pose: np.ndarray
+    mount: np.ndarray = field(default_factory=lambda: np.eye(4))
+    odom_pose: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ import numpy as np
 from ..errors import InputError
 from ..geometry.se3 import (
     euler_to_quaternion,
+    increment,
     invert,
     make_transform,
     matrix_to_quaternion,
@@ -149,7 +150,31 @@ def warehouse_world() -> World3D:
                    np.asarray(planes, float), route)
 
 
-WORLDS_3D = {"warehouse": warehouse_world}
+def aisles_world() -> World3D:
+    """A 48 × 30 m hall, 5 m high, with three rows of racks (each of sections of
+    different heights, so an aisle is not the same everywhere), pillars and pallets; the
+    route runs down all four aisles in turn and back along the left wall to the start:
+    204 m, crossing its own path at the left end of the middle aisles."""
+    boxes = _walls(0, 0, 48, 30, 5.0)
+    heights = ([2.5, 4.0, 1.8, 3.2, 2.2], [3.6, 1.5, 2.8, 4.2, 2.0], [1.9, 3.0, 4.4, 2.4, 3.4])
+    for row, y in enumerate((6.25, 12.75, 19.25)):
+        for sec, h in enumerate(heights[row]):
+            x0 = 7.0 + sec * 7.0
+            boxes.append([x0, y - 0.5, 0, x0 + 6.4, y + 0.5, h])
+    boxes += [[46.0, 24.0, 0, 47.5, 25.5, 1.2], [23.0, 26.5, 0, 24.2, 27.7, 0.9],
+              [1.0, 17.0, 0, 2.0, 18.5, 1.6], [30.0, 1.0, 0, 31.5, 1.8, 2.0]]  # pallets
+    cylinders = [[x, y, 0.3, 0, 5.0] for x, y in
+                 ((14, 28.5), (28, 28.5), (42, 28.5), (46.5, 16), (10, 1.2), (38, 1.2))]
+    planes = [[0.0, 0.0, 1.0, 0.0], [0.0, 0.0, -1.0, -5.0]]
+    lanes = (3.0, 9.5, 16.0, 22.5)
+    right, left = 45.5, 3.5
+    route = [[left, lanes[0]], [right, lanes[0]], [right, lanes[1]], [left, lanes[1]],
+             [left, lanes[2]], [right, lanes[2]], [right, lanes[3]], [left, lanes[3]]]
+    return World3D("aisles", np.asarray(boxes, float), np.asarray(cylinders, float),
+                   np.asarray(planes, float), np.asarray(route, float))
+
+
+WORLDS_3D = {"warehouse": warehouse_world, "aisles": aisles_world}
 
 
 @dataclass
@@ -160,7 +185,7 @@ class LidarSimConfig:
     world: str = "warehouse"
     duration: float = 40.0
     speed: float = 0.8
-    scan_rate: float = 2.0
+    scan_rate: float = 10.0  # Hz, a real lidar's
     odom_rate: float = 20.0
     rings: int = 16
     fov_up: float = np.radians(15.0)
@@ -178,6 +203,10 @@ class LidarSimConfig:
     seed: int = 0
     smoothing: float = 1.0
     wheel_radius_bias: float = 0.0  # fraction, as ``SimConfig.wheel_radius_bias``
+    # a 6-DoF random walk on the odometry, one step per cloud (std of each axis, m / rad):
+    # odometry far worse than wheels', for testing what scan matching recovers
+    odom_walk_trans: float = 0.0
+    odom_walk_rot: float = 0.0
 
 
 def lidar_directions(cfg: LidarSimConfig) -> np.ndarray:
@@ -225,8 +254,12 @@ def simulate_3d(out: str | Path, cfg: LidarSimConfig | None = None) -> dict:
                      topic="/tf_static")
         w.write_metadata("slam_hilbert.sim3d", {k: str(v) for k, v in asdict(cfg).items()})
         w.write_attachment(WORLD3D_ATTACHMENT, world.to_json().encode(), stamp=t0)
+        walk = np.eye(4)
         for k, t in enumerate(t_odom):
-            T_odom = planar_transform(odom[k])
+            if k % per == 0 and k and (cfg.odom_walk_trans or cfg.odom_walk_rot):
+                walk = walk @ increment(np.concatenate([
+                    rng.normal(0, cfg.odom_walk_rot, 3), rng.normal(0, cfg.odom_walk_trans, 3)]))
+            T_odom = walk @ planar_transform(odom[k])
             T_true = planar_transform(truth[k])
             odom7, correction7 = _pose7(T_odom), _pose7(T_true @ invert(T_odom))
             w.write_odometry(t0 + t, odom7)

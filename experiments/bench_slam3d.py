@@ -1,0 +1,135 @@
+"""3D SLAM on simulated lidar logs with drift and loops, beside the same log with its true
+poses and beside KISS-ICP (the anchor: ``pip install kiss-icp``; skipped when absent).
+
+Logs (written once into ``--cache``), all with the simulator's drifting odometry:
+* ``aisles``: the 16 × 360 lidar at 10 Hz, one 200 m lap of a 48 × 30 m hall with four
+  aisles, returning to the start;
+* ``warehouse``: the same lidar, two laps of the 24 × 16 m hall at 0.8 m/s;
+* ``walk``: the warehouse with a random walk of 10 cm and 2° per cloud on the odometry.
+
+Each replay runs in its own process (``python -m slam_hilbert replay``), so wall time and
+peak RSS are the run's own. KISS-ICP gets the clouds in base_link's frame and the log's
+odometry increment as its motion guess; its ATE is given as it stands (both start at the
+first odometry pose) and after the best rigid alignment to the truth.
+
+    python experiments/bench_slam3d.py [--quick] [--cache DIR] [--logs aisles walk]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from slam_hilbert.geometry.se3 import apply, invert
+from slam_hilbert.io.cloud_log import ground_truth_transform, index_cloud_log, read_clouds
+from slam_hilbert.sim.world3d import LidarSimConfig, simulate_3d
+
+LOGS = {
+    "aisles": LidarSimConfig(world="aisles", duration=150.0, speed=1.5),
+    "warehouse": LidarSimConfig(duration=150.0),
+    "walk": LidarSimConfig(duration=30.0, speed=1.5, odom_walk_trans=0.10,
+                           odom_walk_rot=np.radians(2.0), seed=1),
+}
+QUICK = {"aisles": 60.0, "warehouse": 75.0, "walk": 20.0}
+
+
+def replay(log: Path, out: Path, *extra: str) -> dict:
+    """One replay in a child process: its metrics plus wall time and peak RSS."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    t = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "slam_hilbert", "replay", str(log), "--out",
+                    str(out), "--overwrite", *extra], check=True, capture_output=True)
+    wall = time.perf_counter() - t
+    rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    m = json.loads((out / "metrics.json").read_text())
+    m["process_wall_s"] = round(wall, 2)
+    m["peak_rss_mib"] = round(max(rss, before) / 1024, 1)  # ru_maxrss: KiB on Linux
+    m["clouds_per_s"] = round(m["scans"] / wall, 2)
+    return m
+
+
+def aligned_ate(est: np.ndarray, gt: np.ndarray) -> float:
+    """RMS position error after the best rotation and translation (Kabsch)."""
+    me, mg = est.mean(0), gt.mean(0)
+    U, _, Vt = np.linalg.svd((gt - mg).T @ (est - me))
+    R = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
+    return float(np.sqrt(np.mean(np.sum((est - me) @ R.T + mg - gt, axis=1) ** 2)))
+
+
+def kiss_icp(log: Path) -> dict | None:
+    """KISS-ICP on the log's clouds with the odometry increment as its guess."""
+    try:
+        from kiss_icp.config import load_config
+        from kiss_icp.kiss_icp import KissICP
+    except ImportError:
+        return None
+    cfg = load_config(None)
+    cfg.data.max_range, cfg.data.min_range, cfg.data.deskew = 40.0, 0.5, False
+    cfg.mapping.voxel_size = 0.3  # the project's voxel, close to KISS-ICP's max_range / 100
+    kiss = KissICP(cfg)
+    idx = index_cloud_log(log)
+    est, gt, prev = [], [], None
+    t = time.perf_counter()
+    for rec in read_clouds(log, idx):
+        if prev is not None:
+            kiss.last_delta = invert(prev) @ rec.odom_pose
+        prev = rec.odom_pose
+        kiss.register_frame(apply(rec.mount, rec.points), np.zeros(len(rec.points)))
+        if not est:
+            start = rec.odom_pose @ invert(kiss.last_pose)
+        est.append((start @ kiss.last_pose)[:3, 3])
+        gt.append(ground_truth_transform(idx, rec.stamp)[:3, 3])
+    wall = time.perf_counter() - t
+    est, gt = np.array(est), np.array(gt)
+    return {"ate_rms_m": float(np.sqrt(np.mean(np.sum((est - gt) ** 2, axis=1)))),
+            "ate_aligned_m": aligned_ate(est, gt), "clouds_per_s": round(len(est) / wall, 1)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--cache", type=Path, default=Path("/tmp/slam3d_cache"))
+    ap.add_argument("--logs", nargs="+", default=list(LOGS), choices=list(LOGS))
+    ap.add_argument("--quick", action="store_true", help="shorter logs")
+    ap.add_argument("--config", type=Path, default=None, help="TOML for the SLAM replays")
+    ap.add_argument("--out", type=Path,
+                    default=Path(__file__).parent / "results" / "bench_slam3d.json")
+    args = ap.parse_args()
+    args.cache.mkdir(parents=True, exist_ok=True)
+    rows = {}
+    for name in args.logs:
+        cfg = LOGS[name]
+        if args.quick:
+            cfg = LidarSimConfig(**{**cfg.__dict__, "duration": QUICK[name]})
+        log = args.cache / f"{name}{'_quick' if args.quick else ''}.mcap"
+        if not log.exists():
+            simulate_3d(log, cfg)
+        slam = replay(log, args.cache / f"{name}_slam",
+                      *(["--config", str(args.config)] if args.config else []))
+        given = replay(log, args.cache / f"{name}_given", "--poses", "given")
+        row = {"clouds": slam["scans"], "keyframes": slam["keyframes"],
+               "loop_closures": slam["loop_closures"],
+               "false_closures": slam["false_closures"], "ate_rms_m": slam["ate_rms_m"],
+               "auc": slam["auc"], "auc_given_poses": given["auc"],
+               "clouds_per_s": slam["clouds_per_s"], "peak_rss_mib": slam["peak_rss_mib"],
+               "frontend_failures": slam["frontend_failures"],
+               "stage_s": slam["stage_s"], "kiss_icp": kiss_icp(log)}
+        rows[name] = row
+        k = row["kiss_icp"] or {}
+        print(f"{name:10s} clouds {row['clouds']:5d}  loops {row['loop_closures']:3d} "
+              f"(false {row['false_closures']})  ATE {row['ate_rms_m']:.3f} m  "
+              f"AUC {row['auc']:.4f} (given poses {row['auc_given_poses']:.4f})  "
+              f"{row['clouds_per_s']:.1f} clouds/s  peak {row['peak_rss_mib']:.0f} MiB  | "
+              f"KISS-ICP ATE {k.get('ate_rms_m', float('nan')):.3f} m "
+              f"(aligned {k.get('ate_aligned_m', float('nan')):.3f})", flush=True)
+    args.out.write_text(json.dumps(rows, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,106 @@
+"""3D front end: each cloud registered to the local voxel map, from a motion prior.
+
+The prior is the odometry increment since the last cloud when the log has odometry,
+else constant velocity. The correspondence threshold adapts to how wrong the prior has
+been: three standard deviations of the corrections seen so far (each measured as the
+displacement of a point at ``max_range``), within [voxel, ``max_threshold``], and
+``initial_threshold`` until a few moves have been seen (KISS-ICP's rule, with a tighter
+start: a wide first threshold on a map of one or two sweeps tilts the whole map by a few
+tenths of a degree for good, measured on the simulated aisles). A registration
+that fails (too few inliers, or a result off the prior by more than the threshold and
+the prior's own spread allow) keeps the prior and is counted in ``failures``. The cloud is
+registered at 1.5 voxels and merged into the map at 0.5 voxels, both first-per-voxel.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry.se3 import apply, invert, orthonormalised, rotation_log
+from .icp3d import Registration, VoxelHashMap, first_per_voxel, register
+
+MIN_MOTION = 0.1  # m: corrections of smaller moves say little about the prior's error
+MIN_INLIERS = 0.3  # share of the cloud within the threshold for a registration to count
+
+
+@dataclass
+class LidarOdometryConfig:
+    """Front-end settings (metres, radians)."""
+
+    voxel: float = 0.3
+    max_range: float = 30.0
+    min_range: float = 0.5
+    max_per_voxel: int = 20
+    initial_threshold: float = 0.5
+    max_threshold: float = 2.0
+    prior_rot_sigma: float = 0.05
+    prior_trans_sigma: float = 0.3
+
+
+class LidarOdometry:
+    """Poses of base_link in the odometry frame, one per ``step``."""
+
+    def __init__(self, cfg: LidarOdometryConfig | None = None) -> None:
+        self.cfg = cfg or LidarOdometryConfig()
+        c = self.cfg
+        self.map = VoxelHashMap(c.voxel, c.max_per_voxel, c.max_range)
+        self.poses: list[np.ndarray] = []
+        self._odom_prev: np.ndarray | None = None
+        self._corrections: list[float] = []
+        self.last: Registration | None = None
+        self.failures = 0  # registrations that kept the prior
+
+    def threshold(self) -> float:
+        """The correspondence distance for the next registration (m)."""
+        if len(self._corrections) < 3:
+            return self.cfg.initial_threshold
+        sigma = float(np.sqrt(np.mean(np.square(self._corrections))))
+        return float(np.clip(3.0 * sigma, self.cfg.voxel, self.cfg.max_threshold))
+
+    def predict(self, odom: np.ndarray | None) -> np.ndarray:
+        """The motion prior: the last pose moved by the odometry increment (or by the last
+        increment again, without odometry)."""
+        if not self.poses:
+            return np.eye(4) if odom is None else odom.copy()
+        last = self.poses[-1]
+        if odom is not None and self._odom_prev is not None:
+            return orthonormalised(last @ (invert(self._odom_prev) @ odom))
+        if len(self.poses) >= 2:
+            return orthonormalised(last @ (invert(self.poses[-2]) @ last))
+        return last.copy()
+
+    def step(self, points: np.ndarray, mount: np.ndarray, odom: np.ndarray | None = None
+             ) -> np.ndarray:
+        """Register one cloud (``points`` in the sensor frame, ``mount`` = T_base_sensor,
+        ``odom`` = T_odom_base from the log, or None) and add it to the map; returns
+        base_link's pose (4×4) in the front end's frame (the first odometry pose's frame)."""
+        c = self.cfg
+        rng = np.linalg.norm(points, axis=1)
+        pts = apply(mount, points[(rng >= c.min_range) & (rng <= c.max_range)])
+        guess = self.predict(odom)
+        if len(self.map) == 0:
+            pose = guess
+            self.last = None
+        else:
+            source = first_per_voxel(pts, 1.5 * c.voxel)
+            threshold = self.threshold()
+            self.last = register(source, self.map, guess, threshold,
+                                 (c.prior_rot_sigma, c.prior_trans_sigma))
+            pose = self.last.pose
+            miss = invert(guess) @ pose
+            if (not np.isfinite(pose).all() or self.last.inliers < MIN_INLIERS
+                    or np.linalg.norm(miss[:3, 3]) > threshold + 3 * c.prior_trans_sigma):
+                self.failures += 1
+                pose = guess
+            step = invert(self.poses[-1]) @ pose
+            if len(self.poses) >= 2 and (np.linalg.norm(step[:3, 3]) > MIN_MOTION
+                                         or len(self._corrections) < 3):
+                self._corrections.append(
+                    float(np.linalg.norm(miss[:3, 3]) + c.max_range
+                          * np.linalg.norm(rotation_log(miss[:3, :3]))))
+        self.map.add(apply(pose, first_per_voxel(pts, 0.5 * c.voxel)), pose[:3, 3])
+        self.poses.append(pose)
+        self._odom_prev = odom
+        return pose

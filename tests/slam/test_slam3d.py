@@ -1,0 +1,127 @@
+"""3D SLAM parts against independent truth: the simulator's world and true poses, exact
+transforms, and Monte Carlo."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from slam_hilbert.geometry.se3 import (
+    adjoint,
+    apply,
+    euler_to_quaternion,
+    increment,
+    invert,
+    make_transform,
+    rotation_exp,
+    rotation_log,
+    transform_error,
+)
+from slam_hilbert.pipeline.cloud_mapping import point_covariances
+from slam_hilbert.sim.world3d import LidarSimConfig, aisles_world, lidar_directions, lidar_points
+from slam_hilbert.slam.icp3d import VoxelHashMap, first_per_voxel, register
+from slam_hilbert.slam.loop_closure3d import LoopClosure3DConfig, submap, verify
+from slam_hilbert.slam.pose_graph3d import PoseGraph3D
+
+CFG = LidarSimConfig(world="aisles", rings=16, azimuths=360)
+
+
+def _pose(x, y, yaw, z=0.6):
+    return make_transform(np.array([x, y, z]), euler_to_quaternion(0.0, 0.0, yaw))
+
+
+def _cloud(world, T, seed=0):
+    pts = lidar_points(world, T, lidar_directions(CFG), CFG, np.random.default_rng(seed))
+    return pts[np.isfinite(pts).all(axis=1)]
+
+
+def test_rotation_exp_and_log_are_inverse_and_adjoint_moves_twists():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        w = rng.normal(0, 1.0, 3)
+        w *= min(1.0, 3.0 / np.linalg.norm(w))
+        R = rotation_exp(w)
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-12)
+        assert np.allclose(rotation_log(R), w, atol=1e-9)
+    # Ad_T ξ in the parent frame equals T exp(ξ) T⁻¹ to first order
+    T = make_transform(np.array([1.0, -2.0, 0.5]), euler_to_quaternion(0.3, -0.2, 1.1))
+    xi = 1e-6 * rng.normal(size=6)
+    body = T @ increment(xi) @ invert(T)  # (ω, v) on the left of T's child frame
+    left = adjoint(T) @ xi
+    assert np.allclose(rotation_log(body[:3, :3]), left[:3], atol=1e-12)
+    assert np.allclose(body[:3, 3], left[3:], atol=1e-11)
+
+
+def test_point_to_plane_icp_recovers_a_known_motion():
+    """A cloud taken 0.4 m and 4° further on, registered from the start pose onto a map
+    of the first cloud, lands on the true relative motion."""
+    world = aisles_world()
+    A, B = _pose(10.0, 3.0, 0.0), _pose(10.4, 3.05, np.radians(4.0))
+    vm = VoxelHashMap(0.3)
+    for s in range(5):  # sweeps leading up to A, in A's frame, as the front end holds them
+        T = _pose(9.5 + 0.1 * s, 3.0, 0.0)
+        vm.add(apply(invert(A) @ T, first_per_voxel(_cloud(world, T, seed=s), 0.15)),
+               np.zeros(3))
+    truth = invert(A) @ B
+    reg = register(first_per_voxel(_cloud(world, B, seed=9), 0.45), vm, np.eye(4), 1.0,
+                   (np.inf, np.inf))
+    dt, dr = transform_error(truth, reg.pose)
+    assert dt < 0.01 and np.degrees(dr) < 0.1, (dt, np.degrees(dr))
+    assert reg.inliers > 0.9
+
+
+def test_loop_verification_finds_a_place_from_a_wrong_guess_and_rejects_another_place():
+    world = aisles_world()
+    cfg = LoopClosure3DConfig()
+    poses = np.array([_pose(20.0 + 1.0 * k, 9.5, 0.0) for k in range(5)])
+    clouds = [first_per_voxel(_cloud(world, T, seed=k), cfg.voxel) for k, T in enumerate(poses)]
+    target = submap(clouds, poses, 2, cfg)
+    new = _pose(22.3, 9.8, np.radians(5.0))
+    source = first_per_voxel(_cloud(world, new, seed=7), cfg.voxel)
+    truth = invert(poses[2]) @ new
+    wrong = truth @ increment(np.array([0, 0, np.radians(6.0), 0.9, -0.8, 0.0]))
+    reg = verify(source, target, wrong, 0.5, np.radians(3.0), cfg)
+    assert reg is not None
+    dt, dr = transform_error(truth, reg.pose)
+    assert dt < 0.03 and np.degrees(dr) < 0.3
+    # a cloud of another aisle, guessed at the same place, does not verify
+    elsewhere = first_per_voxel(_cloud(world, _pose(30.0, 22.5, np.pi), seed=8), cfg.voxel)
+    assert verify(elsewhere, target, truth, 0.5, np.radians(3.0), cfg) is None
+
+
+def test_pose3_graph_spreads_a_loop_correction_and_keeps_exact_data_exact():
+    """A square of four 10 m sides with odometry that over-turns by 2° each corner: the
+    loop factor back to the start pulls the last pose home."""
+    truth = [_pose(0, 0, 0, 0), _pose(10, 0, np.pi / 2, 0), _pose(10, 10, np.pi, 0),
+             _pose(0, 10, -np.pi / 2, 0), _pose(0, 0, 0, 0)]
+    g = PoseGraph3D()
+    g.add_first(truth[0])
+    bend = make_transform(np.zeros(3), euler_to_quaternion(0, 0, np.radians(2.0)))
+    cov = np.diag([1e-4] * 3 + [1e-2] * 3)
+    for k in range(1, 5):
+        rel = invert(truth[k - 1]) @ truth[k] @ bend
+        g.add_keyframe(g.pose(k - 1) @ rel, rel, cov)
+    g.update()
+    drifted = transform_error(truth[4], g.pose(4))[0]
+    g.add_loop(0, 4, np.eye(4), np.diag([1e-6] * 3 + [1e-4] * 3))
+    g.update(3)
+    closed = transform_error(truth[4], g.pose(4))[0]
+    assert drifted > 0.5 and closed < 0.05, (drifted, closed)
+    m = g.marginal(2)
+    assert m.shape == (6, 6) and np.all(np.linalg.eigvalsh(m) > 0)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_point_covariances_match_monte_carlo_of_the_pose(seed):
+    rng = np.random.default_rng(seed)
+    T = make_transform(np.array([3.0, 1.0, 0.2]), euler_to_quaternion(0.1, -0.05, 0.7))
+    pts = rng.uniform(-8, 8, (5, 3))
+    L = np.diag([0.002, 0.002, 0.004, 0.03, 0.02, 0.01])
+    cov6 = L @ L.T
+    draws = np.array([apply(T @ increment(L @ rng.normal(size=6)), pts) for _ in range(20000)])
+    mc = np.array([np.cov(draws[:, i].T) for i in range(len(pts))])
+    # (ω, v) steps on the right of T: the body-frame error of GTSAM's convention, to first
+    # order in the small spreads used here
+    ana = point_covariances(pts, T, cov6, 0.0)
+    for a, m in zip(ana, mc, strict=True):
+        assert np.linalg.norm(a - m) < 0.03 * np.linalg.norm(m)

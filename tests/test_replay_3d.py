@@ -1,0 +1,55 @@
+"""3D replay with SLAM (the default) against the simulator's truth: the trajectory, the
+loop closures and the map, beside the same log replayed with its true poses."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from slam_hilbert.cli.main import main
+from slam_hilbert.sim.world3d import LidarSimConfig, simulate_3d
+
+# one lap of the warehouse (56 m) and some more, with the simulator's drifting odometry;
+# a small lidar at 5 Hz keeps the test short (the benchmark runs the 16 × 360 at 10 Hz)
+LOOP = LidarSimConfig(duration=42.0, speed=1.5, azimuths=180, scan_rate=5.0)
+# odometry far worse than wheels': a random walk of 10 cm and 2° per cloud on each axis
+WALK = LidarSimConfig(duration=20.0, speed=1.5, azimuths=180, scan_rate=5.0,
+                      odom_walk_trans=0.10, odom_walk_rot=np.radians(2.0), seed=1)
+
+
+def _replay(log: Path, out: Path, *extra: str) -> dict:
+    assert main(["replay", str(log), "--out", str(out), *extra]) == 0
+    return json.loads((out / "metrics.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def loop_runs(tmp_path_factory) -> tuple[dict, dict]:
+    tmp = tmp_path_factory.mktemp("loop3d")
+    simulate_3d(tmp / "loop.mcap", LOOP)
+    return (_replay(tmp / "loop.mcap", tmp / "slam"),
+            _replay(tmp / "loop.mcap", tmp / "given", "--poses", "given"))
+
+
+def test_3d_slam_closes_the_loop_without_false_closures_and_tracks_the_truth(loop_runs):
+    slam, _given = loop_runs
+    assert slam["poses"] == "slam" and slam["dimension"] == 3
+    assert slam["loop_closures"] >= 1 and slam["false_closures"] == 0
+    assert slam["ate_rms_m"] <= 0.05
+    assert slam["frontend_failures"] == 0
+
+
+def test_3d_slam_map_is_within_a_hair_of_the_true_poses_map(loop_runs):
+    slam, given = loop_runs
+    assert given["ate_rms_m"] < 1e-6  # the log's TF is the truth
+    assert slam["auc"] >= 0.98
+    assert slam["auc"] >= given["auc"] - 0.005
+
+
+def test_3d_scan_matching_recovers_odometry_perturbed_by_a_random_walk(tmp_path):
+    simulate_3d(tmp_path / "walk.mcap", WALK)
+    m = _replay(tmp_path / "walk.mcap", tmp_path / "run")
+    assert m["ate_rms_m"] <= 0.03
+    assert m["auc"] >= 0.98
