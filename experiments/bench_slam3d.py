@@ -4,7 +4,7 @@ poses and beside KISS-ICP (the anchor: ``pip install kiss-icp``; skipped when ab
 Logs (written once into ``--cache``), all with the simulator's drifting odometry:
 * ``aisles``: the 16 × 360 lidar at 10 Hz, one 200 m lap of a 48 × 30 m hall with four
   aisles, returning to the start;
-* ``warehouse``: the same lidar, two laps of the 24 × 16 m hall at 0.8 m/s;
+* ``warehouse``: the same lidar, 1.3 laps of the 24 × 16 m hall (56 m) at 0.8 m/s;
 * ``walk``: the warehouse with a random walk of 10 cm and 2° per cloud on the odometry.
 
 Each replay runs in its own process (``python -m slam_hilbert replay``), so wall time and
@@ -33,7 +33,7 @@ from slam_hilbert.sim.world3d import LidarSimConfig, simulate_3d
 
 LOGS = {
     "aisles": LidarSimConfig(world="aisles", duration=150.0, speed=1.5),
-    "warehouse": LidarSimConfig(duration=150.0),
+    "warehouse": LidarSimConfig(duration=90.0),
     "walk": LidarSimConfig(duration=30.0, speed=1.5, odom_walk_trans=0.10,
                            odom_walk_rot=np.radians(2.0), seed=1),
 }

@@ -53,3 +53,24 @@ def test_3d_scan_matching_recovers_odometry_perturbed_by_a_random_walk(tmp_path)
     m = _replay(tmp_path / "walk.mcap", tmp_path / "run")
     assert m["ate_rms_m"] <= 0.03
     assert m["auc"] >= 0.98
+
+
+def test_3d_map_thread_gives_the_serial_map_bit_for_bit(tmp_path):
+    """Map work queued on the map thread with its inputs fixed when queued: the same
+    online map (no final rebuild) and trajectory as all on one thread."""
+    from slam_hilbert import load_map
+
+    simulate_3d(tmp_path / "short.mcap", LidarSimConfig(duration=6.0, speed=1.5, azimuths=90,
+                                                        scan_rate=5.0))
+    online = '[adaptation]\nfinal_map = "online"\n'
+    (tmp_path / "threaded.toml").write_text(online)
+    (tmp_path / "serial.toml").write_text(online + "\n[map]\nbackground = false\n")
+    a = _replay(tmp_path / "short.mcap", tmp_path / "threaded", "--config",
+                str(tmp_path / "threaded.toml"))
+    b = _replay(tmp_path / "short.mcap", tmp_path / "serial", "--config",
+                str(tmp_path / "serial.toml"))
+    assert a["keyframes"] == b["keyframes"] > 3
+    ma, mb = load_map(tmp_path / "threaded" / "map.npz"), load_map(tmp_path / "serial" / "map.npz")
+    assert np.array_equal(ma.coef_, mb.coef_)
+    assert ((tmp_path / "threaded" / "trajectory.tum").read_bytes()
+            == (tmp_path / "serial" / "trajectory.tum").read_bytes())

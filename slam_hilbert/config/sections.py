@@ -243,8 +243,8 @@ class Lidar3DConfig:
                                        "adaptive one has data")
     max_threshold: float = setting(2.0, positive, "m: the adaptive distance's upper bound")
     keyframe_distance: float = setting(1.0, positive, "m travelled between keyframes")
-    odometry_factors: bool = setting(True, None, "the log's odometry as graph factors on the "
-                                     "axes where it beats the front end")
+    odometry_factors: bool = setting(False, None, "the log's odometry as graph factors on "
+                                     "the axes where it beats the front end")
     keyframe_rotation: float = setting(0.35, positive, "rad turned between keyframes")
     loop_min_travel: float = setting(15.0, positive, "m of path before a place can close")
     loop_radius: float = setting(2.0, positive, "m: gate radius beyond 3 sigma")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -100,6 +101,9 @@ class CloudReplayPipeline(ReplayPipeline):
                      else None)
         self.mapper = CloudMapper(self.cfg) if self.slam is not None else None
         self.system = self.slam  # what ``run_replay``'s on_finish gets in 3D
+        self._map_thread = (ThreadPoolExecutor(1, thread_name_prefix="map")
+                            if self.slam is not None and self.cfg.map.background else None)
+        self._map_pending: list = []
         pending: list[tuple[np.ndarray, np.ndarray]] = []
         n_pending = 0
         try:
@@ -131,14 +135,18 @@ class CloudReplayPipeline(ReplayPipeline):
                 if self.stopped_by:
                     break
             self._train(pending)
-            if self.slam is not None and not self.stopped_by:
-                self._slam_finish()
         except SlamHilbertError as exc:
             log.error("replay stopped early: %s; writing what was computed", exc)
             self.stats.skipped[Skip.STOPPED_EARLY] += 1
         except Exception as exc:  # unexpected: kept for after the outputs are written
             self.failure = exc
             self.stats.skipped[Skip.STOPPED_EARLY] += 1
+        if self.slam is not None:
+            try:  # what was mapped is kept, stopped early or not
+                self._slam_finish(rebuild=self.failure is None and not self.stopped_by)
+            except Exception as exc:
+                self.failure = self.failure or exc
+                self.stats.skipped[Skip.STOPPED_EARLY] += 1
         if self.point_counts["too_close"]:
             self.stats.skipped[Skip.CLOSE_POINTS] += self.point_counts["too_close"]
         if self.failure is None and not self.stopped_by and self.n_samples == 0:
@@ -153,26 +161,55 @@ class CloudReplayPipeline(ReplayPipeline):
 
     def _slam_step(self, rec: CloudRecord, points: np.ndarray) -> None:
         """One cloud through 3D SLAM; a keyframe's samples (base frame) go to the map at
-        its estimate, and a closure re-presents the keyframes it moved."""
+        its estimate, and a closure re-presents the keyframes it moved. Map work runs on
+        the map thread (``[map] background``) in the order it is queued, with its inputs
+        fixed when queued (poses copied, marginals read here: iSAM2 is not shared)."""
         with self.timer.stage(Stage.TRACKING):
             k = self.slam.step(rec)
         if k is None:
             return
         X_base, y, counts = ray_samples(points, rec.mount, self.sampling, self.rng)
         self.point_counts.update(counts)
-        pose = self.slam.graph.pose(k)
+        pose = self.slam.graph.pose(k).copy()
         self._keep_fit_sample(X_base @ pose[:3, :3].T + pose[:3, 3], y, k)
-        with self.timer.stage(Stage.MAPPING):
-            self.mapper.add(X_base, y, pose)
+        self._map_work(Stage.MAPPING, self.mapper.add, X_base, y, pose)
         if self.slam.closed:
-            with self.timer.stage(Stage.ADAPTATION):
-                self.mapper.adapt(self.slam.keyframe_poses(), self.slam.graph.marginal)
+            poses = self.slam.keyframe_poses().copy()
+            marginals = ([self.slam.graph.marginal(i) for i in range(len(poses))]
+                         if self.mapper.gaussian else None)
+            self._map_work(Stage.ADAPTATION, self.mapper.adapt, poses,
+                           marginals.__getitem__ if marginals else None)
 
-    def _slam_finish(self) -> None:
+    def _map_work(self, stage: str, work, *args) -> None:
+        if self._map_thread is None:
+            with self.timer.stage(stage):
+                work(*args)
+            return
+        if self._map_pending and self._map_pending[0].done():
+            self._map_pending.pop(0).result()  # raises the map thread's error here
+        self._map_pending.append(self._map_thread.submit(self.timer.timed, stage, work,
+                                                         *args))
+
+    def _map_wait(self) -> None:
+        """Every queued map job done (its error raised), the thread stopped."""
+        if self._map_thread is None:
+            return
+        with self.timer.stage(Stage.MAP_WAIT):
+            try:
+                for job in self._map_pending:
+                    job.result()
+            finally:
+                self._map_pending.clear()
+                self._map_thread.shutdown(wait=True)
+                self._map_thread = None
+
+    def _slam_finish(self, rebuild: bool) -> None:
         """The trajectory at the final estimate; the map rebuilt there when asked."""
         self.times, poses = (list(v) for v in self.slam.trajectory())
         self.base_poses = poses
-        if self.cfg.adaptation.final_map == "rebuild" and self.mapper.samples:
+        self.hmap = self.mapper.hmap
+        self._map_wait()
+        if rebuild and self.cfg.adaptation.final_map == "rebuild" and self.mapper.samples:
             with self.timer.stage(Stage.MAPPING):
                 self.mapper.rebuild(self.slam.keyframe_poses())
         self.hmap = self.mapper.hmap

@@ -48,7 +48,7 @@ class SlamSystem3D:
                  loops: LoopClosure3DConfig | None = None, kf_distance: float = 1.0,
                  kf_rotation: float = 0.35, trans_sigma_per_m: float = 0.005,
                  rot_sigma_per_m: float = 0.0005, loop_every: int = 2,
-                 odometry_factors: bool = True) -> None:
+                 odometry_factors: bool = False) -> None:
         self.frontend = LidarOdometry(frontend)
         self.loops = loops or LoopClosure3DConfig()
         self.kf_distance, self.kf_rotation = kf_distance, kf_rotation
