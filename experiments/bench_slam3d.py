@@ -128,7 +128,7 @@ def main() -> None:
               f"{row['clouds_per_s']:.1f} clouds/s  peak {row['peak_rss_mib']:.0f} MiB  | "
               f"KISS-ICP ATE {k.get('ate_rms_m', float('nan')):.3f} m "
               f"(aligned {k.get('ate_aligned_m', float('nan')):.3f})", flush=True)
-    args.out.write_text(json.dumps(rows, indent=2) + "\n")
+        args.out.write_text(json.dumps(rows, indent=2) + "\n")  # after each log: kept
 
 
 if __name__ == "__main__":
