@@ -110,12 +110,21 @@ def interpolate_transform(t: float, times: np.ndarray, translations: np.ndarray,
                           slerp(quaternions[i - 1], quaternions[i], u))
 
 
+def skew(v: np.ndarray) -> np.ndarray:
+    """[v]ₓ, the cross-product matrix (v × p = [v]ₓ p), of each vector ``(..., 3)``."""
+    v = np.asarray(v, dtype=np.float64)
+    out = np.zeros((*v.shape[:-1], 3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
+    return out
+
+
 def rotation_exp(omega: np.ndarray) -> np.ndarray:
     """The rotation matrix of a rotation vector (axis × angle, radians; Rodrigues)."""
     omega = np.asarray(omega, dtype=np.float64)
     th = float(np.linalg.norm(omega))
-    K = np.array([[0, -omega[2], omega[1]], [omega[2], 0, -omega[0]],
-                  [-omega[1], omega[0], 0]])
+    K = skew(omega)
     if th < 1e-12:
         return np.eye(3) + K
     return np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th**2 * (K @ K)
@@ -148,7 +157,7 @@ def adjoint(T: np.ndarray) -> np.ndarray:
     """The 6×6 adjoint of ``T`` for twists ordered (rotation, translation), as GTSAM's
     Pose3: a body-frame twist ξ of T's child frame is Ad_T ξ in T's parent frame."""
     R, t = T[:3, :3], T[:3, 3]
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    tx = skew(t)
     A = np.zeros((6, 6))
     A[:3, :3] = R
     A[3:, 3:] = R

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..config import RunConfig
-from ..geometry.se3 import apply, transform_error
+from ..geometry.se3 import apply, skew, transform_error
 from ..maps.hilbert_map import HilbertMap
 from ..maps.mapping import make_map
 
@@ -26,11 +26,8 @@ def point_covariances(points: np.ndarray, T: np.ndarray, cov6: np.ndarray,
     """3×3 covariances ``(N, 3, 3)`` in the map frame of base-frame ``points`` at pose
     ``T`` whose body-frame covariance is ``cov6`` (rotation, translation)."""
     R = T[:3, :3]
-    skew = np.zeros((len(points), 3, 3))
-    skew[:, 0, 1], skew[:, 0, 2] = -points[:, 2], points[:, 1]
-    skew[:, 1, 0], skew[:, 1, 2] = points[:, 2], -points[:, 0]
-    skew[:, 2, 0], skew[:, 2, 1] = -points[:, 1], points[:, 0]
-    J = np.concatenate([-(R @ skew), np.broadcast_to(R, skew.shape)], axis=2)  # (N, 3, 6)
+    px = skew(points)
+    J = np.concatenate([-(R @ px), np.broadcast_to(R, px.shape)], axis=2)  # (N, 3, 6)
     return J @ cov6 @ J.transpose(0, 2, 1) + range_sigma**2 * np.eye(3)
 
 

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..errors import InputError, SlamHilbertError
 from ..evaluation.metrics import roc_auc
-from ..geometry.se3 import invert, transform_error
+from ..geometry.se3 import apply, invert, transform_error
 from ..io.cloud_log import (
     BASE_FRAME,
     WORLD3D_ATTACHMENT,
@@ -171,10 +171,10 @@ class CloudReplayPipeline(ReplayPipeline):
         X_base, y, counts = ray_samples(points, rec.mount, self.sampling, self.rng)
         self.point_counts.update(counts)
         pose = self.slam.graph.pose(k).copy()
-        self._keep_fit_sample(X_base @ pose[:3, :3].T + pose[:3, 3], y, k)
+        self._keep_fit_sample(apply(pose, X_base), y, k)
         self._map_work(Stage.MAPPING, self.mapper.add, X_base, y, pose)
         if self.slam.closed:
-            poses = self.slam.keyframe_poses().copy()
+            poses = self.slam.keyframe_poses()  # a new array: the estimate moves on
             marginals = ([self.slam.graph.marginal(i) for i in range(len(poses))]
                          if self.mapper.gaussian else None)
             self._map_work(Stage.ADAPTATION, self.mapper.adapt, poses,

@@ -152,7 +152,7 @@ def register(source: np.ndarray, target: VoxelHashMap, guess: np.ndarray,
     rms, share, it = np.inf, 0.0, 0
     if target.tree is None or not len(source):
         return Registration(T, H, rms, share, 0)
-    for it in range(1, max_iterations + 1):  # noqa: B007 (reported)
+    for it in range(1, max_iterations + 1):  # noqa: B007 - reported below
         P = apply(T, source)
         dist, idx = target.tree.query(P, distance_upper_bound=threshold)
         ok = np.isfinite(dist)

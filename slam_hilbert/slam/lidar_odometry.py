@@ -51,6 +51,7 @@ class LidarOdometry:
         self._corrections: list[float] = []
         self.last: Registration | None = None
         self.failures = 0  # registrations that kept the prior
+        self.last_cloud = np.zeros((0, 3))  # the last cloud in base_link, range-filtered
 
     def threshold(self) -> float:
         """The correspondence distance for the next registration (m)."""
@@ -79,6 +80,7 @@ class LidarOdometry:
         c = self.cfg
         rng = np.linalg.norm(points, axis=1)
         pts = apply(mount, points[(rng >= c.min_range) & (rng <= c.max_range)])
+        self.last_cloud = pts
         guess = self.predict(odom)
         if len(self.map) == 0:
             pose = guess

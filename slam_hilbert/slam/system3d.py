@@ -16,7 +16,7 @@ from collections import Counter
 import numpy as np
 
 from ..config import Lidar3DConfig
-from ..geometry.se3 import apply, invert, rotation_log
+from ..geometry.se3 import invert, rotation_log
 from ..sensors.cloud import CloudRecord
 from .icp3d import first_per_voxel
 from .lidar_odometry import LidarOdometry, LidarOdometryConfig
@@ -69,6 +69,7 @@ class SlamSystem3D:
         self.counts: Counter = Counter()
         self.closed = False
         self._anchor: np.ndarray | None = None  # odometry pose of the first cloud
+        self._front0 = np.eye(4)  # the front end's pose of the first cloud
 
     @classmethod
     def from_config(cls, cfg: Lidar3DConfig) -> SlamSystem3D:
@@ -108,10 +109,7 @@ class SlamSystem3D:
         return self._anchor @ invert(self._front0) @ front
 
     def _add_keyframe(self, rec: CloudRecord, front: np.ndarray) -> int:
-        rng = np.linalg.norm(rec.points, axis=1)
-        fe = self.frontend.cfg
-        pts = rec.points[(rng >= fe.min_range) & (rng <= fe.max_range)]
-        self.kf_clouds.append(first_per_voxel(apply(rec.mount, pts), self.loops.voxel))
+        self.kf_clouds.append(first_per_voxel(self.frontend.last_cloud, self.loops.voxel))
         if not self.kf_front:
             self.graph.add_first(self._in_map(front))
             self.travelled.append(0.0)
