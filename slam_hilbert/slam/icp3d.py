@@ -8,7 +8,12 @@ distances, with a Geman–McClure weight of scale ``threshold / 3`` so correspon
 beyond the expected motion error count little (the design of KISS-ICP, Vizzo et al.
 2023, with planes instead of points), and a prior on the initial guess so a direction
 the geometry leaves open (a long aisle) keeps the motion prior instead of sliding.
-Nearest neighbours come from SciPy's compiled k-d tree, rebuilt when the map changes.
+Nearest neighbours come from SciPy's compiled k-d trees: one over the settled map and
+one over the points added since it was built, which is rebuilt with each insertion; the
+settled tree is rebuilt only when the recent one reaches ``RECENT_SHARE`` of it (or the
+map is pruned), so a cloud costs a tree over a few thousand points instead of the whole
+map (a hall-sized map of 0.8 M points took 120 ms a cloud to rebuild). The two answers
+are merged exactly: the nearest of both is the nearest of the union.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from ..geometry.se3 import apply, increment, invert
 NORMAL_NEIGHBOURS = 16
 MAX_ROTATION_STEP = 0.2  # rad per Gauss–Newton iteration
 PRUNE_EVERY = 10  # insertions between drops of the points out of range
+RECENT_SHARE = 0.05  # recent points, as a share of the settled ones, before a full rebuild
 
 
 def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -67,10 +73,55 @@ class VoxelHashMap:
         self._keys = np.zeros(0, np.int64)
         self._counts: dict[int, int] = {}  # points per voxel key
         self._adds = 0
-        self.tree: cKDTree | None = None
+        self._settled: cKDTree | None = None  # over points[:_n_settled]
+        self._recent: cKDTree | None = None  # over points[_n_settled:]
+        self._n_settled = 0
 
     def __len__(self) -> int:
         return len(self.points)
+
+    @property
+    def ready(self) -> bool:
+        """Whether the map has points to match against."""
+        return self._settled is not None
+
+    def _rebuild(self) -> None:
+        """Trees over the settled and recent points (all settled after a prune or once
+        the recent ones outgrow ``RECENT_SHARE``)."""
+        n = len(self.points)
+        if self._settled is None or self._n_settled > n \
+                or n - self._n_settled > RECENT_SHARE * self._n_settled:
+            self._settled = cKDTree(self.points, balanced_tree=False, compact_nodes=False)
+            self._n_settled = n
+        recent = self.points[self._n_settled:]
+        self._recent = (cKDTree(recent, balanced_tree=False, compact_nodes=False)
+                        if len(recent) else None)
+
+    def nearest(self, query: np.ndarray, distance_upper_bound: float = np.inf
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """Distance and index (into ``points``) of each query point's nearest map point,
+        ``inf`` and ``len(self)`` beyond ``distance_upper_bound``, like ``cKDTree.query``."""
+        dist, idx = self._settled.query(query, distance_upper_bound=distance_upper_bound)
+        idx = np.where(np.isfinite(dist), idx, len(self.points))
+        if self._recent is not None:
+            d2, i2 = self._recent.query(query, distance_upper_bound=distance_upper_bound)
+            closer = d2 < dist
+            dist = np.where(closer, d2, dist)
+            idx = np.where(closer, i2 + self._n_settled, idx)
+        return dist, idx
+
+    def neighbours(self, query: np.ndarray, k: int) -> np.ndarray:
+        """Indices ``(N, k)`` into ``points`` of each query point's ``k`` nearest (k ≤
+        ``len(self)``), nearest first."""
+        dist, idx = self._settled.query(query, k=k)
+        dist, idx = dist.reshape(len(query), -1), idx.reshape(len(query), -1)
+        if self._recent is not None:
+            d2, i2 = self._recent.query(query, k=min(k, len(self.points) - self._n_settled))
+            dist = np.hstack([dist, d2.reshape(len(query), -1)])
+            idx = np.hstack([idx, i2.reshape(len(query), -1) + self._n_settled])
+            order = np.argsort(dist, axis=1, kind="stable")[:, :k]
+            idx = np.take_along_axis(idx, order, axis=1)
+        return idx[:, :k]
 
     def add(self, points: np.ndarray, origin: np.ndarray) -> None:
         """Insert ``points`` (odometry frame) into voxels with room left; every
@@ -86,6 +137,7 @@ class VoxelHashMap:
                     self._counts[int(key)] -= int(n)
                 self.points, self.normals = self.points[near], self.normals[near]
                 self.planarity, self._keys = self.planarity[near], self._keys[near]
+                self._settled = None  # indices moved: both trees are rebuilt below
         keys = voxel_keys(points, self.voxel)
         order = np.argsort(keys, kind="stable")
         uniq, first, n_in = np.unique(keys[order], return_index=True, return_counts=True)
@@ -93,7 +145,7 @@ class VoxelHashMap:
                         dtype=np.int64).reshape(-1)
         rank = np.arange(len(order)) - np.repeat(first, n_in)
         take = order[rank < np.repeat(room, n_in)]
-        if not len(take) and self.tree is not None:
+        if not len(take) and self.ready:
             return
         take = np.sort(take)
         for k, n in zip(uniq, np.minimum(n_in, np.maximum(room, 0)), strict=True):
@@ -102,12 +154,12 @@ class VoxelHashMap:
         added = points[take]
         self.points = np.vstack([self.points, added])
         self._keys = np.concatenate([self._keys, keys[take]])
-        self.tree = cKDTree(self.points, balanced_tree=False, compact_nodes=False)
+        self._rebuild()
         k = min(NORMAL_NEIGHBOURS, len(self.points))
         normals = np.tile([0.0, 0.0, 1.0], (len(added), 1))
         planarity = np.zeros(len(added))
         if k >= 3 and len(added):
-            _, nb = self.tree.query(added, k=k)
+            nb = self.neighbours(added, k)
             normals, planarity = plane_normals(self.points, nb)
         self.normals = np.vstack([self.normals, normals])
         self.planarity = np.concatenate([self.planarity, planarity])
@@ -150,11 +202,11 @@ def register(source: np.ndarray, target: VoxelHashMap, guess: np.ndarray,
     scale2 = (threshold / 3.0) ** 2
     H = np.zeros((6, 6))
     rms, share, it = np.inf, 0.0, 0
-    if target.tree is None or not len(source):
+    if not target.ready or not len(source):
         return Registration(T, H, rms, share, 0)
     for it in range(1, max_iterations + 1):  # noqa: B007 - reported below
         P = apply(T, source)
-        dist, idx = target.tree.query(P, distance_upper_bound=threshold)
+        dist, idx = target.nearest(P, distance_upper_bound=threshold)
         ok = np.isfinite(dist)
         share = float(ok.mean())
         if ok.sum() < 6:

@@ -70,6 +70,36 @@ def test_point_to_plane_icp_recovers_a_known_motion():
     assert reg.inliers > 0.9
 
 
+def test_voxel_map_neighbours_are_those_of_one_tree_over_all_its_points():
+    """The settled and recent trees answer as one k-d tree over the map's points would,
+    with recent points waiting, across rebuilds and a prune of points out of range."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(3)
+    vm = VoxelHashMap(0.2, max_per_voxel=5, max_distance=8.0)
+    vm.add(rng.uniform(-6, 6, (20000, 3)), np.zeros(3))
+    origin, waiting, sizes = np.zeros(3), 0, []
+    for _ in range(30):
+        origin = origin + np.array([0.3, 0.0, 0.0])
+        vm.add(origin + rng.uniform(-3, 3, (300, 3)), origin)
+        waiting = max(waiting, len(vm) - vm._n_settled)
+        sizes.append(len(vm))
+        q = origin + rng.uniform(-6, 6, (400, 3))
+        full = cKDTree(vm.points)
+        d_ref, _ = full.query(q, distance_upper_bound=0.3)
+        d, i = vm.nearest(q, distance_upper_bound=0.3)
+        hit = np.isfinite(d)
+        assert np.array_equal(hit, np.isfinite(d_ref))
+        assert np.allclose(d[hit], d_ref[hit])
+        assert np.allclose(np.linalg.norm(vm.points[i[hit]] - q[hit], axis=1), d[hit])
+        assert (i[~hit] == len(vm)).all()
+        d16, _ = full.query(q, k=16)
+        nb = vm.neighbours(q, 16)
+        assert np.allclose(np.linalg.norm(vm.points[nb] - q[:, None], axis=2), d16)
+    assert waiting > 300  # answers merged from both trees were checked
+    assert min(np.diff(sizes)) < 0  # and a prune happened on the way
+
+
 def test_loop_verification_finds_a_place_from_a_wrong_guess_and_rejects_another_place():
     world = aisles_world()
     cfg = LoopClosure3DConfig()
