@@ -19,9 +19,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
+import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -41,16 +42,22 @@ QUICK = {"aisles": 60.0, "warehouse": 75.0, "walk": 20.0}
 
 
 def replay(log: Path, out: Path, *extra: str) -> dict:
-    """One replay in a child process: its metrics plus wall time and peak RSS."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    """One replay in a child process: its metrics plus wall time and its own peak RSS
+    (``wait4``'s, not the maximum over every child so far)."""
     t = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "slam_hilbert", "replay", str(log), "--out",
-                    str(out), "--overwrite", *extra], check=True, capture_output=True)
+    with tempfile.TemporaryFile() as err:
+        child = subprocess.Popen([sys.executable, "-m", "slam_hilbert", "replay", str(log),
+                                  "--out", str(out), "--overwrite", *extra],
+                                 stdout=subprocess.DEVNULL, stderr=err)
+        _, status, usage = os.wait4(child.pid, 0)
+        child.returncode = os.waitstatus_to_exitcode(status)
+        if child.returncode:
+            err.seek(0)
+            sys.exit(f"replay of {log} failed:\n{err.read().decode()[-2000:]}")
     wall = time.perf_counter() - t
-    rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     m = json.loads((out / "metrics.json").read_text())
     m["process_wall_s"] = round(wall, 2)
-    m["peak_rss_mib"] = round(max(rss, before) / 1024, 1)  # ru_maxrss: KiB on Linux
+    m["peak_rss_mib"] = round(usage.ru_maxrss / 1024, 1)  # ru_maxrss: KiB on Linux
     m["clouds_per_s"] = round(m["scans"] / wall, 2)
     return m
 

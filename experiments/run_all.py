@@ -27,7 +27,8 @@ SCRIPTS = [
     ("sgd_convergence.py", True), ("gpom_synthetic.py", True), ("sensitivity.py", True),
     ("noisy_inputs.py", True), ("table4_adaptation.py", True), ("compression.py", True),
     ("twin_rooms.py", True), ("odom_lag.py", False), ("bag_formats.py", False),
-    ("table5_3d.py", True), ("uncertainty.py", True),
+    ("table5_3d.py", True), ("uncertainty.py", True), ("compact_3d.py", True),
+    ("bench_map3d.py", True), ("bench_slam3d.py", True),
 ]
 
 

@@ -7,8 +7,8 @@
    2,000 samples; the sparse map also with 3 passes), OctoMap (octomap-python, the same
    training returns inserted as one cloud) and count grids of the training samples at
    0.05 / 0.1 / 0.2 / 0.3 m. AUC, training / insert time, query time, and size: non-zero
-   weights, the map file, a query-only encoding (non-zero averaged weights as float32
-   with their indices, and the lattice's block coordinates, compressed), ``.bt`` files.
+   weights, the map file, the query-only file (``export --compact``, 8 bits a weight),
+   ``.bt`` files.
 2. The simulated warehouse (``slam-hilbert simulate --3d``), mapped by ``slam-hilbert
    replay`` with the log's poses; OctoMap and grids fed the same clouds; AUC against the
    world's true occupancy on test points along the true rays of every fifth cloud.
@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import bz2
-import io
 import sys
 import tempfile
 import time
@@ -33,6 +32,7 @@ from slam_hilbert import HilbertMap
 from slam_hilbert.config import RunConfig
 from slam_hilbert.evaluation.metrics import roc_auc
 from slam_hilbert.features import make_features
+from slam_hilbert.maps.compact import write_compact_map
 from slam_hilbert.sensors.cloud import ray_samples
 from slam_hilbert.viz.octomap_export import OctoMapBaseline, export_bt, have_octomap
 
@@ -53,24 +53,6 @@ def count_grid(X: np.ndarray, y: np.ndarray, resolution: float):
         return np.array([lookup.get(tuple(k), 0.5) for k in qk])
 
     return occupancy
-
-
-def query_only_bytes(hmap: HilbertMap) -> int:
-    """A compact encoding of what queries need: non-zero averaged weights (float32), their
-    indices (delta-coded int32) and the sparse lattice's block coordinates, compressed."""
-    w = hmap.coef_
-    nz = np.flatnonzero(w)
-    arrays = {"index_deltas": np.diff(nz, prepend=0).astype(np.int32),
-              "weights": w[nz].astype(np.float32)}
-    lat = getattr(hmap.features, "lattice_", None)
-    if lat is not None:
-        arrays["blocks"] = np.asarray(lat.block_coords, dtype=np.int32)
-    else:  # dense features: their parameters are needed too
-        arrays.update({k: np.asarray(v, dtype=np.float32) for k, v in
-                       hmap.features.state().items() if np.ndim(v) > 0})
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    return buf.getbuffer().nbytes
 
 
 def train_hilbert(kind: str, Xtr, ytr, passes: int = 1, map_params: dict | None = None,
@@ -98,10 +80,13 @@ def hilbert_sizes(hm: HilbertMap, tmp: Path) -> dict:
     path = tmp / "m.npz"
     hm.save(path)
     return {"nonzero_weights": int(np.count_nonzero(hm.coef_)),
-            "file_bytes": path.stat().st_size, "query_only_bytes": query_only_bytes(hm)}
+            "file_bytes": path.stat().st_size,
+            "query_only_bytes": write_compact_map(hm, tmp / "m.hmap")["bytes"]}
 
 
-def scan_table(quick: bool, tmp: Path) -> tuple[list[dict], dict]:
+def scan_split(quick: bool) -> tuple[np.ndarray, ...]:
+    """OctoMap's scan with 5 % of its beams held out: all points, the held-out mask,
+    shuffled training samples and labels, test samples and labels, training returns."""
     with bz2.open(require("octomap/scan.dat.bz2"), "rt") as fh:
         points = np.loadtxt(fh)
     rng = np.random.default_rng(0)
@@ -115,6 +100,11 @@ def scan_table(quick: bool, tmp: Path) -> tuple[list[dict], dict]:
     if quick:
         Xtr, ytr = Xtr[: len(Xtr) // 4], ytr[: len(ytr) // 4]
         train_pts = train_pts[::4]
+    return points, held, Xtr, ytr, Xte, yte, train_pts
+
+
+def scan_table(quick: bool, tmp: Path) -> tuple[list[dict], dict]:
+    points, _, Xtr, ytr, Xte, yte, train_pts = scan_split(quick)
     print(f"OctoMap scan: {len(points)} beams, {len(Xtr)} training and {len(Xte)} test "
           "samples", flush=True)
     rows, maps = [], {}

@@ -74,3 +74,45 @@ def test_export_refuses_2d_maps(tmp_path):
     hm = HilbertMap(SparseFeatures()).fit(X, (X[:, 0] > 0).astype(float), epochs=1)
     with pytest.raises(InputError, match="only 3D"):
         export_bt(hm, tmp_path / "x.bt", 0.1, (0, 1, 0, 1, 0, 1))
+
+
+def _held_out_misses(tree, returns: np.ndarray) -> float:
+    """Share of held-out returns whose cell the tree marks free."""
+    free = 0
+    for p in returns:
+        try:
+            node = tree.search(p)
+            free += not tree.isNodeOccupied(node)
+        except octomap.NullPointerException:
+            pass
+    return free / len(returns)
+
+
+def test_max_rule_keeps_a_thin_wall_that_centres_miss(tmp_path):
+    """A wall on a cell boundary (x = 3.0 m at 0.2 m cells): its cells' centres lie 0.1 m
+    off it, where the map already leans free; taking each cell's largest value keeps the
+    held-out returns occupied, at OctoMap's own rate or better."""
+    rng = np.random.default_rng(2)
+    scan = wall_scan(8000, seed=3)
+    scan[:, 0] += rng.normal(0, 0.01, len(scan))
+    X, y, _ = ray_samples(scan, np.eye(4), rng=np.random.default_rng(1))
+    hm = HilbertMap(SparseFeatures(radius=0.3)).fit(X, y, epochs=2)
+    bounds = (0.0, 4.0, -2.0, 2.0, -2.0, 2.0)
+    held = wall_scan(600, seed=9)
+    held[:, 0] += rng.normal(0, 0.01, len(held))
+    info = export_bt(hm, tmp_path / "max.bt", 0.2, bounds)
+    export_bt(hm, tmp_path / "centre.bt", 0.2, bounds, rule="centre")
+    om = OctoMapBaseline(0.2)
+    om.insert(scan, np.zeros(3))
+    om.write_bt(tmp_path / "octomap.bt")
+    misses = {name: _held_out_misses(read_bt(tmp_path / f"{name}.bt"), held)
+              for name in ("max", "centre", "octomap")}
+    assert misses["centre"] > 0.2, misses  # the failure the rule is for
+    assert misses["max"] <= misses["octomap"] + 0.005, misses
+    # the free space in front of the wall stays free: rays of the map pass through it
+    tree = read_bt(tmp_path / "max.bt")
+    assert not tree.isNodeOccupied(tree.search(np.array([1.5, 0.1, 0.1])))
+    assert info["leaves"] == info["occupied_leaves"] + info["free_leaves"] > 0
+    assert info["leaves"] <= info["occupied_cells"] + info["free_cells"]  # pruned
+    with pytest.raises(InputError, match=r"suffix \.bt"):
+        export_bt(hm, tmp_path / "x.octree", 0.2, bounds)

@@ -65,12 +65,14 @@ def test_3d_map_thread_gives_the_serial_map_bit_for_bit(tmp_path):
     online = '[adaptation]\nfinal_map = "online"\n'
     (tmp_path / "threaded.toml").write_text(online)
     (tmp_path / "serial.toml").write_text(online + "\n[map]\nbackground = false\n")
-    a = _replay(tmp_path / "short.mcap", tmp_path / "threaded", "--config",
-                str(tmp_path / "threaded.toml"))
-    b = _replay(tmp_path / "short.mcap", tmp_path / "serial", "--config",
-                str(tmp_path / "serial.toml"))
-    assert a["keyframes"] == b["keyframes"] > 3
-    ma, mb = load_map(tmp_path / "threaded" / "map.npz"), load_map(tmp_path / "serial" / "map.npz")
-    assert np.array_equal(ma.coef_, mb.coef_)
-    assert ((tmp_path / "threaded" / "trajectory.tum").read_bytes()
-            == (tmp_path / "serial" / "trajectory.tum").read_bytes())
+    for poses in ("slam", "given"):  # given poses: gathered clouds, shuffled chunks
+        a = _replay(tmp_path / "short.mcap", tmp_path / f"threaded_{poses}", "--config",
+                    str(tmp_path / "threaded.toml"), "--poses", poses)
+        b = _replay(tmp_path / "short.mcap", tmp_path / f"serial_{poses}", "--config",
+                    str(tmp_path / "serial.toml"), "--poses", poses)
+        assert a["keyframes"] == b["keyframes"] > 3 and a["samples"] == b["samples"]
+        ma = load_map(tmp_path / f"threaded_{poses}" / "map.npz")
+        mb = load_map(tmp_path / f"serial_{poses}" / "map.npz")
+        assert np.array_equal(ma.coef_, mb.coef_)
+        assert ((tmp_path / f"threaded_{poses}" / "trajectory.tum").read_bytes()
+                == (tmp_path / f"serial_{poses}" / "trajectory.tum").read_bytes())

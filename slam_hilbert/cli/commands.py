@@ -119,11 +119,12 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     check_output_file(args.out)
     if args.three_d:
-        from ..sim.world3d import LidarSimConfig, simulate_3d
+        from ..sim.world3d import LidarSimConfig, lidar_model, simulate_3d
 
         info = simulate_3d(args.out, LidarSimConfig(
             world=args.world or "warehouse", seed=args.seed,
-            duration=args.duration if args.duration is not None else 60.0))
+            duration=args.duration if args.duration is not None else 60.0,
+            **lidar_model(args.lidar)))
         print(f"wrote {args.out}: {info['scans']} clouds of {info['rays_per_cloud']} beams "
               f"in 3D world {info['world']}")
         return 0
@@ -138,18 +139,27 @@ def cmd_export(args: argparse.Namespace) -> int:
     from ..io.files import check_output_file
     from ..maps.hilbert_map import load_map
 
-    target = args.bt or args.pgm
-    suffix = ".bt" if args.bt else ".pgm"
+    target = args.bt or args.pgm or args.compact
+    suffix = ".bt" if args.bt else ".pgm" if args.pgm else ".hmap"
     if Path(target).suffix.lower() != suffix:
         raise InputError(f"{target}: give the file the suffix {suffix}")
     check_output_file(target)
     hmap = load_map(args.map)
+    if args.compact:
+        from ..maps.compact import write_compact_map
+
+        info = write_compact_map(hmap, args.compact, args.bits)
+        print(f"wrote {args.compact}: {info['nonzero_weights']:,} non-zero weights at "
+              f"{info['bits']} bits, {info['bytes']:,} bytes")
+        return 0
     if args.bt:
         from ..viz.octomap_export import export_bt
 
-        info = export_bt(hmap, args.bt, args.resolution or 0.1)
+        info = export_bt(hmap, args.bt, args.resolution or 0.1, rule=args.cell_rule)
         print(f"wrote {args.bt}: {info['occupied_cells']:,} occupied and "
-              f"{info['free_cells']:,} free cells at {info['resolution']} m, "
+              f"{info['free_cells']:,} free cells at {info['resolution']} m by their "
+              f"{info['rule']} value; {info['leaves']:,} leaves after pruning "
+              f"({info['occupied_leaves']:,} occupied, {info['free_leaves']:,} free), "
               f"{info['bytes']:,} bytes")
         return 0
     from ..io.nav_map import write_nav_map

@@ -119,7 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive_float, default=None, metavar="S",
                    help="seconds driven (default 180; 60 with --3d)")
     p.add_argument("--3d", dest="three_d", action="store_true",
-                   help="a 3D world and a 16-ring lidar at 10 Hz: PointCloud2 + TF + odometry")
+                   help="a 3D world and a lidar at 10 Hz: PointCloud2 + TF + odometry")
+    p.add_argument("--lidar", default="vlp16", choices=["vlp16", "os1-64"],
+                   help="with --3d: 16 rings x 360 beams (vlp16) or 64 x 1024 (os1-64)")
 
     p = command("convert", "convert a CARMEN log or a ROS bag to the project's MCAP layout",
                 "  slam-hilbert convert intel.clf.bz2 --out intel.mcap\n"
@@ -185,16 +187,25 @@ def build_parser() -> argparse.ArgumentParser:
                    help="render the predictive occupancy of positions known to N(x, M² I) "
                         f"(at most {MAX_POSITION_SIGMA:g} m)")
 
-    p = command("export", "write a map for other tools: an OctoMap tree (.bt, 3D) or a "
-                          "ROS map_server / nav2 map (.pgm + .yaml, 2D)",
+    p = command("export", "write a map for other tools: an OctoMap tree (.bt, 3D), a "
+                          "ROS map_server / nav2 map (.pgm + .yaml, 2D) or a small "
+                          "query-only map (.hmap, for load_map)",
                 "  slam-hilbert export runs/w/map.npz --bt w.bt --resolution 0.1\n"
-                "  slam-hilbert export runs/intel/map.npz --pgm intel.pgm", cmd_export)
+                "  slam-hilbert export runs/intel/map.npz --pgm intel.pgm\n"
+                "  slam-hilbert export runs/w/map.npz --compact w.hmap --bits 8", cmd_export)
     p.add_argument("map", help="a run's map.npz")
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--bt", default=None, metavar="FILE.bt",
                       help="OctoMap binary tree of a 3D map")
     what.add_argument("--pgm", default=None, metavar="FILE.pgm",
                       help="occupancy image of a 2D map, with FILE.yaml beside it")
+    what.add_argument("--compact", default=None, metavar="FILE.hmap",
+                      help="query-only map: non-zero weights, quantised, read by load_map")
+    p.add_argument("--bits", type=int, choices=(8, 16), default=8,
+                   help="bits per weight of a --compact map")
+    p.add_argument("--cell-rule", choices=("max", "centre"), default="max",
+                   help="--bt: a cell is occupied by the largest map value inside it "
+                        "(max: free only when all of it is free) or by its centre's")
     p.add_argument("--resolution", type=_positive_float, default=None, metavar="M",
                    help="cell size in metres (default: 0.1 for .bt, 0.05 for .pgm)")
     return parser

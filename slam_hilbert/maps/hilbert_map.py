@@ -19,6 +19,7 @@ from ..errors import InputError, NotFittedError, SlamHilbertError
 from ..features import FEATURE_CLASSES, FeatureRows, Features, SparseFeatures
 from ..params import ParamsMixin
 from ..validation import as_covariances, as_labels, as_points, as_weights
+from .compact import QUERY_ONLY, read_compact_state
 from .map_file import SGD_FILE_KEYS, read_map_file, write_map_file
 from .sgd import SGDState, calibrate_t0, logistic_objective, run_pass, sigmoid
 
@@ -121,6 +122,8 @@ class HilbertMap(ParamsMixin):
                              "query_batch >= 1")
 
     # ---- state ---------------------------------------------------------------------------
+    query_only_ = False  # loaded from a query-only file (.hmap): queries, no training
+
     @property
     def is_fitted(self) -> bool:
         return hasattr(self, "sgd_")
@@ -218,6 +221,9 @@ class HilbertMap(ParamsMixin):
     ) -> HilbertMap:
         """SGD passes over precomputed feature rows (``featurize`` output) — the hot loop."""
         self._validate_params()
+        if self.query_only_:
+            raise InputError("a query-only map (.hmap) cannot be trained: its SGD state "
+                             "was left out; keep training the run's map.npz")
         warn_if_interpreted("Hilbert map SGD")
         if sp.issparse(phi):
             phi = FeatureRows.of_csr(phi)
@@ -422,6 +428,13 @@ def load_map(path: str | Path) -> HilbertMap:
 
 
 def _map_from_arrays(data: dict[str, np.ndarray], meta: dict[str, Any]) -> HilbertMap:
+    if meta.get("layout") == QUERY_ONLY:
+        fstate, sgd = read_compact_state(data, meta)
+        hmap = HilbertMap(FEATURE_CLASSES[meta["feature_kind"]].from_state(fstate),
+                          **meta["hyper_parameters"])
+        hmap.sgd_, hmap.query_only_ = sgd, True
+        hmap.map_metadata_ = meta.get("extra", {})
+        return hmap
     fstate = {k.split(".", 1)[1]: v for k, v in data.items() if k.startswith("features.")}
     features = FEATURE_CLASSES[meta["feature_kind"]].from_state(fstate)
     hmap = HilbertMap(features, **meta["hyper_parameters"])

@@ -31,7 +31,7 @@ from ..io.cloud_log import (
 )
 from ..io.mcap_records import message_count
 from ..io.tum import write_tum3d
-from ..maps.mapping import make_map
+from ..maps.mapping import MAX_QUEUED_INPUTS, make_map
 from ..sensors.cloud import CloudRecord, CloudSamplingConfig, ray_samples
 from ..sim.world3d import World3D
 from ..slam.system3d import SlamSystem3D
@@ -102,8 +102,9 @@ class CloudReplayPipeline(ReplayPipeline):
         self.mapper = CloudMapper(self.cfg) if self.slam is not None else None
         self.system = self.slam  # what ``run_replay``'s on_finish gets in 3D
         self._map_thread = (ThreadPoolExecutor(1, thread_name_prefix="map")
-                            if self.slam is not None and self.cfg.map.background else None)
-        self._map_pending: list = []
+                            if self.cfg.map.background else None)
+        self._map_pending: list = []  # (future, samples) in queue order
+        self._train_rng = np.random.default_rng([self.cfg.map.seed, 1])
         pending: list[tuple[np.ndarray, np.ndarray]] = []
         n_pending = 0
         try:
@@ -128,25 +129,27 @@ class CloudReplayPipeline(ReplayPipeline):
                     pending.append((X, y))
                     n_pending += len(y)
                     if n_pending >= TRAIN_BATCH:
-                        self._train(pending)
+                        self._queue_training(pending)
                         n_pending = 0
                 if self.progress:
                     self.progress(i + 1, self.expected_scans)
                 if self.stopped_by:
                     break
-            self._train(pending)
+            self._queue_training(pending)
         except SlamHilbertError as exc:
             log.error("replay stopped early: %s; writing what was computed", exc)
             self.stats.skipped[Skip.STOPPED_EARLY] += 1
         except Exception as exc:  # unexpected: kept for after the outputs are written
             self.failure = exc
             self.stats.skipped[Skip.STOPPED_EARLY] += 1
-        if self.slam is not None:
-            try:  # what was mapped is kept, stopped early or not
+        try:  # what was mapped is kept, stopped early or not
+            if self.slam is not None:
                 self._slam_finish(rebuild=self.failure is None and not self.stopped_by)
-            except Exception as exc:
-                self.failure = self.failure or exc
-                self.stats.skipped[Skip.STOPPED_EARLY] += 1
+            else:
+                self._map_wait()
+        except Exception as exc:
+            self.failure = self.failure or exc
+            self.stats.skipped[Skip.STOPPED_EARLY] += 1
         if self.point_counts["too_close"]:
             self.stats.skipped[Skip.CLOSE_POINTS] += self.point_counts["too_close"]
         if self.failure is None and not self.stopped_by and self.n_samples == 0:
@@ -172,23 +175,28 @@ class CloudReplayPipeline(ReplayPipeline):
         self.point_counts.update(counts)
         pose = self.slam.graph.pose(k).copy()
         self._keep_fit_sample(apply(pose, X_base), y, k)
-        self._map_work(Stage.MAPPING, self.mapper.add, X_base, y, pose)
+        self._map_work(Stage.MAPPING, len(y), self.mapper.add, X_base, y, pose)
         if self.slam.closed:
             poses = self.slam.keyframe_poses()  # a new array: the estimate moves on
             marginals = ([self.slam.graph.marginal(i) for i in range(len(poses))]
                          if self.mapper.gaussian else None)
-            self._map_work(Stage.ADAPTATION, self.mapper.adapt, poses,
+            self._map_work(Stage.ADAPTATION, 0, self.mapper.adapt, poses,
                            marginals.__getitem__ if marginals else None)
 
-    def _map_work(self, stage: str, work, *args) -> None:
+    def _map_work(self, stage: str, samples: int, work, *args) -> None:
+        """``work(*args)`` timed as ``stage``: queued on the map thread, or run now. While
+        more than ``MAX_QUEUED_INPUTS`` samples wait, the reader waits too (memory stays
+        bounded when training falls behind reading, as with large clouds)."""
         if self._map_thread is None:
             with self.timer.stage(stage):
                 work(*args)
             return
-        if self._map_pending and self._map_pending[0].done():
-            self._map_pending.pop(0).result()  # raises the map thread's error here
-        self._map_pending.append(self._map_thread.submit(self.timer.timed, stage, work,
-                                                         *args))
+        while self._map_pending and (self._map_pending[0][0].done() or sum(
+                n for _, n in self._map_pending) > MAX_QUEUED_INPUTS):
+            with self.timer.stage(Stage.MAP_WAIT):
+                self._map_pending.pop(0)[0].result()  # raises the map thread's error here
+        self._map_pending.append((self._map_thread.submit(self.timer.timed, stage, work,
+                                                          *args), samples))
 
     def _map_wait(self) -> None:
         """Every queued map job done (its error raised), the thread stopped."""
@@ -196,7 +204,7 @@ class CloudReplayPipeline(ReplayPipeline):
             return
         with self.timer.stage(Stage.MAP_WAIT):
             try:
-                for job in self._map_pending:
+                for job, _ in self._map_pending:
                     job.result()
             finally:
                 self._map_pending.clear()
@@ -222,15 +230,23 @@ class CloudReplayPipeline(ReplayPipeline):
         return InputError(f"{self.log_path}: no usable {what} in {self.stats.scans} clouds "
                           f"placed (skipped: {counts or 'none'})")
 
-    def _train(self, pending: list[tuple[np.ndarray, np.ndarray]]) -> None:
+    def _queue_training(self, pending: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        """The clouds gathered so far (``--poses given``) to the map: their samples
+        shuffled together and trained in chunks of at most ``TRAIN_BATCH`` (a large
+        cloud's 250 k samples in one call leave the compiled feature search's bounded
+        path), on the map thread when ``[map] background``."""
         if not pending:
             return
         X = np.vstack([p[0] for p in pending])
         y = np.concatenate([p[1] for p in pending])
         pending.clear()
-        with self.timer.stage(Stage.MAPPING):
-            self.hmap.partial_fit(X, y)
+        order = self._train_rng.permutation(len(y))
         self.n_samples += len(y)
+        self._map_work(Stage.MAPPING, len(y), self._train, X[order], y[order])
+
+    def _train(self, X: np.ndarray, y: np.ndarray) -> None:
+        for s in range(0, len(y), TRAIN_BATCH):
+            self.hmap.partial_fit(X[s : s + TRAIN_BATCH], y[s : s + TRAIN_BATCH])
 
     # ---- outputs -------------------------------------------------------------------------
     def bounds(self, margin: float = 0.5) -> tuple[float, ...]:
@@ -280,6 +296,7 @@ class CloudReplayPipeline(ReplayPipeline):
                 "loop_closures": len(slam.closures) if slam else 0,
                 "slam_counts": dict(slam.counts) if slam else {},
                 "frontend_failures": slam.frontend.failures if slam else 0,
+                "frontend_prior_switches": slam.frontend.prior_switches if slam else 0,
                 "closures": [{"from": c.i, "to": c.j,
                               "inliers": round(c.registration.inliers, 3),
                               "rms_m": round(c.registration.rms, 4)}

@@ -209,6 +209,22 @@ class LidarSimConfig:
     odom_walk_rot: float = 0.0
 
 
+# common lidars: rings, azimuth steps, vertical field of view (rad), range (m)
+LIDAR_MODELS = {
+    "vlp16": {"rings": 16, "azimuths": 360, "fov_up": np.radians(15.0),
+              "fov_down": np.radians(-15.0), "max_range": 30.0},
+    "os1-64": {"rings": 64, "azimuths": 1024, "fov_up": np.radians(22.5),
+               "fov_down": np.radians(-22.5), "max_range": 60.0},
+}
+
+
+def lidar_model(name: str) -> dict:
+    """The ``LidarSimConfig`` fields of a lidar in ``LIDAR_MODELS``."""
+    if name not in LIDAR_MODELS:
+        raise InputError(f"unknown lidar {name!r}; choose one of {sorted(LIDAR_MODELS)}")
+    return dict(LIDAR_MODELS[name])
+
+
 def lidar_directions(cfg: LidarSimConfig) -> np.ndarray:
     """Unit beam directions ``(rings · azimuths, 3)`` in the lidar frame, ring-major."""
     elev = np.linspace(cfg.fov_down, cfg.fov_up, cfg.rings)

@@ -51,6 +51,7 @@ class LidarOdometry:
         self._corrections: list[float] = []
         self.last: Registration | None = None
         self.failures = 0  # registrations that kept the prior
+        self.prior_switches = 0  # registrations that started from constant velocity
         self.last_cloud = np.zeros((0, 3))  # the last cloud in base_link, range-filtered
 
     def threshold(self) -> float:
@@ -68,9 +69,33 @@ class LidarOdometry:
         last = self.poses[-1]
         if odom is not None and self._odom_prev is not None:
             return orthonormalised(last @ (invert(self._odom_prev) @ odom))
+        return self._constant_velocity()
+
+    def _constant_velocity(self) -> np.ndarray:
+        last = self.poses[-1]
         if len(self.poses) >= 2:
             return orthonormalised(last @ (invert(self.poses[-2]) @ last))
         return last.copy()
+
+    def _register(self, source: np.ndarray, guess: np.ndarray, threshold: float
+                  ) -> tuple[Registration, np.ndarray]:
+        """Registration from the motion prior; when odometry gives the prior and constant
+        velocity disagrees with it by more than the threshold (wheels that slipped, a
+        jump in the log), from both, keeping the fit with more inliers (then the lower
+        rms). Returns the registration and the prior it started from."""
+        c = self.cfg
+        sigma = (c.prior_rot_sigma, c.prior_trans_sigma)
+        best = register(source, self.map, guess, threshold, sigma), guess
+        if self._odom_prev is None or len(self.poses) < 2:
+            return best
+        cv = self._constant_velocity()
+        if np.linalg.norm((invert(guess) @ cv)[:3, 3]) <= threshold:
+            return best
+        other = register(source, self.map, cv, threshold, sigma), cv
+        if (other[0].inliers, -other[0].rms) > (best[0].inliers, -best[0].rms):
+            self.prior_switches += 1
+            return other
+        return best
 
     def step(self, points: np.ndarray, mount: np.ndarray, odom: np.ndarray | None = None
              ) -> np.ndarray:
@@ -88,8 +113,7 @@ class LidarOdometry:
         else:
             source = first_per_voxel(pts, 1.5 * c.voxel)
             threshold = self.threshold()
-            self.last = register(source, self.map, guess, threshold,
-                                 (c.prior_rot_sigma, c.prior_trans_sigma))
+            self.last, guess = self._register(source, guess, threshold)
             pose = self.last.pose
             miss = invert(guess) @ pose
             if (not np.isfinite(pose).all() or self.last.inliers < MIN_INLIERS

@@ -50,15 +50,7 @@ class OctoMapBaseline:
 
     def occupancy(self, X: np.ndarray) -> np.ndarray:
         """p(occupied) of each point ``(N, 3)``: its leaf's probability, 0.5 if unknown."""
-        null = _octomap().NullPointerException
-        out = np.full(len(X), 0.5)
-        search = self.tree.search
-        for i, x in enumerate(np.asarray(X, dtype=np.float64)):
-            try:
-                out[i] = search(x).getOccupancy()
-            except null:
-                pass
-        return out
+        return tree_occupancy(self.tree, X)
 
     def write_bt(self, path: str | Path) -> int:
         """The tree as ``.bt``; returns the file size in bytes."""
@@ -91,17 +83,44 @@ def export_extent(bounds: tuple[float, ...], resolution: float,
     return lo, hi
 
 
+CELL_RULES = ("max", "centre")
+
+
+def cell_log_odds(hmap, centres: np.ndarray, resolution: float, rule: str = "max",
+                  samples: int = 3) -> np.ndarray:
+    """Each cell's log-odds for the export: the map at its centre (``"centre"``), or the
+    largest of ``samples``³ points spread evenly through it (``"max"``): a thin surface
+    crossing a cell off its centre still makes it occupied, and a cell is free only when
+    all of it is (a wall 5 cm thick sits between two 0.2 m cell centres half the time)."""
+    f = hmap.log_odds(centres)
+    if rule == "centre" or samples <= 1:
+        return f
+    if rule not in CELL_RULES:
+        raise InputError(f"cell rule must be one of {CELL_RULES}, not {rule!r}")
+    steps = ((np.arange(samples) + 0.5) / samples - 0.5) * resolution
+    offsets = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), -1).reshape(-1, 3)
+    for off in offsets:
+        np.maximum(f, hmap.log_odds(centres + off), out=f)
+    return f
+
+
 def export_bt(hmap, path: str | Path, resolution: float,
               bounds: tuple[float, ...] | None = None, unknown_band: float = 0.05,
-              chunk: int = 1 << 20) -> dict:
-    """Write a 3D Hilbert map as an OctoMap ``.bt`` at ``resolution`` m: every cell centre
-    of ``bounds`` (xmin xmax ymin ymax zmin zmax; default the map's stored bounds, else
+              rule: str = "max", samples: int = 3, chunk: int = 1 << 18) -> dict:
+    """Write a 3D Hilbert map as an OctoMap ``.bt`` at ``resolution`` m: every cell of
+    ``bounds`` (xmin xmax ymin ymax zmin zmax; default the map's stored bounds, else
     the extent of its nonzero weights widened by the kernel's width, so a map trained
-    only through ``partial_fit`` exports too) whose log-odds is beyond ±``unknown_band``
-    becomes an occupied (> 0) or free leaf. Returns counts and the file size."""
+    only through ``partial_fit`` exports too) whose log-odds by ``rule`` (see
+    ``cell_log_odds``) is beyond ±``unknown_band`` becomes an occupied (> 0) or free
+    leaf. Returns the cells set and, in OctoMap's terms, the leaves of the written tree
+    after its pruning (``leaves``, ``occupied_leaves``, ``free_leaves``) and the size."""
     from .render2d import weights_extent
     from .render3d import voxel_centres
 
+    if Path(path).suffix.lower() != ".bt":
+        raise InputError(f"{path}: give the OctoMap tree the suffix .bt")
+    if rule not in CELL_RULES:
+        raise InputError(f"cell rule must be one of {CELL_RULES}, not {rule!r}")
     if getattr(hmap.features, "dim_", None) != 3:
         raise InputError("only 3D maps can be written as OctoMap trees")
     if bounds is None:  # the kernel's width (the sparse radius, ℓ for RBF kinds) as margin
@@ -119,7 +138,7 @@ def export_bt(hmap, path: str | Path, resolution: float,
     n_occ = n_free = 0
     for s in range(0, len(C), chunk):
         c = C[s : s + chunk]
-        f = hmap.log_odds(c)
+        f = cell_log_odds(hmap, c, resolution, rule, samples)
         occ, free = c[f > unknown_band], c[f < -unknown_band]
         if len(occ):
             tree.updateNodes(occ, True, lazy_eval=True)
@@ -131,9 +150,26 @@ def export_bt(hmap, path: str | Path, resolution: float,
         raise InputError(f"no cell of the map is known at {resolution} m (every cell's "
                          f"log-odds is within ±{unknown_band}); nothing written")
     tree.updateInnerOccupancy()
-    tree.writeBinary(str(path).encode())
+    tree.writeBinary(str(path).encode())  # OctoMap prunes the tree as it writes it
+    occupied_leaves, free_leaves = (len(a) for a in read_bt(path).extractPointCloud())
     return {"occupied_cells": n_occ, "free_cells": n_free, "resolution": float(resolution),
+            "rule": rule, "leaves": occupied_leaves + free_leaves,
+            "occupied_leaves": occupied_leaves, "free_leaves": free_leaves,
             "bytes": Path(path).stat().st_size}
+
+
+def tree_occupancy(tree, X: np.ndarray) -> np.ndarray:
+    """p(occupied) of each point ``(N, 3)`` in an OctoMap tree (one built here or read
+    from ``.bt``): its leaf's probability, 0.5 where the tree knows nothing."""
+    null = _octomap().NullPointerException
+    out = np.full(len(X), 0.5)
+    search = tree.search
+    for i, x in enumerate(np.asarray(X, dtype=np.float64)):
+        try:
+            out[i] = search(x).getOccupancy()
+        except null:
+            pass
+    return out
 
 
 def read_bt(path: str | Path):

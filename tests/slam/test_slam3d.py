@@ -20,6 +20,7 @@ from slam_hilbert.geometry.se3 import (
 from slam_hilbert.pipeline.cloud_mapping import point_covariances
 from slam_hilbert.sim.world3d import LidarSimConfig, aisles_world, lidar_directions, lidar_points
 from slam_hilbert.slam.icp3d import VoxelHashMap, first_per_voxel, register
+from slam_hilbert.slam.lidar_odometry import LidarOdometry, LidarOdometryConfig
 from slam_hilbert.slam.loop_closure3d import LoopClosure3DConfig, submap, verify
 from slam_hilbert.slam.pose_graph3d import PoseGraph3D
 
@@ -98,6 +99,25 @@ def test_voxel_map_neighbours_are_those_of_one_tree_over_all_its_points():
         assert np.allclose(np.linalg.norm(vm.points[nb] - q[:, None], axis=2), d16)
     assert waiting > 300  # answers merged from both trees were checked
     assert min(np.diff(sizes)) < 0  # and a prune happened on the way
+
+
+def test_front_end_survives_an_odometry_jump_by_constant_velocity():
+    """Odometry that jumps 2.3 m up and tilts 5° for one cloud (a world-frame random walk
+    far from its origin does this): the constant-velocity prior is tried too and wins,
+    so the track stays on the truth instead of locking onto the racks 2.7 m higher."""
+    world = aisles_world()
+    fe = LidarOdometry(LidarOdometryConfig())
+    mount = make_transform(np.array([0.2, 0.0, 0.6]), euler_to_quaternion(0.0, 0.14, 0.0))
+    errors = []
+    jump = make_transform(np.array([-0.2, -0.1, 2.3]), euler_to_quaternion(-0.08, -0.06, 0.0))
+    for k in range(30):
+        truth = _pose(8.0 + 0.15 * k, 9.5, 0.0, z=0.0)
+        odom = truth @ jump if k == 20 else truth
+        pose = fe.step(_cloud(world, truth @ mount, seed=k), mount, odom)
+        errors.append(transform_error(truth, pose))  # the first odometry pose is the frame
+    e = np.array(errors)
+    assert e[:, 0].max() < 0.03 and np.degrees(e[:, 1]).max() < 0.5, e.round(3)
+    assert fe.prior_switches >= 1
 
 
 def test_loop_verification_finds_a_place_from_a_wrong_guess_and_rejects_another_place():
