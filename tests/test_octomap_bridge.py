@@ -116,3 +116,22 @@ def test_max_rule_keeps_a_thin_wall_that_centres_miss(tmp_path):
     assert info["leaves"] <= info["occupied_cells"] + info["free_cells"]  # pruned
     with pytest.raises(InputError, match=r"suffix \.bt"):
         export_bt(hm, tmp_path / "x.octree", 0.2, bounds)
+
+
+@pytest.mark.parametrize("intercept", [False, True])
+def test_cells_out_of_the_maps_reach_are_skipped_exactly(intercept):
+    """Cells farther from every centre that matters than the support plus half a diagonal
+    are left unqueried; every cell's value is the one of querying them all."""
+    from slam_hilbert.viz.octomap_export import Reach, cell_log_odds
+    from slam_hilbert.viz.render3d import voxel_centres
+
+    X, y, _ = ray_samples(wall_scan(), np.eye(4), rng=np.random.default_rng(1))
+    hm = HilbertMap(SparseFeatures(radius=0.3), fit_intercept=intercept).fit(X, y, epochs=1)
+    C = voxel_centres((-2.0, 6.0, -4.0, 4.0, -4.0, 4.0), 0.2)
+    reach = Reach.of(hm, 0.2)
+    live = reach.mask(C)
+    assert 0.05 < live.mean() < 0.9  # most of the box is beyond the rays
+    for rule in ("max", "centre"):
+        every = cell_log_odds(hm, C, 0.2, rule, reach=Reach(None, np.inf))
+        assert np.array_equal(cell_log_odds(hm, C, 0.2, rule, reach=reach), every)
+        assert (every[~live] == 0.0).all() and (every[live] != 0.0).mean() > 0.5

@@ -87,21 +87,59 @@ CELL_RULES = ("max", "centre")
 
 
 def cell_log_odds(hmap, centres: np.ndarray, resolution: float, rule: str = "max",
-                  samples: int = 3) -> np.ndarray:
+                  samples: int = 3, reach: Reach | None = None) -> np.ndarray:
     """Each cell's log-odds for the export: the map at its centre (``"centre"``), or the
     largest of ``samples``³ points spread evenly through it (``"max"``): a thin surface
     crossing a cell off its centre still makes it occupied, and a cell is free only when
-    all of it is (a wall 5 cm thick sits between two 0.2 m cell centres half the time)."""
-    f = hmap.log_odds(centres)
-    if rule == "centre" or samples <= 1:
-        return f
+    all of it is (a wall 5 cm thick sits between two 0.2 m cell centres half the time).
+    Cells no feature that matters can reach answer 0 without a query (see ``Reach``)."""
     if rule not in CELL_RULES:
         raise InputError(f"cell rule must be one of {CELL_RULES}, not {rule!r}")
-    steps = ((np.arange(samples) + 0.5) / samples - 0.5) * resolution
-    offsets = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), -1).reshape(-1, 3)
-    for off in offsets:
-        np.maximum(f, hmap.log_odds(centres + off), out=f)
+    f = np.zeros(len(centres))
+    live = (reach or Reach.of(hmap, resolution)).mask(centres)
+    c = centres[live]
+    g = hmap.log_odds(c)
+    if rule == "max" and samples > 1:
+        steps = ((np.arange(samples) + 0.5) / samples - 0.5) * resolution
+        offsets = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), -1).reshape(-1, 3)
+        for off in offsets:
+            np.maximum(g, hmap.log_odds(c + off), out=g)
+    f[live] = g
     return f
+
+
+class Reach:
+    """Which cells a map can say anything about: a sparse-kernel map is exactly 0 at
+    points farther than the kernel's half-width from every centre whose weight is
+    non-zero (or, with an intercept, that data touched), so a cell whose centre is
+    farther than that plus its half-diagonal is 0 throughout. Most of an export's box is
+    such space. Dense features reach everywhere (no mask)."""
+
+    def __init__(self, tree, reach: float) -> None:
+        self.tree, self.reach = tree, reach
+
+    @classmethod
+    def of(cls, hmap, resolution: float) -> Reach:
+        feats = hmap.features
+        if not hasattr(feats, "center_positions") or not hasattr(feats, "omega_"):
+            return cls(None, np.inf)
+        n = feats.n_features_
+        matters = hmap.coef_[:n] != 0.0
+        if hmap.intercept_ != 0.0:
+            matters |= hmap.known_features_[:n]
+        from scipy.spatial import cKDTree
+
+        pos = feats.center_positions(np.flatnonzero(matters))
+        # the support {d : dᵀΩd < 1} reaches sqrt(λ_max(Ω⁻¹)) from its centre
+        support = float(np.sqrt(np.linalg.eigvalsh(np.linalg.inv(feats.omega_)).max()))
+        reach = support + 0.5 * np.sqrt(3.0) * resolution
+        return cls(cKDTree(pos) if len(pos) else None, reach * (1.0 + 1e-9))
+
+    def mask(self, centres: np.ndarray) -> np.ndarray:
+        if self.tree is None:
+            return np.full(len(centres), np.isinf(self.reach))
+        d, _ = self.tree.query(centres, distance_upper_bound=self.reach)
+        return np.isfinite(d)
 
 
 def export_bt(hmap, path: str | Path, resolution: float,
@@ -136,9 +174,10 @@ def export_bt(hmap, path: str | Path, resolution: float,
     tree = _octomap().OcTree(float(resolution))
     C = voxel_centres(tuple(v for pair in zip(lo, hi, strict=True) for v in pair), resolution)
     n_occ = n_free = 0
+    reach = Reach.of(hmap, resolution)
     for s in range(0, len(C), chunk):
         c = C[s : s + chunk]
-        f = cell_log_odds(hmap, c, resolution, rule, samples)
+        f = cell_log_odds(hmap, c, resolution, rule, samples, reach)
         occ, free = c[f > unknown_band], c[f < -unknown_band]
         if len(occ):
             tree.updateNodes(occ, True, lazy_eval=True)
