@@ -5,8 +5,8 @@ the beams held out, as in table5_3d.py):
    radius × L1 share × 8 / 16 bits a weight, each file read back by ``load_map`` and
    scored on the held-out samples, beside OctoMap's trees (``.bt`` bytes, AUC) at
    0.05–0.3 m;
-2. exported trees (``export --bt``) read back by octomap-python at 0.1 and 0.2 m, each
-   cell by its centre value or by the largest value inside it: AUC on the held-out
+2. exported trees (``export --bt`` / ``--ot``) read back by octomap-python at 0.1 and
+   0.2 m, each cell by its centre value or by the largest value inside it: AUC on the held-out
    samples, the share of held-out returns that fall in cells marked free, leaves after
    pruning and bytes, beside OctoMap's own tree at the same resolution.
 
@@ -92,13 +92,14 @@ def export_rows(split, tmp: Path, octomap: dict) -> list[dict]:
                                              strict=True) for v in pair)
     rows = []
     for res in EXPORT_RESOLUTIONS:
-        for rule in ("centre", "max"):
+        for rule, suffix in (("centre", ".bt"), ("max", ".bt"), ("centre", ".ot"),
+                             ("max", ".ot")):
             t = time.perf_counter()
-            info = export_bt(hm, tmp / "h.bt", res, bounds, rule=rule)
+            info = export_bt(hm, tmp / f"h{suffix}", res, bounds, rule=rule)
             dt = time.perf_counter() - t
-            tree = read_bt(tmp / "h.bt")
+            tree = read_bt(tmp / f"h{suffix}")
             om = octomap[res]
-            row = {"map": f"Hilbert sparse → .bt {res} m, {rule}", "resolution": res,
+            row = {"map": f"Hilbert sparse → {suffix} {res} m, {rule}", "resolution": res,
                    "rule": rule, "bytes": info["bytes"], "leaves": info["leaves"],
                    "auc": round(roc_auc(yte, tree_occupancy(tree, Xte)), 4),
                    "returns_in_free": round(free_share(tree_occupancy(tree,

@@ -139,8 +139,9 @@ def cmd_export(args: argparse.Namespace) -> int:
     from ..io.files import check_output_file
     from ..maps.hilbert_map import load_map
 
-    target = args.bt or args.pgm or args.compact
-    suffix = ".bt" if args.bt else ".pgm" if args.pgm else ".hmap"
+    target = args.bt or args.ot or args.pgm or args.compact
+    suffix = (".bt" if args.bt else ".ot" if args.ot else ".pgm" if args.pgm
+              else ".hmap")
     if Path(target).suffix.lower() != suffix:
         raise InputError(f"{target}: give the file the suffix {suffix}")
     check_output_file(target)
@@ -152,13 +153,14 @@ def cmd_export(args: argparse.Namespace) -> int:
         print(f"wrote {args.compact}: {info['nonzero_weights']:,} non-zero weights at "
               f"{info['bits']} bits, {info['bytes']:,} bytes")
         return 0
-    if args.bt:
+    if args.bt or args.ot:
         from ..viz.octomap_export import export_bt
 
-        info = export_bt(hmap, args.bt, args.resolution or 0.1, rule=args.cell_rule)
-        print(f"wrote {args.bt}: {info['occupied_cells']:,} occupied and "
+        info = export_bt(hmap, target, args.resolution or 0.1, rule=args.cell_rule)
+        print(f"wrote {target}: {info['occupied_cells']:,} occupied and "
               f"{info['free_cells']:,} free cells at {info['resolution']} m by their "
-              f"{info['rule']} value; {info['leaves']:,} leaves after pruning "
+              f"{info['rule']} value; {info['leaves']:,} leaves "
+              f"{'after pruning' if args.bt else 'as written'} "
               f"({info['occupied_leaves']:,} occupied, {info['free_leaves']:,} free), "
               f"{info['bytes']:,} bytes")
         return 0

@@ -199,13 +199,15 @@ def build_parser() -> argparse.ArgumentParser:
                       help="OctoMap binary tree of a 3D map")
     what.add_argument("--pgm", default=None, metavar="FILE.pgm",
                       help="occupancy image of a 2D map, with FILE.yaml beside it")
+    what.add_argument("--ot", default=None, metavar="FILE.ot",
+                      help="OctoMap tree of a 3D map keeping each cell's log-odds")
     what.add_argument("--compact", default=None, metavar="FILE.hmap",
                       help="query-only map: non-zero weights, quantised, read by load_map")
     p.add_argument("--bits", type=int, choices=(8, 16), default=8,
                    help="bits per weight of a --compact map")
     p.add_argument("--cell-rule", choices=("max", "centre"), default="max",
-                   help="--bt: a cell is occupied by the largest map value inside it "
+                   help="--bt / --ot: a cell is occupied by the largest map value inside it "
                         "(max: free only when all of it is free) or by its centre's")
     p.add_argument("--resolution", type=_positive_float, default=None, metavar="M",
-                   help="cell size in metres (default: 0.1 for .bt, 0.05 for .pgm)")
+                   help="cell size in metres (default: 0.1 for .bt / .ot, 0.05 for .pgm)")
     return parser

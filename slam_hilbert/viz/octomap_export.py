@@ -1,9 +1,10 @@
 """OctoMap through its Python binding (``octomap-python``, the optional ``octomap`` extra):
 the 3D baseline fed the same rays as a Hilbert map, and Hilbert maps written as OctoMap
-binary trees (``.bt``) that OctoMap's own tools and planners read.
+trees that OctoMap's own tools and planners read.
 
-A ``.bt`` stores each known leaf as occupied or free (maximum likelihood); cells where
-the Hilbert map has no evidence (log-odds within ``unknown_band`` of 0) stay unknown.
+A ``.bt`` stores each known leaf as occupied or free (maximum likelihood), an ``.ot``
+the leaf's log-odds; cells where the Hilbert map has no evidence (log-odds within
+``unknown_band`` of 0) stay unknown in both.
 """
 
 from __future__ import annotations
@@ -84,6 +85,7 @@ def export_extent(bounds: tuple[float, ...], resolution: float,
 
 
 CELL_RULES = ("max", "centre")
+OT_CLAMP = 10.0  # log-odds kept in an .ot tree at most (OctoMap's own clamp: -2 / 3.5)
 
 
 def cell_log_odds(hmap, centres: np.ndarray, resolution: float, rule: str = "max",
@@ -145,18 +147,22 @@ class Reach:
 def export_bt(hmap, path: str | Path, resolution: float,
               bounds: tuple[float, ...] | None = None, unknown_band: float = 0.05,
               rule: str = "max", samples: int = 3, chunk: int = 1 << 18) -> dict:
-    """Write a 3D Hilbert map as an OctoMap ``.bt`` at ``resolution`` m: every cell of
+    """Write a 3D Hilbert map as an OctoMap tree at ``resolution`` m: every cell of
     ``bounds`` (xmin xmax ymin ymax zmin zmax; default the map's stored bounds, else
     the extent of its nonzero weights widened by the kernel's width, so a map trained
     only through ``partial_fit`` exports too) whose log-odds by ``rule`` (see
-    ``cell_log_odds``) is beyond ±``unknown_band`` becomes an occupied (> 0) or free
-    leaf. Returns the cells set and, in OctoMap's terms, the leaves of the written tree
-    after its pruning (``leaves``, ``occupied_leaves``, ``free_leaves``) and the size."""
+    ``cell_log_odds``) is beyond ±``unknown_band`` becomes a leaf: occupied (> 0) or
+    free in a ``.bt`` (OctoMap's binary, maximum-likelihood form), with that log-odds
+    (within ±``OT_CLAMP``) in an ``.ot`` (its full form: planners that read
+    probabilities see the map's). Returns the cells set and, in OctoMap's terms, the
+    leaves of the written tree (``leaves``, ``occupied_leaves``, ``free_leaves``; a
+    ``.bt`` is pruned as it is written) and the size."""
     from .render2d import weights_extent
     from .render3d import voxel_centres
 
-    if Path(path).suffix.lower() != ".bt":
-        raise InputError(f"{path}: give the OctoMap tree the suffix .bt")
+    full = Path(path).suffix.lower() == ".ot"
+    if Path(path).suffix.lower() not in (".bt", ".ot"):
+        raise InputError(f"{path}: give the OctoMap tree the suffix .bt (or .ot)")
     if rule not in CELL_RULES:
         raise InputError(f"cell rule must be one of {CELL_RULES}, not {rule!r}")
     if getattr(hmap.features, "dim_", None) != 3:
@@ -172,6 +178,9 @@ def export_bt(hmap, path: str | Path, resolution: float,
                          f"{len(bounds)}")
     lo, hi = export_extent(bounds, resolution)
     tree = _octomap().OcTree(float(resolution))
+    if full:
+        tree.setClampingThresMin(float(1.0 / (1.0 + np.exp(OT_CLAMP))))
+        tree.setClampingThresMax(float(1.0 / (1.0 + np.exp(-OT_CLAMP))))
     C = voxel_centres(tuple(v for pair in zip(lo, hi, strict=True) for v in pair), resolution)
     n_occ = n_free = 0
     reach = Reach.of(hmap, resolution)
@@ -179,17 +188,26 @@ def export_bt(hmap, path: str | Path, resolution: float,
         c = C[s : s + chunk]
         f = cell_log_odds(hmap, c, resolution, rule, samples, reach)
         occ, free = c[f > unknown_band], c[f < -unknown_band]
-        if len(occ):
-            tree.updateNodes(occ, True, lazy_eval=True)
-        if len(free):
-            tree.updateNodes(free, False, lazy_eval=True)
+        if full:
+            known = np.abs(f) > unknown_band
+            update = tree.updateNode
+            for x, v in zip(c[known], np.clip(f[known], -OT_CLAMP, OT_CLAMP), strict=True):
+                update(x, float(v), lazy_eval=True)
+        else:
+            if len(occ):
+                tree.updateNodes(occ, True, lazy_eval=True)
+            if len(free):
+                tree.updateNodes(free, False, lazy_eval=True)
         n_occ += len(occ)
         n_free += len(free)
     if n_occ + n_free == 0:
         raise InputError(f"no cell of the map is known at {resolution} m (every cell's "
                          f"log-odds is within ±{unknown_band}); nothing written")
     tree.updateInnerOccupancy()
-    tree.writeBinary(str(path).encode())  # OctoMap prunes the tree as it writes it
+    if full:
+        tree.write(str(path).encode())
+    else:
+        tree.writeBinary(str(path).encode())  # OctoMap prunes the tree as it writes it
     occupied_leaves, free_leaves = (len(a) for a in read_bt(path).extractPointCloud())
     return {"occupied_cells": n_occ, "free_cells": n_free, "resolution": float(resolution),
             "rule": rule, "leaves": occupied_leaves + free_leaves,
@@ -212,7 +230,9 @@ def tree_occupancy(tree, X: np.ndarray) -> np.ndarray:
 
 
 def read_bt(path: str | Path):
-    """An OctoMap tree read from ``.bt`` (for checks and tools)."""
+    """An OctoMap tree read from ``.bt`` or ``.ot`` (for checks and tools)."""
     if not Path(path).exists():
         raise InputError(f"{path}: no such file")
+    if Path(path).suffix.lower() == ".ot":
+        return _octomap().OcTree.read(str(path).encode())
     return _octomap().OcTree(str(path).encode())
