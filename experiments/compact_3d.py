@@ -30,9 +30,9 @@ from slam_hilbert.maps.compact import write_compact_map
 from slam_hilbert.maps.hilbert_map import load_map
 from slam_hilbert.viz.octomap_export import (
     OctoMapBaseline,
-    export_bt,
+    export_octree,
     have_octomap,
-    read_bt,
+    read_octree,
     tree_occupancy,
 )
 
@@ -74,7 +74,7 @@ def octomap_rows(split, tmp: Path) -> tuple[list[dict], dict]:
         om = OctoMapBaseline(res)
         om.insert(train_pts, np.zeros(3))
         size = om.write_bt(tmp / "o.bt")
-        tree = read_bt(tmp / "o.bt")
+        tree = read_octree(tmp / "o.bt")
         rows.append({"map": f"OctoMap {res} m", "resolution": res, "bytes": size,
                      "auc": round(roc_auc(yte, tree_occupancy(tree, Xte)), 4),
                      "returns_in_free": round(free_share(tree_occupancy(tree,
@@ -95,9 +95,9 @@ def export_rows(split, tmp: Path, octomap: dict) -> list[dict]:
         for rule, suffix in (("centre", ".bt"), ("max", ".bt"), ("centre", ".ot"),
                              ("max", ".ot")):
             t = time.perf_counter()
-            info = export_bt(hm, tmp / f"h{suffix}", res, bounds, rule=rule)
+            info = export_octree(hm, tmp / f"h{suffix}", res, bounds, rule=rule)
             dt = time.perf_counter() - t
-            tree = read_bt(tmp / f"h{suffix}")
+            tree = read_octree(tmp / f"h{suffix}")
             om = octomap[res]
             row = {"map": f"Hilbert sparse → {suffix} {res} m, {rule}", "resolution": res,
                    "rule": rule, "bytes": info["bytes"], "leaves": info["leaves"],

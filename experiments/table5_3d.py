@@ -34,7 +34,7 @@ from slam_hilbert.evaluation.metrics import roc_auc
 from slam_hilbert.features import make_features
 from slam_hilbert.maps.compact import write_compact_map
 from slam_hilbert.sensors.cloud import ray_samples
-from slam_hilbert.viz.octomap_export import OctoMapBaseline, export_bt, have_octomap
+from slam_hilbert.viz.octomap_export import OctoMapBaseline, export_octree, have_octomap
 
 RESOLUTIONS = (0.05, 0.1, 0.2, 0.3)
 BATCH = 2000
@@ -127,7 +127,7 @@ def scan_table(quick: bool, tmp: Path) -> tuple[list[dict], dict]:
         if kind == "sparse" and not params:
             hm.map_metadata_ = {"bounds": bounds}
             for res in (0.1, 0.2):
-                info = export_bt(hm, tmp / "h.bt", res, bounds)
+                info = export_octree(hm, tmp / "h.bt", res, bounds)
                 row[f"bt_bytes_{res}"] = info["bytes"]
             maps.setdefault("hilbert", hm)
         rows.append(row)

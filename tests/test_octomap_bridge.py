@@ -13,7 +13,7 @@ from slam_hilbert.sensors.cloud import ray_samples
 
 octomap = pytest.importorskip("octomap")
 
-from slam_hilbert.viz.octomap_export import OctoMapBaseline, export_bt, read_bt  # noqa: E402
+from slam_hilbert.viz.octomap_export import OctoMapBaseline, export_octree, read_octree  # noqa: E402
 
 
 def wall_scan(n: int = 4000, seed: int = 0) -> np.ndarray:
@@ -36,7 +36,7 @@ def test_exported_bt_reads_back_with_the_maps_occupied_and_free_space(tmp_path):
     hm.save(tmp_path / "m.npz", extra={"bounds": bounds})
     assert main(["export", str(tmp_path / "m.npz"), "--bt", str(tmp_path / "m.bt"),
                  "--resolution", "0.1"]) == 0
-    tree = read_bt(tmp_path / "m.bt")
+    tree = read_octree(tmp_path / "m.bt")
     assert tree.getResolution() == pytest.approx(0.1)
     probe = np.array([[3.0, 0.0, 0.0], [1.0, 0.5, -0.5], [2.0, -1.0, 1.0]])
     expect = hm.occupancy(probe) > 0.5
@@ -56,7 +56,7 @@ def test_a_map_trained_only_through_partial_fit_exports(tmp_path):
     hm = HilbertMap(SparseFeatures(radius=0.3))
     for s in range(0, len(X), 2000):
         hm.partial_fit(X[s : s + 2000], y[s : s + 2000])
-    info = export_bt(hm, tmp_path / "api.bt", 0.1)
+    info = export_octree(hm, tmp_path / "api.bt", 0.1)
     assert info["occupied_cells"] > 0 and info["free_cells"] > 0
     hm.save(tmp_path / "m.npz")
     assert main(["export", str(tmp_path / "m.npz"), "--bt", str(tmp_path / "cli.bt"),
@@ -65,7 +65,7 @@ def test_a_map_trained_only_through_partial_fit_exports(tmp_path):
     expect = (hm.occupancy(probe) > 0.5).tolist()
     assert expect == [True, False, False]
     for name in ("api.bt", "cli.bt"):
-        tree = read_bt(tmp_path / name)
+        tree = read_octree(tmp_path / name)
         assert [tree.isNodeOccupied(tree.search(p)) for p in probe] == expect
 
 
@@ -73,7 +73,7 @@ def test_export_refuses_2d_maps(tmp_path):
     X = np.random.default_rng(0).uniform(-1, 1, (200, 2))
     hm = HilbertMap(SparseFeatures()).fit(X, (X[:, 0] > 0).astype(float), epochs=1)
     with pytest.raises(InputError, match="only 3D"):
-        export_bt(hm, tmp_path / "x.bt", 0.1, (0, 1, 0, 1, 0, 1))
+        export_octree(hm, tmp_path / "x.bt", 0.1, (0, 1, 0, 1, 0, 1))
 
 
 def _held_out_misses(tree, returns: np.ndarray) -> float:
@@ -100,22 +100,22 @@ def test_max_rule_keeps_a_thin_wall_that_centres_miss(tmp_path):
     bounds = (0.0, 4.0, -2.0, 2.0, -2.0, 2.0)
     held = wall_scan(600, seed=9)
     held[:, 0] += rng.normal(0, 0.01, len(held))
-    info = export_bt(hm, tmp_path / "max.bt", 0.2, bounds)
-    export_bt(hm, tmp_path / "centre.bt", 0.2, bounds, rule="centre")
+    info = export_octree(hm, tmp_path / "max.bt", 0.2, bounds)
+    export_octree(hm, tmp_path / "centre.bt", 0.2, bounds, rule="centre")
     om = OctoMapBaseline(0.2)
     om.insert(scan, np.zeros(3))
     om.write_bt(tmp_path / "octomap.bt")
-    misses = {name: _held_out_misses(read_bt(tmp_path / f"{name}.bt"), held)
+    misses = {name: _held_out_misses(read_octree(tmp_path / f"{name}.bt"), held)
               for name in ("max", "centre", "octomap")}
     assert misses["centre"] > 0.2, misses  # the failure the rule is for
     assert misses["max"] <= misses["octomap"] + 0.005, misses
     # the free space in front of the wall stays free: rays of the map pass through it
-    tree = read_bt(tmp_path / "max.bt")
+    tree = read_octree(tmp_path / "max.bt")
     assert not tree.isNodeOccupied(tree.search(np.array([1.5, 0.1, 0.1])))
     assert info["leaves"] == info["occupied_leaves"] + info["free_leaves"] > 0
     assert info["leaves"] <= info["occupied_cells"] + info["free_cells"]  # pruned
     with pytest.raises(InputError, match=r"suffix \.bt"):
-        export_bt(hm, tmp_path / "x.octree", 0.2, bounds)
+        export_octree(hm, tmp_path / "x.octree", 0.2, bounds)
 
 
 @pytest.mark.parametrize("intercept", [False, True])
@@ -145,11 +145,11 @@ def test_ot_export_keeps_each_cells_log_odds(tmp_path):
     hm.save(tmp_path / "m.npz", extra={"bounds": [0.0, 4.0, -2.0, 2.0, -2.0, 2.0]})
     assert main(["export", str(tmp_path / "m.npz"), "--ot", str(tmp_path / "m.ot"),
                  "--resolution", "0.2", "--cell-rule", "centre"]) == 0
-    tree = read_bt(tmp_path / "m.ot")
+    tree = read_octree(tmp_path / "m.ot")
     centres = np.array([[3.1, 0.1, 0.1], [1.5, 0.3, -0.5], [2.3, -1.1, 0.9], [0.7, 0.1, 0.1]])
     expect = np.clip(hm.log_odds(centres), -10.0, 10.0)
     got = np.array([tree.search(c).getLogOdds() for c in centres])
     assert np.allclose(got, expect, rtol=1e-5, atol=1e-5), (got, expect)
     assert len({round(v, 3) for v in got}) == len(got)  # more than three levels
     with pytest.raises(InputError, match="suffix"):
-        export_bt(hm, tmp_path / "m.tree", 0.2)
+        export_octree(hm, tmp_path / "m.tree", 0.2)

@@ -154,9 +154,9 @@ def cmd_export(args: argparse.Namespace) -> int:
               f"{info['bits']} bits, {info['bytes']:,} bytes")
         return 0
     if args.bt or args.ot:
-        from ..viz.octomap_export import export_bt
+        from ..viz.octomap_export import export_octree
 
-        info = export_bt(hmap, target, args.resolution or 0.1, rule=args.cell_rule)
+        info = export_octree(hmap, target, args.resolution or 0.1, rule=args.cell_rule)
         print(f"wrote {target}: {info['occupied_cells']:,} occupied and "
               f"{info['free_cells']:,} free cells at {info['resolution']} m by their "
               f"{info['rule']} value; {info['leaves']:,} leaves "

@@ -3,9 +3,8 @@ the final rebuild; plus ``make_map``, the Hilbert map a run configuration descri
 
 from __future__ import annotations
 
-from collections import Counter, deque
+from collections import Counter
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
 
@@ -18,6 +17,7 @@ from ..sensors.scan import BeamSamples, LaserScan, SamplingConfig, sample_beams
 from ..sensors.uncertainty import sample_covariances
 from ..telemetry import Count, Stage, StageTimer
 from .hilbert_map import HilbertMap
+from .map_thread import MapThread
 
 
 def make_map(cfg: RunConfig) -> HilbertMap:
@@ -39,7 +39,6 @@ ADAPT_CHUNK = 1 << 18  # inputs featurised and presented at a time: bounds memor
 # Gaussian inputs make wider rows (tiled Nyström ~100 nonzeros, quadrature more): fewer
 # at a time keep a chunk's rows near 50 MB instead of 400
 GAUSSIAN_ADAPT_CHUNK = 1 << 15
-MAX_QUEUED_INPUTS = 1 << 20  # samples waiting for the map thread at most (~100 MB)
 
 
 def _chunked(parts, size: int):
@@ -100,10 +99,7 @@ class MapUpdater:
         self.timer = timer
         self._trained_at: list[np.ndarray] = []
         self._fitted = hmap.is_fitted  # samples were given to the map (maybe still queued)
-        self._thread = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="map")
-                        if background else None)
-        self._queued: deque[tuple[Future, int]] = deque()  # work, its samples
-        self._queued_inputs = 0  # samples in the queue
+        self._worker = MapThread(timer, background)
         self._mapped_since_adaptation = 0  # samples trained online since the last pass
 
     # ---- the map and its thread ------------------------------------------------------------
@@ -122,47 +118,18 @@ class MapUpdater:
     def sync(self) -> None:
         """Wait for all queued map work (time charged to ``map_wait``), then raise the
         first error it met, if any."""
-        if not self._queued:
-            return
-        error: BaseException | None = None
-        with self.timer.stage(Stage.MAP_WAIT):
-            while self._queued:
-                exc = self._pop_queued().exception()
-                error = error or exc
-        if error is not None:
-            raise error
+        self._worker.sync()
 
     def close(self) -> None:
         """Finish the queued work and stop the map thread (the updater stays usable,
         without it)."""
-        try:
-            self.sync()
-        finally:
-            if self._thread is not None:
-                self._thread.shutdown()
-                self._thread = None
+        self._worker.close()
 
     def _run(self, stage: str, work: Callable[[HilbertMap], None], inputs: int) -> None:
-        """``work(map)`` on ``inputs`` samples, timed as ``stage``: queued on the map
-        thread, or run now. While more than ``MAX_QUEUED_INPUTS`` wait in the queue the
-        caller waits too (charged to ``map_wait``), so memory stays bounded when the map
-        falls behind (a long log's adaptation passes)."""
-        if self._thread is None:
-            with self.timer.stage(stage):
-                work(self._hmap)
-            return
-        while self._queued and (self._queued[0][0].done()
-                                or self._queued_inputs > MAX_QUEUED_INPUTS):
-            with self.timer.stage(Stage.MAP_WAIT):
-                self._pop_queued().result()  # raises the map thread's error here
-        self._queued.append((self._thread.submit(self.timer.timed, stage, work, self._hmap),
-                             inputs))
-        self._queued_inputs += inputs
-
-    def _pop_queued(self) -> Future:
-        future, inputs = self._queued.popleft()
-        self._queued_inputs -= inputs
-        return future
+        """``work(map)`` on ``inputs`` samples, timed as ``stage``, on the map thread or
+        now (``MapThread``: in order, bounded, so memory stays bounded when the map
+        falls behind, as in a long log's adaptation passes)."""
+        self._worker.run(stage, inputs, work, self._hmap)
 
     # ---- updates ---------------------------------------------------------------------------
     def samples(self, scan: LaserScan) -> BeamSamples:

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -31,7 +30,8 @@ from ..io.cloud_log import (
 )
 from ..io.mcap_records import message_count
 from ..io.tum import write_tum3d
-from ..maps.mapping import MAX_QUEUED_INPUTS, make_map
+from ..maps.map_thread import MapThread
+from ..maps.mapping import make_map
 from ..sensors.cloud import CloudRecord, CloudSamplingConfig, ray_samples
 from ..sim.world3d import World3D
 from ..slam.system3d import SlamSystem3D
@@ -101,9 +101,7 @@ class CloudReplayPipeline(ReplayPipeline):
                      else None)
         self.mapper = CloudMapper(self.cfg) if self.slam is not None else None
         self.system = self.slam  # what ``run_replay``'s on_finish gets in 3D
-        self._map_thread = (ThreadPoolExecutor(1, thread_name_prefix="map")
-                            if self.cfg.map.background else None)
-        self._map_pending: list = []  # (future, samples) in queue order
+        self._map = MapThread(self.timer, self.cfg.map.background)
         self._train_rng = np.random.default_rng([self.cfg.map.seed, 1])
         pending: list[tuple[np.ndarray, np.ndarray]] = []
         n_pending = 0
@@ -146,7 +144,7 @@ class CloudReplayPipeline(ReplayPipeline):
             if self.slam is not None:
                 self._slam_finish(rebuild=self.failure is None and not self.stopped_by)
             else:
-                self._map_wait()
+                self._map.close()
         except Exception as exc:
             self.failure = self.failure or exc
             self.stats.skipped[Skip.STOPPED_EARLY] += 1
@@ -175,48 +173,20 @@ class CloudReplayPipeline(ReplayPipeline):
         self.point_counts.update(counts)
         pose = self.slam.graph.pose(k).copy()
         self._keep_fit_sample(apply(pose, X_base), y, k)
-        self._map_work(Stage.MAPPING, len(y), self.mapper.add, X_base, y, pose)
+        self._map.run(Stage.MAPPING, len(y), self.mapper.add, X_base, y, pose)
         if self.slam.closed:
             poses = self.slam.keyframe_poses()  # a new array: the estimate moves on
             marginals = ([self.slam.graph.marginal(i) for i in range(len(poses))]
                          if self.mapper.gaussian else None)
-            self._map_work(Stage.ADAPTATION, 0, self.mapper.adapt, poses,
-                           marginals.__getitem__ if marginals else None)
-
-    def _map_work(self, stage: str, samples: int, work, *args) -> None:
-        """``work(*args)`` timed as ``stage``: queued on the map thread, or run now. While
-        more than ``MAX_QUEUED_INPUTS`` samples wait, the reader waits too (memory stays
-        bounded when training falls behind reading, as with large clouds)."""
-        if self._map_thread is None:
-            with self.timer.stage(stage):
-                work(*args)
-            return
-        while self._map_pending and (self._map_pending[0][0].done() or sum(
-                n for _, n in self._map_pending) > MAX_QUEUED_INPUTS):
-            with self.timer.stage(Stage.MAP_WAIT):
-                self._map_pending.pop(0)[0].result()  # raises the map thread's error here
-        self._map_pending.append((self._map_thread.submit(self.timer.timed, stage, work,
-                                                          *args), samples))
-
-    def _map_wait(self) -> None:
-        """Every queued map job done (its error raised), the thread stopped."""
-        if self._map_thread is None:
-            return
-        with self.timer.stage(Stage.MAP_WAIT):
-            try:
-                for job, _ in self._map_pending:
-                    job.result()
-            finally:
-                self._map_pending.clear()
-                self._map_thread.shutdown(wait=True)
-                self._map_thread = None
+            self._map.run(Stage.ADAPTATION, 0, self.mapper.adapt, poses,
+                          marginals.__getitem__ if marginals else None)
 
     def _slam_finish(self, rebuild: bool) -> None:
         """The trajectory at the final estimate; the map rebuilt there when asked."""
         self.times, poses = (list(v) for v in self.slam.trajectory())
         self.base_poses = poses
         self.hmap = self.mapper.hmap
-        self._map_wait()
+        self._map.close()
         if rebuild and self.cfg.adaptation.final_map == "rebuild" and self.mapper.samples:
             with self.timer.stage(Stage.MAPPING):
                 self.mapper.rebuild(self.slam.keyframe_poses())
@@ -242,7 +212,7 @@ class CloudReplayPipeline(ReplayPipeline):
         pending.clear()
         order = self._train_rng.permutation(len(y))
         self.n_samples += len(y)
-        self._map_work(Stage.MAPPING, len(y), self._train, X[order], y[order])
+        self._map.run(Stage.MAPPING, len(y), self._train, X[order], y[order])
 
     def _train(self, X: np.ndarray, y: np.ndarray) -> None:
         for s in range(0, len(y), TRAIN_BATCH):

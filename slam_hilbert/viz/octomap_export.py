@@ -12,6 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ..errors import InputError
 
@@ -100,12 +101,14 @@ def cell_log_odds(hmap, centres: np.ndarray, resolution: float, rule: str = "max
     f = np.zeros(len(centres))
     live = (reach or Reach.of(hmap, resolution)).mask(centres)
     c = centres[live]
-    g = hmap.log_odds(c)
-    if rule == "max" and samples > 1:
-        steps = ((np.arange(samples) + 0.5) / samples - 0.5) * resolution
-        offsets = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), -1).reshape(-1, 3)
-        for off in offsets:
-            np.maximum(g, hmap.log_odds(c + off), out=g)
+    if rule == "centre" or samples <= 1:
+        f[live] = hmap.log_odds(c)
+        return f
+    steps = ((np.arange(samples) + 0.5) / samples - 0.5) * resolution
+    offsets = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), -1).reshape(-1, 3)
+    g = np.full(len(c), -np.inf)
+    for off in offsets:  # an odd count includes the centre itself
+        np.maximum(g, hmap.log_odds(c + off), out=g)
     f[live] = g
     return f
 
@@ -129,8 +132,6 @@ class Reach:
         matters = hmap.coef_[:n] != 0.0
         if hmap.intercept_ != 0.0:
             matters |= hmap.known_features_[:n]
-        from scipy.spatial import cKDTree
-
         pos = feats.center_positions(np.flatnonzero(matters))
         # the support {d : dᵀΩd < 1} reaches sqrt(λ_max(Ω⁻¹)) from its centre
         support = float(np.sqrt(np.linalg.eigvalsh(np.linalg.inv(feats.omega_)).max()))
@@ -144,7 +145,7 @@ class Reach:
         return np.isfinite(d)
 
 
-def export_bt(hmap, path: str | Path, resolution: float,
+def export_octree(hmap, path: str | Path, resolution: float,
               bounds: tuple[float, ...] | None = None, unknown_band: float = 0.05,
               rule: str = "max", samples: int = 3, chunk: int = 1 << 18) -> dict:
     """Write a 3D Hilbert map as an OctoMap tree at ``resolution`` m: every cell of
@@ -208,7 +209,7 @@ def export_bt(hmap, path: str | Path, resolution: float,
         tree.write(str(path).encode())
     else:
         tree.writeBinary(str(path).encode())  # OctoMap prunes the tree as it writes it
-    occupied_leaves, free_leaves = (len(a) for a in read_bt(path).extractPointCloud())
+    occupied_leaves, free_leaves = (len(a) for a in read_octree(path).extractPointCloud())
     return {"occupied_cells": n_occ, "free_cells": n_free, "resolution": float(resolution),
             "rule": rule, "leaves": occupied_leaves + free_leaves,
             "occupied_leaves": occupied_leaves, "free_leaves": free_leaves,
@@ -229,7 +230,7 @@ def tree_occupancy(tree, X: np.ndarray) -> np.ndarray:
     return out
 
 
-def read_bt(path: str | Path):
+def read_octree(path: str | Path):
     """An OctoMap tree read from ``.bt`` or ``.ot`` (for checks and tools)."""
     if not Path(path).exists():
         raise InputError(f"{path}: no such file")
