@@ -10,7 +10,8 @@ Logs (written once into ``--cache``), all with the simulator's drifting odometry
 Each replay runs in its own process (``python -m slam_hilbert replay``), so wall time and
 peak RSS are the run's own. KISS-ICP gets the clouds in base_link's frame and the log's
 odometry increment as its motion guess; its ATE is given as it stands (both start at the
-first odometry pose) and after the best rigid alignment to the truth.
+first odometry pose) and after the best rigid alignment to the truth; the project's
+``ate_rms_m`` is the aligned figure (``ate_unaligned_m`` beside it).
 
     python experiments/bench_slam3d.py [--quick] [--cache DIR] [--logs aisles walk]
 """
@@ -28,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from slam_hilbert.evaluation.metrics import aligned_position_rms
 from slam_hilbert.geometry.se3 import apply, invert
 from slam_hilbert.io.cloud_log import ground_truth_transform, index_cloud_log, read_clouds
 from slam_hilbert.sim.world3d import LidarSimConfig, simulate_3d
@@ -62,14 +64,6 @@ def replay(log: Path, out: Path, *extra: str) -> dict:
     return m
 
 
-def aligned_ate(est: np.ndarray, gt: np.ndarray) -> float:
-    """RMS position error after the best rotation and translation (Kabsch)."""
-    me, mg = est.mean(0), gt.mean(0)
-    U, _, Vt = np.linalg.svd((gt - mg).T @ (est - me))
-    R = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
-    return float(np.sqrt(np.mean(np.sum((est - me) @ R.T + mg - gt, axis=1) ** 2)))
-
-
 def kiss_icp(log: Path) -> dict | None:
     """KISS-ICP on the log's clouds with the odometry increment as its guess."""
     try:
@@ -96,7 +90,8 @@ def kiss_icp(log: Path) -> dict | None:
     wall = time.perf_counter() - t
     est, gt = np.array(est), np.array(gt)
     return {"ate_rms_m": float(np.sqrt(np.mean(np.sum((est - gt) ** 2, axis=1)))),
-            "ate_aligned_m": aligned_ate(est, gt), "clouds_per_s": round(len(est) / wall, 1)}
+            "ate_aligned_m": aligned_position_rms(est, gt),
+            "clouds_per_s": round(len(est) / wall, 1)}
 
 
 def main() -> None:

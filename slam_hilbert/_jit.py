@@ -29,15 +29,21 @@ def _writable(folder: Path) -> bool:
         return False
 
 
-def choose_cache_dir(package_dir: Path, home: Path | None) -> tuple[bool, str | None]:
-    """Where compiled kernels can be cached: (cache at all, folder to name in
-    ``NUMBA_CACHE_DIR`` or None for numba's own choice). numba caches next to the source
-    (``__pycache__``) or in the user's cache; when neither can be written (a read-only
-    install run by a user without a home) it fails at import, so a temporary folder of
-    this user's is named instead, and without one compiled code is not cached."""
-    if os.environ.get("NUMBA_CACHE_DIR") or _writable(package_dir / "__pycache__"):
+def choose_cache_dir(home: Path | None) -> tuple[bool, str | None]:
+    """Where compiled kernels are cached: (cache at all, folder to name in
+    ``NUMBA_CACHE_DIR``, or None when the user named one already).
+
+    Never inside the installed package: numba's default (``__pycache__`` beside the
+    source) leaves folders in site-packages that outlive the install, and what is left of
+    ``site-packages/slam_hilbert`` after ``pip install -e`` replaced a regular install
+    then imports as a namespace package ahead of the editable one. The per-user cache
+    (``$XDG_CACHE_HOME`` or ``~/.cache``) comes first, then a temporary folder of this
+    user's; without either, compiled code is not cached."""
+    if os.environ.get("NUMBA_CACHE_DIR"):
         return True, None
-    candidates = ([home / ".cache" / "slam_hilbert" / "numba"] if home else []) + [
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    roots = ([Path(xdg)] if xdg else []) + ([home / ".cache"] if home else [])
+    candidates = [root / "slam_hilbert" / "numba" for root in roots] + [
         Path(tempfile.gettempdir()) / f"slam_hilbert-numba-{os.getuid()}"]
     for folder in candidates:
         if _writable(folder):
@@ -55,7 +61,7 @@ def _home() -> Path | None:
 try:  # pragma: no cover - depends on the environment
     if os.environ.get("SLAM_HILBERT_NO_NUMBA"):
         raise ImportError("disabled by SLAM_HILBERT_NO_NUMBA")
-    CACHE, _cache_dir = choose_cache_dir(Path(__file__).resolve().parent, _home())
+    CACHE, _cache_dir = choose_cache_dir(_home())
     if _cache_dir:
         os.environ["NUMBA_CACHE_DIR"] = _cache_dir
     import numba as _numba

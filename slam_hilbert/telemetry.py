@@ -86,6 +86,7 @@ class Skip:
     TRANSFORM_CYCLE = "transform_tree_cycle_through_sensor_frame"
     CLOSE_POINTS = "cloud_points_closer_than_min_range"  # points, not clouds
     THINNED_POINTS = "cloud_points_thinned_to_the_sample_budget"  # points, not clouds
+    REPEATED_CLOUD = "cloud_repeating_the_previous_one"  # a driver re-sending stale data
 
 
 class StageTimer:

@@ -143,7 +143,7 @@ def test_version_and_every_option_is_described(capsys):
     parser = build_parser()
     commands = parser._subparsers._group_actions[0].choices
     assert set(commands) == {"demo", "simulate", "convert", "replay", "batch", "evaluate",
-                             "render", "export"}
+                             "render", "export", "info"}
     for name, sub in commands.items():
         text = " ".join(sub.format_help().split())
         assert "examples:" in text and f"slam-hilbert {name}" in text, name
@@ -252,7 +252,8 @@ def test_a_3d_map_renders_as_slices_and_exports_as_bt(tmp_path, capsys):
     w, h = Image.open(tmp_path / "run" / "map.png").size
     assert w / h < 2.5
     capsys.readouterr()
-    _one_line_error(capsys, ["export", npz, "--pgm", str(tmp_path / "m.pgm")], "3D", "--bt")
+    _one_line_error(capsys, ["export", npz, "--pgm", str(tmp_path / "m.pgm"), "--z-min", "3",
+                             "--z-max", "1"], "--z-min 3", "above")  # a 3D map's band
     _one_line_error(capsys, ["export", npz, "--bt", str(tmp_path / "m.bt"),
                              "--resolution", "0.001"], "cells", "at least")
     _one_line_error(capsys, ["export", npz, "--bt", str(tmp_path / "m.bt"),

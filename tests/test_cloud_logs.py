@@ -216,13 +216,15 @@ def test_a_3d_log_without_transforms_is_a_clear_error(tmp_path, capsys):
 
 def _cloud_log(path: Path, tfs: list[tuple[str, str]], points: np.ndarray,
                frame: str = "lidar") -> Path:
-    """Two clouds in ``frame`` and static identity transforms ``(parent, child)``."""
+    """Two clouds in ``frame`` (the second with 1 mm of sensor noise: a repeated cloud
+    would be dropped as stale) and static identity transforms ``(parent, child)``."""
+    noise = np.random.default_rng(11).normal(0.0, 1e-3, points.shape)
     with LogWriter(path) as w:
         for parent, child in tfs:
             w.write_tf3d(0.0, parent, child, np.zeros(3), np.array([0, 0, 0, 1.0]),
                          topic="/tf_static")
-        for t in (1.0, 2.0):
-            w.write_cloud(t, points, frame_id=frame)
+        for t, pts in ((1.0, points), (2.0, points + noise)):
+            w.write_cloud(t, pts, frame_id=frame)
     return path
 
 

@@ -29,7 +29,7 @@ def test_removed_beams_split_keeps_test_beams_out_of_training_scans():
 
 def test_a_blank_map_is_flagged_by_its_own_training_samples():
     """A map that cannot separate its training samples (AUC ~0.5) gets a warning; a map
-    that learnt them does not; one class only: nothing to say."""
+    that learnt them does not; one class only, or too few samples: a warning saying so."""
     from worlds import disc_world
 
     from slam_hilbert import HilbertMap
@@ -40,7 +40,11 @@ def test_a_blank_map_is_flagged_by_its_own_training_samples():
     assert auc == pytest.approx(0.5) and "nearly blank" in warning
     auc, warning = fit_warning(HilbertMap().fit(X, y, epochs=1).occupancy, X, y)
     assert auc > 0.95 and warning is None
-    assert fit_warning(lambda P: np.zeros(len(P)), X, np.ones(len(y))) == (None, None)
+    auc, warning = fit_warning(lambda P: np.zeros(len(P)), X, np.ones(len(y)))
+    assert auc is None and "all" in warning and "occupied" in warning
+    few = np.r_[np.flatnonzero(y == 1)[:5], np.flatnonzero(y == 0)[:5]]
+    auc, warning = fit_warning(HilbertMap().fit(X[few], y[few]).occupancy, X[few], y[few])
+    assert auc is None and "only 10 samples" in warning
 
 
 def test_world_auc_in_chunks_equals_all_at_once_and_scores_the_true_world(monkeypatch):

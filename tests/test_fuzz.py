@@ -334,6 +334,37 @@ def test_render_and_export_arguments_give_a_file_or_one_line(tmp_path_factory, s
         assert not out.exists()
 
 
+BOUNDS = st.one_of(
+    st.lists(st.floats(allow_nan=True, allow_infinity=True, width=32), max_size=7),
+    st.sampled_from([None, "abc", [], ["0", "1", "2", "3"], [[0, 1], [2, 3]], 7,
+                     [5.0, -5.0, 5.0, -5.0], [-5.0, 5.0, -5.0, 5.0, 0.0, 1.0], True]))
+
+
+@settings(max_examples=40, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(bounds=BOUNDS, command=st.sampled_from(["render", "export-pgm", "export-bt"]))
+def test_map_files_whose_bounds_lie_render_and_export_or_fail_in_one_line(
+        tmp_path_factory, small_map, capsys, bounds, command):
+    """The stored bounds of a map file are metadata anyone can write: NaN, short, text,
+    nested, inverted, or of the other dimension. The map's own weights then give the
+    extent (with a warning), or the command says in one line why it cannot."""
+    d = tmp_path_factory.mktemp("lying")
+    hmap = load_map(small_map)
+    hmap.save(d / "map.npz", extra={} if bounds is None else {"bounds": bounds})
+    out = d / ("out.png" if command == "render" else
+               "out.pgm" if command == "export-pgm" else "out.bt")
+    argv = (["render", str(d / "map.npz"), "--out", str(out)] if command == "render" else
+            ["export", str(d / "map.npz"), "--" + command.split("-")[1], str(out)])
+    rc = main(argv)
+    err = [line for line in capsys.readouterr().err.splitlines()
+           if not line.startswith(("WARNING", "render:", "export:"))]
+    assert "Traceback" not in "\n".join(err)
+    if rc == 0:
+        assert out.is_file() and out.stat().st_size > 0 and not err
+    else:
+        assert rc == 1 and len(err) == 1 and err[0].startswith("slam-hilbert: error:"), err
+
+
 MALFORMED_ADDRESS = st.sampled_from(["tcp://", "tcp://:", "tcp://[::1", "http://127.0.0.1:1",
                                      "127.0.0.1", "tcp://127.0.0.1:x", "tcp://127.0.0.1:-5",
                                      "::", "ucx", "tcp://127.0.0.1:99999", ""])
@@ -366,3 +397,23 @@ def test_batch_arguments_are_checked_before_any_work(tmp_path_factory, capsys, w
     assert rc == 1 and err.count("\n") == 0, err
     assert ("--scheduler" in err) if scheduler is not None else ("--workers" in err), err
     assert time.perf_counter() - t < 15
+
+
+# ---- far from the origin ------------------------------------------------------------------
+@settings(max_examples=15, deadline=None, derandomize=True)
+@given(offset=st.tuples(st.floats(-1e7, 1e7), st.floats(-1e7, 1e7), st.floats(-1e4, 1e4)),
+       radius=st.sampled_from([0.05, 0.5, 2.0]), dim=st.sampled_from([2, 3]))
+def test_a_map_anywhere_on_earth_answers_as_at_home(offset, radius, dim):
+    """UTM and ECEF coordinates reach 10,000 km: a map trained there answers its queries
+    as the same map near (0, 0) does, up to the float rounding of the coordinates."""
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-3.0, 3.0, (3000, dim))
+    y = (np.linalg.norm(X[:, :2], axis=1) > 2.0).astype(float)
+    o = np.array(offset[:dim])
+    home = HilbertMap(SparseFeatures(radius=radius), random_state=0).partial_fit(X, y)
+    far = HilbertMap(SparseFeatures(radius=radius), random_state=0).partial_fit(X + o, y)
+    Q = rng.uniform(-3.0, 3.0, (500, dim))
+    # the far map's lattice sits on its own 1 km grid: compare maps, not weights
+    diff = np.abs(far.occupancy(Q + o) - home.occupancy(Q))
+    assert np.median(diff) < 0.05 and np.quantile(diff, 0.9) < 0.2
+    assert (far.features.origin_ is not None) == (np.abs(X + o).max() > 1e5)

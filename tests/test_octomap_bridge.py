@@ -138,18 +138,24 @@ def test_cells_out_of_the_maps_reach_are_skipped_exactly(intercept):
 
 
 def test_ot_export_keeps_each_cells_log_odds(tmp_path):
-    """An ``.ot`` tree holds the map's log-odds per cell (OctoMap stores float32), so a
-    planner reading probabilities sees the map's, not three levels."""
+    """An ``.ot`` tree holds the map's log-odds per cell (OctoMap stores float32) within
+    OctoMap's clamping thresholds, which a reader of the file applies (the file does not
+    carry them), so a planner reading probabilities sees the map's, not three levels."""
     X, y, _ = ray_samples(wall_scan(), np.eye(4), rng=np.random.default_rng(1))
     hm = HilbertMap(SparseFeatures(radius=0.3)).fit(X, y, epochs=2)
     hm.save(tmp_path / "m.npz", extra={"bounds": [0.0, 4.0, -2.0, 2.0, -2.0, 2.0]})
     assert main(["export", str(tmp_path / "m.npz"), "--ot", str(tmp_path / "m.ot"),
                  "--resolution", "0.2", "--cell-rule", "centre"]) == 0
     tree = read_octree(tmp_path / "m.ot")
-    centres = np.array([[3.1, 0.1, 0.1], [1.5, 0.3, -0.5], [2.3, -1.1, 0.9], [0.7, 0.1, 0.1]])
-    expect = np.clip(hm.log_odds(centres), -10.0, 10.0)
-    got = np.array([tree.search(c).getLogOdds() for c in centres])
-    assert np.allclose(got, expect, rtol=1e-5, atol=1e-5), (got, expect)
-    assert len({round(v, 3) for v in got}) == len(got)  # more than three levels
+    lo, hi = tree.getClampingThresMinLog(), tree.getClampingThresMaxLog()
+    leaves = [(leaf.getCoordinate(), leaf.getValue()) for leaf in tree.begin_leafs()
+              if abs(leaf.getSize() - 0.2) < 1e-9]
+    centres = np.array([c for c, _ in leaves])
+    got = np.array([v for _, v in leaves])
+    expect = np.clip(hm.log_odds(centres), lo, hi)
+    assert len(leaves) > 100 and np.allclose(got, expect, rtol=1e-5, atol=1e-5)
+    assert got.min() >= lo - 1e-6 and got.max() <= hi + 1e-6
+    inside = got[(got > lo + 1e-3) & (got < hi - 1e-3)]
+    assert len({round(float(v), 3) for v in inside}) > 10  # more than three levels
     with pytest.raises(InputError, match="suffix"):
         export_octree(hm, tmp_path / "m.tree", 0.2)

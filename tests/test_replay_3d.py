@@ -76,3 +76,53 @@ def test_3d_map_thread_gives_the_serial_map_bit_for_bit(tmp_path):
         assert np.array_equal(ma.coef_, mb.coef_)
         assert ((tmp_path / f"threaded_{poses}" / "trajectory.tum").read_bytes()
                 == (tmp_path / f"serial_{poses}" / "trajectory.tum").read_bytes())
+
+
+def _repeat_clouds(src: Path, dst: Path, repeated: set[int]) -> None:
+    """``src`` with the clouds numbered in ``repeated`` replaced by the one before them
+    (a driver re-sending stale data under new stamps)."""
+    from mcap.reader import make_reader
+
+    from slam_hilbert.io.mcap_writer import LogWriter
+    from slam_hilbert.io.pointcloud2 import decode_point_cloud2, encode_point_cloud2
+
+    previous, k = None, 0
+    with open(src, "rb") as fh, LogWriter(dst) as w:
+        reader = make_reader(fh)
+        for att in reader.iter_attachments():
+            w.write_attachment(att.name, att.data, att.media_type)
+        for schema, channel, msg in reader.iter_messages(log_time_order=True):
+            data = msg.data
+            if channel.topic == "/points":
+                cloud = decode_point_cloud2(data)
+                if k in repeated and previous is not None:
+                    data = encode_point_cloud2(cloud.stamp, cloud.frame_id, previous)
+                else:
+                    previous = cloud.points
+                k += 1
+            w.write_raw(channel.topic, schema.name, msg.log_time * 1e-9, data)
+
+
+def test_clouds_a_driver_repeats_are_dropped_and_counted_not_tracked(tmp_path):
+    """Five stale clouds while the robot drives 1.5 m/s: registered, each would hold
+    the robot still against its odometry; dropped, the track is the clean log's."""
+    simulate_3d(tmp_path / "a.mcap", LidarSimConfig(duration=8.0, speed=1.5, azimuths=180,
+                                                    scan_rate=5.0))
+    _repeat_clouds(tmp_path / "a.mcap", tmp_path / "stale.mcap", {10, 11, 12, 13, 14})
+    clean = _replay(tmp_path / "a.mcap", tmp_path / "clean")
+    stale = _replay(tmp_path / "stale.mcap", tmp_path / "stale")
+    assert stale["skipped"]["cloud_repeating_the_previous_one"] == 5
+    assert stale["scans"] == clean["scans"] - 5
+    assert stale["ate_rms_m"] <= max(0.02, 2 * clean["ate_rms_m"])
+
+
+def test_a_front_end_left_with_no_points_says_so(tmp_path):
+    """Every return closer than [lidar] min_range: nothing to register, so the run is the
+    odometry's; each cloud is a counted failure and the run warns, never a silent
+    odometry-only trajectory."""
+    simulate_3d(tmp_path / "a.mcap", LidarSimConfig(duration=4.0, azimuths=90,
+                                                    scan_rate=5.0))
+    (tmp_path / "far.toml").write_text("[lidar]\nmin_range = 500.0\n")
+    m = _replay(tmp_path / "a.mcap", tmp_path / "run", "--config", str(tmp_path / "far.toml"))
+    assert m["frontend_failures"] == m["frontend_empty_clouds"] == m["scans"]
+    assert any("scan matching failed on" in w for w in m.get("warnings", []))

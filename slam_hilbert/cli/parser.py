@@ -12,6 +12,7 @@ from .commands import (
     cmd_demo,
     cmd_evaluate,
     cmd_export,
+    cmd_info,
     cmd_render,
     cmd_replay,
     cmd_simulate,
@@ -49,6 +50,26 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if not 0 <= value < 2**63:
+        raise argparse.ArgumentTypeError(f"{text}: a seed is a whole number from 0 to 2^63-1")
+    return value
+
+
+MAX_SIM_DURATION = 86_400.0  # s: a simulated day (a 2D log ~0.7 GB; 3D is refused sooner)
+
+
+def _sim_duration(text: str) -> float:
+    value = _positive_float(text)
+    if value > MAX_SIM_DURATION:
+        raise argparse.ArgumentTypeError(f"{text} s: at most {MAX_SIM_DURATION:,.0f} s (a day)")
+    return value
+
+
 class _Help(argparse.RawDescriptionHelpFormatter):
     """The default after every option that has one (and does not describe it already);
     examples kept as written."""
@@ -66,7 +87,9 @@ EXAMPLES = """examples:
   slam-hilbert demo                                   # the bundled log into runs/demo/
   slam-hilbert simulate --out office.mcap --seed 3
   slam-hilbert convert intel.clf.bz2 --out intel.mcap
+  slam-hilbert info intel.mcap                        # topics, counts, duration
   slam-hilbert replay intel.mcap --out runs/intel
+  slam-hilbert replay intel.mcap --out runs/first --duration 120
   slam-hilbert evaluate runs/intel --relations intel.relations
   slam-hilbert render runs/intel/map.npz --out map_2cm.png --resolution 0.02
   slam-hilbert export runs/intel/map.npz --pgm map.pgm      # map_server / nav2
@@ -106,37 +129,56 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", **config)
     p.add_argument("--overwrite", **overwrite)
 
+    def window(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--start", type=_non_negative_float, default=None, metavar="S",
+                       help="begin S seconds after the log's first scan (default: 0)")
+        p.add_argument("--duration", type=_positive_float, default=None, metavar="S",
+                       help="only S seconds of scans from the start (default: to the end)")
+        p.add_argument("--max-scans", type=_positive_int, default=None, metavar="N",
+                       help="at most N scans (default: all)")
+
+    p = command("info", "what a log holds: format, duration, topics with their message "
+                        "types, counts and rates, and which sensor a replay would use",
+                "  slam-hilbert info intel.mcap\n  slam-hilbert info log.bag", cmd_info)
+    p.add_argument("log", help="MCAP file, ROS 1 .bag, or ROS 2 bag folder")
+
     p = command("simulate", "write a simulated MCAP log with its ground truth and world",
                 "  slam-hilbert simulate --out office.mcap --seed 3\n"
                 "  slam-hilbert simulate --out campus.mcap --world campus --duration 600\n"
                 "  slam-hilbert simulate --3d --out warehouse.mcap", cmd_simulate)
     p.add_argument("--out", required=True, metavar="FILE.mcap", help="log file to write")
-    p.add_argument("--seed", type=int, default=0,
+    p.add_argument("--seed", type=_seed, default=0,
                    help="seed of every random draw (odometry noise, range noise, path)")
     p.add_argument("--world", default=None,
                    help="office, campus, twin_rooms, distinct_rooms; with --3d: warehouse, "
                         "aisles (200 m loop) (default: office, or warehouse with --3d)")
-    p.add_argument("--duration", type=_positive_float, default=None, metavar="S",
-                   help="seconds driven (default 180; 60 with --3d)")
+    p.add_argument("--duration", type=_sim_duration, default=None, metavar="S",
+                   help="seconds driven (default 180; 60 with --3d; at most a day)")
     p.add_argument("--3d", dest="three_d", action="store_true",
                    help="a 3D world and a lidar at 10 Hz: PointCloud2 + TF + odometry")
     p.add_argument("--lidar", default="vlp16", choices=["vlp16", "os1-64"],
                    help="with --3d: 16 rings x 360 beams (vlp16) or 64 x 1024 (os1-64)")
 
-    p = command("convert", "convert a CARMEN log or a ROS bag to the project's MCAP layout",
+    p = command("convert", "convert a CARMEN log or a ROS bag to the project's MCAP "
+                           "layout, or cut a part of any log (--start / --duration / "
+                           "--max-scans)",
                 "  slam-hilbert convert intel.clf.bz2 --out intel.mcap\n"
-                "  slam-hilbert convert log.bag --out log.mcap", cmd_convert)
-    p.add_argument("log", help="CARMEN file (.clf, .log, .gfs.log, .gz/.bz2), ROS 1 .bag or "
-                               "ROS 2 bag folder")
+                "  slam-hilbert convert log.bag --out log.mcap\n"
+                "  slam-hilbert convert intel.mcap --out intel_10min.mcap --duration 600",
+                cmd_convert)
+    p.add_argument("log", help="CARMEN file (.clf, .log, .gfs.log, .gz/.bz2), ROS 1 .bag, "
+                               "ROS 2 bag folder, or an MCAP log to cut")
     p.add_argument("--out", required=True, metavar="FILE.mcap", help="MCAP file to write")
     p.add_argument("--pose-source", choices=["auto", "scan", "odom", "laser"], default="auto",
                    help="CARMEN: where the odometry comes from (auto: the laser lines' "
                         "odometry, else ODOM lines)")
+    window(p)
 
     p = command("replay", "SLAM and mapping of a log (MCAP, ROS 1 bag, ROS 2 bag folder)",
                 "  slam-hilbert replay intel.mcap --out runs/intel\n"
                 "  slam-hilbert replay corrected.mcap --out runs/c --poses given\n"
-                "  slam-hilbert replay log.bag --out runs/b --scan-topic /front/scan",
+                "  slam-hilbert replay log.bag --out runs/b --scan-topic /front/scan\n"
+                "  slam-hilbert replay intel.mcap --out runs/i --start 60 --max-scans 500",
                 cmd_replay)
     p.add_argument("log", help="MCAP file, ROS 1 .bag, or ROS 2 bag folder")
     p.add_argument("--out", required=True, metavar="DIR", help="run folder to write")
@@ -148,6 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scan or cloud topic (default: /scan or /points, else the only one)")
     p.add_argument("--odom-topic", default=None, metavar="TOPIC",
                    help="odometry topic (default: /odom, else the only one, else /tf)")
+    window(p)
     p.add_argument("--overwrite", **overwrite)
 
     p = command("batch", "replay many logs as jobs on Dask distributed; exit 1 if any log "
@@ -176,7 +219,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = command("render", "draw a trained map as a picture at any resolution",
                 "  slam-hilbert render runs/intel/map.npz --out map.png\n"
                 "  slam-hilbert render map.npz --out fine.png --resolution 0.02\n"
-                "  slam-hilbert render map.npz --out blur.png --position-sigma 0.2",
+                "  slam-hilbert render map.npz --out blur.png --position-sigma 0.2\n"
+                "  slam-hilbert render runs/w/map.npz --out w.png --z 0.5 1.5",
                 cmd_render)
     p.add_argument("map", help="a run's map.npz (2D or 3D)")
     p.add_argument("--out", required=True, metavar="FILE",
@@ -186,19 +230,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--position-sigma", type=_non_negative_float, default=0.0, metavar="M",
                    help="render the predictive occupancy of positions known to N(x, M² I) "
                         f"(at most {MAX_POSITION_SIGMA:g} m)")
+    p.add_argument("--z", type=_number, nargs="+", default=None, metavar="H",
+                   help="3D maps: heights (m) of the slices drawn (default: those of the "
+                        "replay's map.png)")
 
     p = command("export", "write a map for other tools: an OctoMap tree (.bt, 3D), a "
                           "ROS map_server / nav2 map (.pgm + .yaml, 2D) or a small "
                           "query-only map (.hmap, for load_map)",
                 "  slam-hilbert export runs/w/map.npz --bt w.bt --resolution 0.1\n"
                 "  slam-hilbert export runs/intel/map.npz --pgm intel.pgm\n"
+                "  slam-hilbert export runs/w/map.npz --pgm w.pgm --z-min 0.2 --z-max 1.8\n"
                 "  slam-hilbert export runs/w/map.npz --compact w.hmap --bits 8", cmd_export)
     p.add_argument("map", help="a run's map.npz")
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--bt", default=None, metavar="FILE.bt",
                       help="OctoMap binary tree of a 3D map")
     what.add_argument("--pgm", default=None, metavar="FILE.pgm",
-                      help="occupancy image of a 2D map, with FILE.yaml beside it")
+                      help="occupancy image (map_server / nav2) with FILE.yaml beside it; "
+                           "a 3D map is projected over a band of heights")
     what.add_argument("--ot", default=None, metavar="FILE.ot",
                       help="OctoMap tree of a 3D map keeping each cell's log-odds")
     what.add_argument("--compact", default=None, metavar="FILE.hmap",
@@ -210,4 +259,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "(max: free only when all of it is free) or by its centre's")
     p.add_argument("--resolution", type=_positive_float, default=None, metavar="M",
                    help="cell size in metres (default: 0.1 for .bt / .ot, 0.05 for .pgm)")
+    p.add_argument("--z-min", type=_number, default=None, metavar="Z",
+                   help="--pgm of a 3D map: lowest height projected (default: 0.1 m above "
+                        "the trajectory's median height)")
+    p.add_argument("--z-max", type=_number, default=None, metavar="Z",
+                   help="--pgm of a 3D map: highest height projected (default: 2.0 m above "
+                        "the trajectory's median height)")
     return parser

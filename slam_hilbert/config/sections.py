@@ -51,6 +51,12 @@ class InputConfig:
     max_beams: int = setting(20000, between(1, 1_000_000), "scans with more beams are skipped")
     max_points: int = setting(2_000_000, between(1, 20_000_000),
                          "clouds with more points are skipped")
+    start: float = setting(0.0, between(0.0, 1e9), "s after the first scan where the replay "
+                                                    "begins (replay --start)")
+    duration: float | None = setting(None, between(1e-3, 1e9),
+                                     "s of scans replayed from start (replay --duration)")
+    max_scans: int | None = setting(None, between(1, 1_000_000_000),
+                                    "scans replayed at most (replay --max-scans)")
 
 
 @dataclass

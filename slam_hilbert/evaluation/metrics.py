@@ -91,3 +91,25 @@ def odometry_offset_errors(relations: np.ndarray, odom_times: np.ndarray,
                                        interpolate_poses(r[:, 1] + off, ot, odom_poses)))
         out.append(float(np.degrees(np.abs(e[:, 2])).mean()))
     return np.asarray(out)
+
+
+def rigid_alignment(est: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) of the rotation and translation that best carry the positions ``est``
+    ``(N, D)`` onto ``ref`` in least squares (Umeyama without scale; D = 2 or 3)."""
+    est, ref = np.asarray(est, float), np.asarray(ref, float)
+    me, mr = est.mean(0), ref.mean(0)
+    u, _, vt = np.linalg.svd((est - me).T @ (ref - mr))
+    d = np.ones(est.shape[1])
+    d[-1] = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
+    rot = vt.T @ np.diag(d) @ u.T
+    return rot, mr - rot @ me
+
+
+def aligned_position_rms(est: np.ndarray, ref: np.ndarray) -> float:
+    """RMS distance (m) between positions ``est`` and ``ref`` ``(N, D)`` after the best
+    rigid alignment of ``est`` onto ``ref``: what ``evo_ape --align`` reports."""
+    if len(est) == 0:
+        return float("nan")
+    rot, t = rigid_alignment(est, ref)
+    res = np.asarray(est, float) @ rot.T + t - np.asarray(ref, float)
+    return float(np.sqrt(np.mean(np.sum(res**2, axis=1))))

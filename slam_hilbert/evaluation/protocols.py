@@ -122,19 +122,31 @@ def world_auc(occupancy, world, scans, gt_times: np.ndarray, gt_poses: np.ndarra
     return roc_auc(np.concatenate(labels), np.concatenate(scores))
 
 
+MIN_FIT_SAMPLES = 200  # training samples below which a map says next to nothing
 BLANK_MAP_AUC = 0.6  # a map that ranks its own training samples no better is nearly blank
 
 
 def fit_warning(occupancy, X: np.ndarray, y: np.ndarray, max_samples: int = 20000,
-                seed: int = 0) -> tuple[float | None, str | None]:
+                seed: int = 0, n_trained: int | None = None
+                ) -> tuple[float | None, str | None]:
     """AUC of a trained map on (a random subset of) its own training samples, and a
     warning when it is near chance: settings that leave the map blank (kernels far wider
     or narrower than the data, a crushing regularisation) show here even without ground
-    truth. (None, None) when the samples hold one class only."""
+    truth. With one class only (every sample a return, or none), or too few samples
+    trained on (``n_trained``, default the samples given) to say anything, the AUC is
+    None and the warning says why."""
     from .metrics import roc_auc
 
-    if len(y) == 0 or y.min() == y.max():
-        return None, None
+    if len(y) == 0:
+        return None, "the map has no training samples"
+    if y.min() == y.max():
+        what = "occupied (returns)" if y[0] > 0.5 else "free (no return anywhere)"
+        return None, (f"all {len(y):,} training samples checked are {what}: the map "
+                      "cannot tell surfaces from free space")
+    n = len(y) if n_trained is None else int(n_trained)
+    if n < MIN_FIT_SAMPLES:
+        return None, (f"the map learnt from only {n:,} samples (at least "
+                      f"{MIN_FIT_SAMPLES} make a map worth the name)")
     if len(y) > max_samples:
         keep = np.random.default_rng(seed).choice(len(y), max_samples, replace=False)
         X, y = X[keep], y[keep]
@@ -262,13 +274,14 @@ def align_se2(est: np.ndarray, ref: np.ndarray) -> np.ndarray:
 
 
 def ate_rms(times: np.ndarray, poses: np.ndarray, gt_times: np.ndarray,
-            gt_poses: np.ndarray) -> float:
-    """Absolute trajectory error (RMS of position, metres) after SE(2) alignment."""
+            gt_poses: np.ndarray, align: bool = True) -> float:
+    """Absolute trajectory error (RMS of position, metres) after SE(2) alignment (or, with
+    ``align`` off, in the frames as they stand)."""
     from ..geometry.se2 import interpolate_poses
 
     inside = (times >= gt_times[0]) & (times <= gt_times[-1])
     ref = interpolate_poses(times[inside], gt_times, gt_poses)
-    aligned = align_se2(poses[inside], ref)
+    aligned = align_se2(poses[inside], ref) if align else poses[inside]
     return float(np.sqrt(np.mean(np.sum((aligned[:, :2] - ref[:, :2]) ** 2, axis=1))))
 
 

@@ -95,12 +95,68 @@ def covariance_factors(covs: np.ndarray) -> np.ndarray:
     return evecs * np.sqrt(np.clip(evals, 0.0, None))[:, None, :]
 
 
+# m: maps whose first points lie farther from the world's origin get a local one (below
+# this, every log the project knows keeps its frame, and its maps their exact bits)
+FAR_FROM_ORIGIN = 100_000.0
+
+
 class Features(ParamsMixin, ABC):
     """Common interface: ``fit``, ``transform``, ``transform_gaussian``, ``gradient_dot``."""
 
     kind: str = ""
     sparse_output: bool = False
     dim_: int
+    # the local frame of a map far from the world's origin (UTM, ECEF): points are
+    # taken relative to it before any feature sees them (``HilbertMap`` does so), and
+    # ``center_positions`` answers in the world's frame; None: the world's own origin
+    origin_: np.ndarray | None = None
+
+    def coordinate_limit(self) -> float:
+        """How far (m) from the origin a point may lie (integer keys of a lattice)."""
+        return float("inf")
+
+    def local(self, X: np.ndarray) -> np.ndarray:
+        """Validated points ``(N, D)`` in the local frame. The first points fit the
+        features and, far from the world's origin (UTM, ECEF: beyond
+        ``FAR_FROM_ORIGIN``), fix a local origin on a 1 km grid, so that integer lattice
+        keys and float precision stay those of a map near (0, 0); a point beyond the
+        keys' reach from it is an error, never a silently shared weight."""
+        if not self.is_fitted:
+            self.fit(X)
+            if len(X) and np.isfinite(self.coordinate_limit()) and \
+                    np.abs(X).max() > FAR_FROM_ORIGIN:
+                self.origin_ = np.round(X[0] / 1000.0) * 1000.0
+        local = X if self.origin_ is None else X - self.origin_
+        limit = self.coordinate_limit()
+        if len(local) and np.isfinite(limit) and np.abs(local).max() > limit:
+            far = X[int(np.argmax(np.abs(local).max(axis=1)))]
+            origin = self.origin_ if self.origin_ is not None else 0.0 * far
+            raise InputError(f"a point at {np.array2string(far, precision=1)} m lies over "
+                             f"{limit / 1000:,.0f} km from the map's origin "
+                             f"({np.array2string(origin, precision=1)} m): one map cannot "
+                             "hold it at this kernel size")
+        return local
+
+    def world(self, positions: np.ndarray) -> np.ndarray:
+        """Local positions ``(N, D)`` in the world's frame."""
+        return positions if self.origin_ is None else positions + self.origin_
+
+    def full_state(self) -> dict[str, Any]:
+        """``state()`` with the local frame's origin (when there is one)."""
+        st = self.state()
+        if self.origin_ is not None:
+            st["origin"] = np.asarray(self.origin_, dtype=np.float64)
+        return st
+
+    @classmethod
+    def restored(cls, state: dict[str, Any]) -> Features:
+        """The inverse of ``full_state``."""
+        state = dict(state)
+        origin = state.pop("origin", None)
+        obj = cls.from_state(state)
+        if origin is not None:
+            obj.origin_ = np.asarray(origin, dtype=np.float64).reshape(-1)
+        return obj
 
     def fit(self, X: np.ndarray) -> Features:
         """Prepare the feature map from sample points ``(N, D)``; returns ``self``."""

@@ -28,7 +28,7 @@ from .kernels import (
     padded_to_3d,
     sparse_kernel_dr_over_r,
 )
-from .lattice import LatticeIndex
+from .lattice import KEY_OFFSET, LatticeIndex
 from .parallel import map_chunks, rows_on_cores, thread_pool
 
 _CHUNK = 65536  # rows per neighbour-search batch: bounds temporary memory
@@ -190,15 +190,21 @@ class SparseFeatures(_SparseKernelFeatures):
         return self.lattice_.n_cells if hasattr(self, "lattice_") else 0
 
     def center_positions(self, indices: np.ndarray) -> np.ndarray:
-        """Positions (metres) of feature ``indices``."""
+        """Positions (metres, the world's frame) of feature ``indices``."""
+        return self.world(self._local_centres(indices))
+
+    def _local_centres(self, indices: np.ndarray) -> np.ndarray:
         return self.lattice_.cell_coords(indices) * self.spacing
+
+    def coordinate_limit(self) -> float:
+        return float(KEY_OFFSET * self.block * self.spacing * 0.999)
 
     # ---- neighbour search ----------------------------------------------------------------
     def _candidates(self, X: np.ndarray, allocate: bool) -> tuple[np.ndarray, ...]:
         if HAVE_NUMBA:
             indptr, cols, _ = self._compiled_rows(X, allocate)
             rows = np.repeat(np.arange(len(X)), np.diff(indptr))
-            diff = X[rows] - self.center_positions(cols)
+            diff = X[rows] - self._local_centres(cols)
             return rows, cols, diff, np.einsum("ni,ij,nj->n", diff, self.omega_, diff)
         base = np.floor(X / self.spacing + 0.5).astype(np.int64)
         s = len(self.stencil_)
@@ -350,8 +356,8 @@ class SparseCentresFeatures(_SparseKernelFeatures):
         return len(self.centers_) if hasattr(self, "centers_") else 0
 
     def center_positions(self, indices: np.ndarray) -> np.ndarray:
-        """Positions (metres) of feature ``indices``."""
-        return self.centers_[indices]
+        """Positions (metres, the world's frame) of feature ``indices``."""
+        return self.world(self.centers_[indices])
 
     def _candidates(self, X: np.ndarray, allocate: bool) -> tuple[np.ndarray, ...]:
         keys = np.floor(X / self.hash_cell_).astype(np.int64)

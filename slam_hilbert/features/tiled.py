@@ -29,7 +29,7 @@ from ..errors import InputError
 from ..validation import as_points
 from .base import FeatureRows, Features, stack_rows
 from .dense import rbf
-from .lattice import LatticeIndex
+from .lattice import KEY_OFFSET, LatticeIndex
 from .parallel import map_chunks, rows_on_cores
 from .tiled_kernels import tiled_log_odds, tiled_rows
 
@@ -316,7 +316,10 @@ class TiledNystroemFeatures(Features):
         """Positions (metres) of features ``indices`` ``(K, D)``: the middle of each one's
         tile (a whitened feature mixes all of its tile's centres)."""
         tiles = np.asarray(indices, dtype=np.int64) // self.rank_
-        return (self.tiles_.cell_coords(tiles) + 0.5) * self.side_
+        return self.world((self.tiles_.cell_coords(tiles) + 0.5) * self.side_)
+
+    def coordinate_limit(self) -> float:
+        return float(KEY_OFFSET * self.block * self.tile * self.spacing * 0.999)
 
     # ---- persistence -----------------------------------------------------------------------
     def state(self) -> dict[str, Any]:

@@ -146,6 +146,7 @@ class CloudLogIndex:
     ground_truth_times: np.ndarray
     ground_truth_poses: np.ndarray  # (K, 7): x y z qx qy qz qw of base_link
     attachments: dict[str, bytes]
+    warnings: list[str] = field(default_factory=list)  # what the reading found amiss
 
 
 def is_cloud_log(path: str | Path) -> bool:
@@ -185,16 +186,25 @@ def index_cloud_log(path: str | Path, cloud_topic: str | None = None,
             stats.skipped[Skip.UNDECODABLE_ODOMETRY] += 1
             log.debug("%s", exc)
     source = "tf"
+    warnings: list[str] = []
     if odom and not tree.has_edge(odom[0][1], odom[0][2]):
-        for stamp, frame, child, pose in odom:
-            if np.isfinite(pose).all():
-                tree.add(stamp, frame, child, np.array(pose[:3]), np.array(pose[3:]))
-        source = f"odometry {odom_t}"
+        if odom[0][2] != BASE_FRAME:
+            warnings.append(f"{odom_t} is the odometry of frame {odom[0][2]!r}, not "
+                            f"{BASE_FRAME!r}: not used (publish it for {BASE_FRAME}, or TF "
+                            f"{odom[0][2]} -> {BASE_FRAME})")
+        else:
+            for stamp, frame, child, pose in odom:
+                q = np.asarray(pose[3:], float)
+                if not (np.isfinite(pose).all() and np.linalg.norm(q) > 1e-6):
+                    stats.skipped[Skip.NONFINITE_ODOMETRY] += 1  # NaN, or no rotation at all
+                    continue
+                tree.add(stamp, frame, child, np.array(pose[:3]), q / np.linalg.norm(q))
+            source = f"odometry {odom_t}"
     gtrack = np.array([(s, *p) for s, _f, _c, p in gt], float).reshape(-1, 8)
     gtrack = gtrack[np.isfinite(gtrack).all(axis=1)]
     gtrack = gtrack[np.argsort(gtrack[:, 0], kind="stable")]
     return CloudLogIndex(path, topic, source, tree, gtrack[:, 0], gtrack[:, 1:],
-                         _attachments(path))
+                         _attachments(path), warnings)
 
 
 def read_clouds(path: str | Path, index: CloudLogIndex, stats: ReadStats | None = None,
@@ -207,6 +217,7 @@ def read_clouds(path: str | Path, index: CloudLogIndex, stats: ReadStats | None 
     last = -np.inf
     tree = index.tree
     cycles: set[str] = set()
+    unmounted: set[str] = set()
 
     def emit(msg) -> Iterator[CloudRecord]:
         nonlocal last
@@ -234,6 +245,13 @@ def read_clouds(path: str | Path, index: CloudLogIndex, stats: ReadStats | None 
             return
         base = tree.lookup(fixed, BASE_FRAME, msg.stamp)
         mount = tree.lookup(BASE_FRAME, frame, msg.stamp)
+        if mount is None and tree.parent(BASE_FRAME) is not None and frame not in unmounted:
+            unmounted.add(frame)  # a robot frame the sensor's chain does not reach
+            index.warnings.append(
+                f"clouds in frame {frame!r} do not reach {BASE_FRAME!r} through TF: they are "
+                f"mapped from the sensor's own pose and the trajectory is the sensor's, not "
+                f"{BASE_FRAME}'s (publish {BASE_FRAME} -> {frame} on /tf_static)")
+            log.warning("%s: %s", path, index.warnings[-1])
         odom_frame = tree.parent(BASE_FRAME)
         odom = (tree.lookup(odom_frame, BASE_FRAME, msg.stamp)
                 if odom_frame is not None and mount is not None else None)

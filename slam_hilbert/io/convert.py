@@ -16,6 +16,7 @@ from .mcap_index import GROUND_TRUTH_TOPIC
 from .mcap_records import iter_messages, list_channels
 from .mcap_writer import LogWriter
 from .ros2_msgs import LASER_SCAN, POINT_CLOUD2, TF_MESSAGE
+from .window import ScanWindow, WindowCursor
 
 log = logging.getLogger(__name__)
 
@@ -23,7 +24,7 @@ RANGE_MIN = 0.01  # CARMEN has no minimum range; zero readings are not returns
 
 
 def carmen_to_mcap(src: str | Path, out: str | Path, pose_source: str = "auto",
-                   scan_period: float = 1.0) -> dict:
+                   scan_period: float = 1.0, window: ScanWindow | None = None) -> dict:
     """Convert a CARMEN log. ``pose_source``: ``scan`` (the raw odometry pose each laser
     message carries, taken at the laser's own time), ``odom`` (the separate ODOM track,
     interpolated at the scan stamps), ``laser`` (the laser messages' own, possibly
@@ -32,7 +33,8 @@ def carmen_to_mcap(src: str | Path, out: str | Path, pose_source: str = "auto",
     maps far better than the per-scan poses). Logs without usable stamps (all
     zero) get evenly spaced ones, ``scan_period`` apart (1 s: such logs are usually
     subsampled by distance, ~1 m per scan for Freiburg campus, and a walking pace keeps
-    the odometry plausible for the input conditioning)."""
+    the odometry plausible for the input conditioning). ``window``: only that part of
+    the log (its odometry kept a margin either side)."""
     lg = read_carmen(src)
     if not lg.scans:
         raise InputError(f"{src}: no laser messages (FLASER / RLASER / ROBOTLASER1)")
@@ -51,6 +53,18 @@ def carmen_to_mcap(src: str | Path, out: str | Path, pose_source: str = "auto",
         pose_source = "laser"
     if pose_source == "odom" and len(lg.odom_times) == 0:
         pose_source = "laser"
+    if window is not None and not window.whole_log:
+        cursor = WindowCursor(window)
+        kept = np.array([cursor.keep(float(t), True) for t in stamps], dtype=bool)
+        if not kept.any():
+            raise InputError(f"{src}: no scan inside the window ({window.describe()}; the "
+                             f"log's scans span {stamps.max() - stamps.min():.1f} s)")
+        lo, hi = stamps[kept].min() - window.margin, stamps[kept].max() + window.margin
+        lg.scans = [sc for sc, k in zip(lg.scans, kept, strict=True) if k]
+        stamps = stamps[kept]
+        near = (lg.odom_times >= lo) & (lg.odom_times <= hi)
+        lg.odom_times, lg.odom_poses = lg.odom_times[near], lg.odom_poses[near]
+        lg.odom_velocities = lg.odom_velocities[near]
     mount = lg.laser_offset
     unmount = inverse(mount)
     with LogWriter(out) as w:
@@ -71,23 +85,82 @@ def carmen_to_mcap(src: str | Path, out: str | Path, pose_source: str = "auto",
             "skipped_lines": dict(lg.skipped)}
 
 
-def bag_to_mcap(src: str | Path, out: str | Path, progress=None) -> dict:
+def bag_to_mcap(src: str | Path, out: str | Path, progress=None,
+                window: ScanWindow | None = None) -> dict:
     """Copy a bag's scans, odometry (``nav_msgs/Odometry``, ``/ground_truth`` too) and TF
-    into an MCAP log in the project's input layout; ``progress(n)`` after each message."""
+    into an MCAP log in the project's input layout; ``progress(n)`` after each message.
+    ``window``: only that part of the log (other messages a margin either side)."""
     channels = {t: m for t, m in bag_channels(src).items() if m in SUPPORTED}
     if not {LASER_SCAN, POINT_CLOUD2} & set(channels.values()):
         raise InputError(f"{src}: no {LASER_SCAN} or {POINT_CLOUD2} topic; topics: "
                          + (", ".join(f"{t} [{m}]" for t, m in sorted(bag_channels(src).items()))
                             or "(none)"))
     counts: dict[str, int] = {}
+    cursor = WindowCursor(window or ScanWindow())
     with LogWriter(out) as w:
         for topic, data, t in iter_bag_messages(src, set(channels), None, with_time=True):
+            if not cursor.keep(t, channels[topic] in (LASER_SCAN, POINT_CLOUD2)):
+                if cursor.done:
+                    break
+                continue
             w.write_raw(topic, channels[topic], t, data)
             counts[topic] = counts.get(topic, 0) + 1
             if progress:
                 progress(1)
     return {"messages": counts, "scans": sum(n for t, n in counts.items()
                                              if channels[t] in (LASER_SCAN, POINT_CLOUD2))}
+
+
+def cut_mcap(src: str | Path, out: str | Path, window: ScanWindow, progress=None) -> dict:
+    """A part of an MCAP log as a new MCAP file: the scans (or clouds) inside ``window``,
+    every other message a margin either side, ``/tf_static``, the schemas, channels,
+    attachments (a simulated world) and metadata as they are."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    from .files import atomic_path
+
+    cursor = WindowCursor(window)
+    counts: dict[str, int] = {}
+    with open(src, "rb") as fh, atomic_path(out) as tmp, open(tmp, "wb") as dst:
+        reader = make_reader(fh)
+        w = Writer(dst, chunk_size=1 << 18, compression=CompressionType.ZSTD)
+        header = reader.get_header()
+        w.start(profile=header.profile, library="slam_hilbert")
+        schemas: dict[int, int] = {}
+        chans: dict[int, int] = {}
+        try:
+            for schema, channel, msg in reader.iter_messages(log_time_order=True):
+                static = channel.topic == "/tf_static"
+                scan = schema is not None and schema.name in (LASER_SCAN, POINT_CLOUD2)
+                if not static and not cursor.keep(msg.log_time * 1e-9, scan):
+                    if cursor.done:
+                        break
+                    continue
+                if schema is not None and schema.id not in schemas:
+                    schemas[schema.id] = w.register_schema(schema.name, schema.encoding,
+                                                           schema.data)
+                if channel.id not in chans:
+                    chans[channel.id] = w.register_channel(
+                        channel.topic, channel.message_encoding,
+                        schemas.get(channel.schema_id, 0), channel.metadata)
+                w.add_message(chans[channel.id], msg.log_time, msg.data, msg.publish_time,
+                              msg.sequence)
+                counts[channel.topic] = counts.get(channel.topic, 0) + 1
+                if progress:
+                    progress(1)
+            for att in reader.iter_attachments():
+                w.add_attachment(att.create_time, att.log_time, att.name, att.media_type,
+                                 att.data)
+            for meta in reader.iter_metadata():
+                w.add_metadata(meta.name, meta.metadata)
+        except Exception as exc:  # a damaged file: the part read so far is not a log
+            raise InputError(f"{src}: cannot be cut ({type(exc).__name__}: {exc})") from exc
+        w.finish()
+    if cursor.kept == 0:
+        Path(out).unlink(missing_ok=True)
+        raise InputError(f"{src}: no scan inside the window ({window.describe()})")
+    return {"messages": counts, "scans": cursor.kept}
 
 
 def mcap_to_bag(src: str | Path, dst: str | Path, fmt: str = "ros2",

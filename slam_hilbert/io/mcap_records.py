@@ -157,6 +157,21 @@ def message_count(path: str | Path, topic: str) -> int | None:
         return None
 
 
+def not_a_log_message(path: Path) -> str:
+    """What to say of an input that is neither MCAP nor a bag: a CARMEN log (plain or
+    compressed) or a folder of frames is converted first, anything else is named."""
+    head = read_magic(path, 512) if path.is_file() else b""
+    compressed = head[:2] == b"\x1f\x8b" or head[:3] == b"BZh"
+    carmen = any(head.startswith(w) for w in (b"FLASER", b"ODOM", b"PARAM", b"ROBOTLASER",
+                                                b"RAWLASER", b"#"))
+    if compressed or carmen or path.suffix.lower() in (".clf", ".log", ".gz", ".bz2"):
+        kind = "a compressed file (CARMEN log?)" if compressed else "a CARMEN log"
+        return (f"{path}: not an MCAP file but {kind}; convert it first: slam-hilbert "
+                f"convert {path} --out {path.stem.split('.')[0]}.mcap")
+    return (f"{path}: not an MCAP file, ROS 1 bag or ROS 2 bag folder (bad magic); "
+            "CARMEN logs are converted first: slam-hilbert convert LOG --out LOG.mcap")
+
+
 def list_channels(path: str | Path, use_summary: bool = True) -> dict[str, str]:
     """Topic → schema name for every channel in the file, from the summary section when
     it is readable (and ``use_summary``), else from the channel records themselves."""
@@ -164,7 +179,7 @@ def list_channels(path: str | Path, use_summary: bool = True) -> dict[str, str]:
     if is_bag(path):
         return bag_channels(path)
     if read_magic(path, 8) != MCAP_MAGIC:
-        raise LogFormatError(f"{path}: not an MCAP file (bad magic)")
+        raise LogFormatError(not_a_log_message(path))
     try:
         if not use_summary:
             raise LookupError

@@ -75,12 +75,14 @@ class LogWriter(McapFile):
                   encode_tf3d([(stamp, parent, child, translation, quaternion)]))
 
     def write_cloud(self, stamp: float, points: np.ndarray, frame_id: str = "lidar",
-                    topic: str = "/points", height: int = 1) -> None:
-        """A PointCloud2 of float32 x y z (NaN rows kept: ``is_dense`` false)."""
+                    topic: str = "/points", height: int = 1,
+                    extra: dict[str, np.ndarray] | None = None) -> None:
+        """A PointCloud2 of float32 x y z (NaN rows kept: ``is_dense`` false) and the
+        ``extra`` fields (name → ``(N,)`` array of its own dtype, e.g. a point time)."""
         from .pointcloud2 import encode_point_cloud2
 
         self._add(topic, POINT_CLOUD2, stamp,
-                  encode_point_cloud2(stamp, frame_id, points, height=height))
+                  encode_point_cloud2(stamp, frame_id, points, extra=extra, height=height))
 
     def write_mount(self, stamp: float, mount: np.ndarray, laser_frame: str = "laser") -> None:
         """Static base_link → laser transform on ``/tf_static``."""

@@ -10,6 +10,7 @@ bottom-left corner of the bottom-left pixel, in the map frame.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -43,11 +44,44 @@ def write_nav_map(prob: np.ndarray, origin: np.ndarray, resolution: float,
         fh.write(np.ascontiguousarray(img).tobytes())
     yaml_path = pgm_path.with_suffix(".yaml")
     write_text_atomic(yaml_path, (
-        f"image: {pgm_path.name}\n"
+        f"image: {json.dumps(pgm_path.name)}\n"  # a YAML double-quoted string: any name
         "mode: trinary\n"
-        f"resolution: {float(resolution)!r}\n"
-        f"origin: [{float(origin[0])!r}, {float(origin[1])!r}, 0.0]\n"
+        f"resolution: {yaml_float(resolution)}\n"
+        f"origin: [{yaml_float(origin[0])}, {yaml_float(origin[1])}, 0.0]\n"
         "negate: 0\n"
         f"occupied_thresh: {OCCUPIED_THRESH}\n"
         f"free_thresh: {FREE_THRESH}\n"))
     return yaml_path
+
+
+def yaml_float(v: float) -> str:
+    """A finite number as YAML 1.1 (ROS 1's yaml-cpp, PyYAML) and 1.2 both read as a float:
+    1.1 wants a point in the mantissa, so ``1e+17`` (a string there) becomes ``1.0e+17``."""
+    v = float(v)
+    if not np.isfinite(v):
+        raise InputError(f"{v} cannot be written to a map_server YAML")
+    text = repr(v)
+    mantissa, e, exp = text.partition("e")
+    if "." not in mantissa:
+        mantissa += ".0"
+    return mantissa + (e + exp if e else "")
+
+
+def band_occupancy(occupancy3d, z_lo: float, z_hi: float, step: float = 0.1):
+    """A 2D occupancy ``f(points (N, 2))`` of a 3D map: the largest p(occupied) over
+    heights from ``z_lo`` to ``z_hi`` (m, every ``step`` or finer): occupied where
+    anything in the band is, free only where all of it is, unknown (0.5) where the band
+    holds unobserved space and nothing occupied, as nav2's trinary map wants it."""
+    if not (np.isfinite(z_lo) and np.isfinite(z_hi) and z_lo <= z_hi):
+        raise InputError(f"height band {z_lo:g} … {z_hi:g} m: two finite heights, the "
+                         "first not above the second")
+    n = max(1, int(np.ceil((z_hi - z_lo) / step)) + 1)
+    zs = np.linspace(z_lo, z_hi, n)
+
+    def f(xy: np.ndarray) -> np.ndarray:
+        out = np.zeros(len(xy))
+        for z in zs:
+            np.maximum(out, occupancy3d(np.column_stack([xy, np.full(len(xy), z)])), out=out)
+        return out
+
+    return f

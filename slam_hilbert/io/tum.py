@@ -31,9 +31,9 @@ def write_tum3d(path: str | Path, times: np.ndarray, transforms: np.ndarray) -> 
                      f"{q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n")
 
 
-def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Stamps ``(N,)`` and planar poses ``(N, 3)`` of a TUM file."""
-    times, poses = [], []
+def _read_rows(path: str | Path) -> np.ndarray:
+    """The ``(N, 8)`` numbers of a TUM file (comments and blank lines skipped)."""
+    rows = []
     with open(path) as fh:
         for lineno, line in enumerate(fh, 1):
             tok = line.split()
@@ -48,6 +48,17 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
             if not all(math.isfinite(x) for x in v):
                 raise LogFormatError(f"{path}:{lineno}: a stamp or pose that is not a finite "
                                      f"number ({line.strip()})")
-            times.append(v[0])
-            poses.append((v[1], v[2], quaternion_to_yaw(*v[4:8])))
-    return np.asarray(times), np.asarray(poses).reshape(-1, 3)
+            rows.append(v)
+    return np.asarray(rows, dtype=np.float64).reshape(-1, 8)
+
+
+def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Stamps ``(N,)`` and planar poses ``(N, 3)`` of a TUM file."""
+    rows = _read_rows(path)
+    yaw = np.array([quaternion_to_yaw(*q) for q in rows[:, 4:8]])
+    return rows[:, 0], np.column_stack([rows[:, 1], rows[:, 2], yaw]).reshape(-1, 3)
+
+
+def read_tum_positions(path: str | Path) -> np.ndarray:
+    """Positions ``(N, 3)`` of a TUM file (2D or 3D)."""
+    return _read_rows(path)[:, 1:4]

@@ -97,7 +97,7 @@ def _trimmed_lattice(features, keep: np.ndarray) -> tuple[dict[str, Any], np.nda
     order = np.argsort(keys)
     new_id = np.full(lat.n_blocks, -1, np.int64)
     new_id[blocks[order]] = np.arange(len(blocks))
-    state = {k: v for k, v in features.state().items() if k != "lattice_block_coords"}
+    state = {k: v for k, v in features.full_state().items() if k != "lattice_block_coords"}
     state["block_key_deltas"] = encode_varints(np.diff(keys[order], prepend=0))
     return state, new_id
 
@@ -123,7 +123,7 @@ def write_compact_map(hmap, path: str | Path, bits: int = 8) -> dict[str, Any]:
         def renumber(idx):
             return new_id[idx // cpb] * cpb + idx % cpb
     else:
-        state, n_kept = hmap.features.state(), n
+        state, n_kept = hmap.features.full_state(), n
 
         def renumber(idx):
             return idx
@@ -159,6 +159,8 @@ def read_compact_state(data: dict[str, np.ndarray], meta: dict[str, Any]
     idx = np.cumsum(decode_varints(data["index_deltas"]))
     if len(idx) != len(data["codes"]) or (len(idx) and (idx[-1] >= n or idx.min() < 0)):
         raise SlamHilbertError("weight indices do not match the weights")
+    if not (np.isfinite(data["scales"]).all() and np.isfinite(float(meta["intercept"]))):
+        raise SlamHilbertError("weight scales or intercept that are not finite numbers")
     w = np.zeros(n)
     w[idx] = dequantise(data["codes"], data["scales"])
     clock = np.zeros(n)

@@ -165,9 +165,8 @@ class HilbertMap(ParamsMixin):
         allocate: bool = True,
     ) -> np.ndarray | sp.csr_matrix:
         """Features of training points (or of Gaussian inputs when ``covariances`` given)."""
-        X = as_points(X, self.features.dim_ if self.features.is_fitted else None)
-        if not self.features.is_fitted:
-            self.features.fit(X)
+        X = self._local(as_points(X, self.features.dim_ if self.features.is_fitted
+                                  else None))
         if covariances is not None:
             covs = as_covariances(covariances, len(X), X.shape[1])
             return self.features.transform_gaussian(
@@ -178,6 +177,10 @@ class HilbertMap(ParamsMixin):
                 random_state=self._feature_rng(),
             )
         return self.features.transform_fit(X) if allocate else self.features.transform(X)
+
+    def _local(self, X: np.ndarray) -> np.ndarray:
+        """Validated points in the features' local frame (``Features.local``)."""
+        return self.features.local(X)
 
     def _feature_rng(self) -> np.random.Generator:
         if not hasattr(self, "_frng"):
@@ -207,9 +210,7 @@ class HilbertMap(ParamsMixin):
         if covariances is not None:
             phi = self.featurize(X, covariances, gaussian_method)
         else:  # the per-scan hot path: points validated once, no SciPy matrix per call
-            if not self.features.is_fitted:
-                self.features.fit(X)
-            phi = self.features.training_rows(X)
+            phi = self.features.training_rows(self._local(X))
         return self.partial_fit_features(phi, y, sw)
 
     def partial_fit_features(
@@ -305,7 +306,7 @@ class HilbertMap(ParamsMixin):
         that distribution inputs train with.
         """
         w = self.coef_
-        X = as_points(X, self.features.dim_)
+        X = self._local(as_points(X, self.features.dim_))
         if covariances is not None:
             covariances = as_covariances(covariances, len(X), X.shape[1])
         b = self.intercept_
@@ -369,7 +370,8 @@ class HilbertMap(ParamsMixin):
             xb = X[s : s + step]
             p = self.occupancy(xb)
             ww = w[: self.features.n_features_]
-            out[s : s + step] = (p * (1 - p))[:, None] * self.features.gradient_dot(xb, ww)
+            out[s : s + step] = (p * (1 - p))[:, None] * self.features.gradient_dot(
+                self._local(xb), ww)
         return out
 
     def objective(self, X: np.ndarray, y: np.ndarray) -> float:
@@ -382,7 +384,7 @@ class HilbertMap(ParamsMixin):
         X = as_points(X, self.features.dim_)
         y = as_labels(y, len(X))
         w = self.coef_
-        phi = self.features.transform(X)
+        phi = self.features.transform(self._local(X))
         f = np.asarray(phi @ w[: phi.shape[1]]).ravel() + self.intercept_
         if sp.issparse(phi):
             touch = np.bincount(phi.indices, minlength=phi.shape[1]) / len(X)
@@ -401,7 +403,7 @@ class HilbertMap(ParamsMixin):
         if not self.is_fitted:
             raise NotFittedError("cannot save an unfitted HilbertMap")
         arrays: dict[str, Any] = {
-            f"features.{k}": np.asarray(v) for k, v in self.features.state().items()
+            f"features.{k}": np.asarray(v) for k, v in self.features.full_state().items()
         }
         for name, value in self.sgd_.arrays().items():
             arrays[f"sgd.{SGD_FILE_KEYS[name]}"] = value
@@ -430,13 +432,13 @@ def load_map(path: str | Path) -> HilbertMap:
 def _map_from_arrays(data: dict[str, np.ndarray], meta: dict[str, Any]) -> HilbertMap:
     if meta.get("layout") == QUERY_ONLY:
         fstate, sgd = read_compact_state(data, meta)
-        hmap = HilbertMap(FEATURE_CLASSES[meta["feature_kind"]].from_state(fstate),
+        hmap = HilbertMap(FEATURE_CLASSES[meta["feature_kind"]].restored(fstate),
                           **meta["hyper_parameters"])
         hmap.sgd_, hmap.query_only_ = sgd, True
         hmap.map_metadata_ = meta.get("extra", {})
         return hmap
     fstate = {k.split(".", 1)[1]: v for k, v in data.items() if k.startswith("features.")}
-    features = FEATURE_CLASSES[meta["feature_kind"]].from_state(fstate)
+    features = FEATURE_CLASSES[meta["feature_kind"]].restored(fstate)
     hmap = HilbertMap(features, **meta["hyper_parameters"])
     hmap.sgd_ = SGDState.from_arrays({name: data[f"sgd.{key}"]
                                       for name, key in SGD_FILE_KEYS.items()})

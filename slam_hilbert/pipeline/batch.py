@@ -95,7 +95,8 @@ def run_names(logs: Sequence[str | Path]) -> list[str]:
     when two logs share one."""
     names: list[str] = []
     for p in logs:
-        base = Path(p).name if Path(p).is_dir() else Path(p).stem
+        path = Path(p).resolve()  # "." and "../x/" name their folder, never ""
+        base = (path.name if path.is_dir() else path.stem) or "log"
         name, k = base, 2
         while name in names:
             name, k = f"{base}_{k}", k + 1
@@ -183,8 +184,10 @@ def _client(scheduler: str | None, workers: int | None,
         n = workers or os.cpu_count() or 1
         quiet = logging.WARNING if log.isEnabledFor(logging.INFO) else logging.CRITICAL
         try:
+            # ":0": a free port of the OS's choosing (None still tries 8787 and warns
+            # when another cluster holds it)
             cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                   dashboard_address=None, silence_logs=quiet)
+                                   dashboard_address=":0", silence_logs=quiet)
         except Exception as exc:  # worker processes that cannot start (any type)
             raise InputError(f"could not start a local Dask cluster of {n} workers "
                              f"({type(exc).__name__}: {exc})") from None

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError, SlamHilbertError
-from ..evaluation.metrics import roc_auc
+from ..evaluation.metrics import aligned_position_rms, roc_auc
 from ..geometry.se3 import apply, invert, transform_error
 from ..io.cloud_log import (
     BASE_FRAME,
@@ -30,10 +30,12 @@ from ..io.cloud_log import (
 )
 from ..io.mcap_records import message_count
 from ..io.tum import write_tum3d
+from ..io.window import clip_records
 from ..maps.map_thread import MapThread
 from ..maps.mapping import make_map
 from ..sensors.cloud import CloudRecord, CloudSamplingConfig, ray_samples
 from ..sim.world3d import World3D
+from ..slam.lidar_odometry import MIN_CLOUD_POINTS
 from ..slam.system3d import SlamSystem3D
 from ..telemetry import Skip, Stage
 from ..viz.foxglove import FoxgloveWriter
@@ -44,6 +46,7 @@ from .replay import ReplayPipeline
 log = logging.getLogger(__name__)
 
 TRAIN_BATCH = 1 << 16  # samples per partial_fit: clouds are gathered up to this many
+FAILED_SHARE = 0.1  # clouds whose registration failed, as a share, before a warning
 TEST_RAYS_PER_CLOUD = 2000  # rays of a test cloud (every fifth) the truth AUC samples
 
 
@@ -80,7 +83,7 @@ class CloudReplayPipeline(ReplayPipeline):
         inp = self.cfg.input
         self.index = index_cloud_log(self.log_path, inp.scan_topic, inp.odom_topic,
                                      self.stats)
-        self.expected_scans = message_count(self.log_path, self.index.cloud_topic)
+        self.expect(message_count(self.log_path, self.index.cloud_topic))
 
     def estimate_odometry_offset(self) -> None:
         pass  # clouds are placed by the transform tree at their own stamps
@@ -106,9 +109,10 @@ class CloudReplayPipeline(ReplayPipeline):
         pending: list[tuple[np.ndarray, np.ndarray]] = []
         n_pending = 0
         try:
-            for i, rec in enumerate(read_clouds(self.log_path, self.index, self.stats,
-                                                self.cfg.input.reorder_window,
-                                                self.cfg.input.max_points)):
+            clouds = read_clouds(self.log_path, self.index, self.stats,
+                                 self.cfg.input.reorder_window, self.cfg.input.max_points)
+            for i, rec in enumerate(clip_records(repeats_dropped(clouds, self.stats),
+                                                 self.window(), self.stats)):
                 points = thin_points(rec.points, rec.sensor_pose[:3, 3], self.sampling,
                                      self.rng)
                 if len(points) < len(rec.points):
@@ -144,7 +148,8 @@ class CloudReplayPipeline(ReplayPipeline):
             if self.slam is not None:
                 self._slam_finish(rebuild=self.failure is None and not self.stopped_by)
             else:
-                self._map.close()
+                with self.step("training the map on the last clouds"):
+                    self._map.close()
         except Exception as exc:
             self.failure = self.failure or exc
             self.stats.skipped[Skip.STOPPED_EARLY] += 1
@@ -186,9 +191,12 @@ class CloudReplayPipeline(ReplayPipeline):
         self.times, poses = (list(v) for v in self.slam.trajectory())
         self.base_poses = poses
         self.hmap = self.mapper.hmap
-        self._map.close()
+        with self.step("finishing the map thread's queued work"):
+            self._map.close()
         if rebuild and self.cfg.adaptation.final_map == "rebuild" and self.mapper.samples:
-            with self.timer.stage(Stage.MAPPING):
+            with self.step(f"rebuilding the map at the final poses of "
+                           f"{len(self.mapper.samples)} keyframes"), \
+                    self.timer.stage(Stage.MAPPING):
                 self.mapper.rebuild(self.slam.keyframe_poses())
         self.hmap = self.mapper.hmap
         self.n_samples = self.mapper.n_samples
@@ -233,19 +241,31 @@ class CloudReplayPipeline(ReplayPipeline):
     def write_outputs(self) -> None:
         cfg = self.cfg
         self.metrics = self._metrics()
+        self._front_end_warning()
+        if self.index is not None and self.index.warnings:
+            self.metrics.setdefault("warnings", []).extend(self.index.warnings)
         if not self.times:
             return
         times = np.asarray(self.times)
         poses = np.asarray(self.base_poses)
         write_tum3d(self.out / "trajectory.tum", times, poses)
+        self.write_graph(self.slam.graph if self.slam is not None else None)
         if not self.hmap.is_fitted:
             return
         self.check_fit(self.hmap.occupancy, np.vstack(self.fit_X), np.concatenate(self.fit_y))
         self.metrics.update(self._truth_metrics())
         bounds = self.bounds()
-        self.hmap.save(self.out / "map.npz", extra={"config": cfg.to_dict(), "bounds": bounds})
         z = np.concatenate(self.hit_z) if self.hit_z else np.zeros(0)
-        res = save_slices_png(self.hmap.occupancy, bounds, slice_heights(z),
+        heights = slice_heights(z)  # stored, so that ``render`` draws the same slices
+        self.hmap.save(self.out / "map.npz", extra={"config": cfg.to_dict(), "bounds": bounds,
+                                                    "slice_heights": heights})
+        with self.step("drawing map.png and map.mcap"):
+            self._pictures(times, poses, bounds, heights)
+
+    def _pictures(self, times: np.ndarray, poses: np.ndarray, bounds: tuple[float, ...],
+                  heights: list[float]) -> None:
+        cfg = self.cfg
+        res = save_slices_png(self.hmap.occupancy, bounds, heights,
                               cfg.output.render_resolution, self.out / "map.png",
                               f"3D Hilbert map ({cfg.features.kind}, poses: {cfg.poses})",
                               poses[:, :3, 3])
@@ -258,6 +278,21 @@ class CloudReplayPipeline(ReplayPipeline):
             fw.point_cloud(float(times[-1]), pts, prob)
             fw.poses(float(times[-1]), poses)
 
+    def _front_end_warning(self) -> None:
+        """A warning when the front end kept its motion prior on many clouds: the
+        trajectory is then mostly odometry (or constant velocity), not scan matching."""
+        if self.slam is None:
+            return
+        fe, n = self.slam.frontend, max(int(self.stats.scans), 1)
+        if fe.failures > max(2, FAILED_SHARE * n):
+            why = (f", {fe.empty_clouds} of them with fewer than {MIN_CLOUD_POINTS} points "
+                   "in range" if fe.empty_clouds else "")
+            warning = (f"scan matching failed on {fe.failures} of {n} clouds{why}: the "
+                       "trajectory there is the motion prior's (odometry or constant "
+                       "velocity), check [lidar] and [input] max_range / min_range")
+            self.metrics.setdefault("warnings", []).append(warning)
+            log.warning("%s: %s", self.log_path, warning)
+
     def _metrics(self) -> dict[str, Any]:
         st = self.stats
         slam = self.slam
@@ -266,6 +301,7 @@ class CloudReplayPipeline(ReplayPipeline):
                 "loop_closures": len(slam.closures) if slam else 0,
                 "slam_counts": dict(slam.counts) if slam else {},
                 "frontend_failures": slam.frontend.failures if slam else 0,
+                "frontend_empty_clouds": slam.frontend.empty_clouds if slam else 0,
                 "frontend_prior_switches": slam.frontend.prior_switches if slam else 0,
                 "closures": [{"from": c.i, "to": c.j,
                               "inliers": round(c.registration.inliers, 3),
@@ -278,33 +314,61 @@ class CloudReplayPipeline(ReplayPipeline):
                 "log_truncated": st.truncated}
 
     def _truth_metrics(self) -> dict[str, Any]:
-        """AUC against the simulator's world, on test points along the true rays of every
-        fifth cloud: occupied within 0.1 m of a surface, free beyond 0.25 m."""
+        """Scores against the simulator's truth: ATE after the best rigid alignment (as
+        ``evo_ape --align``; ``ground_truth.tum`` is written beside the trajectory), and
+        the AUC against the world on test points along the true rays of every fifth
+        cloud (occupied within 0.1 m of a surface, free beyond 0.25 m), carried into the
+        map frame by the first cloud's true and estimated poses (the map frame is the
+        odometry frame of the first cloud, or that cloud's own without odometry)."""
         idx = self.index
-        data = idx.attachments.get(WORLD3D_ATTACHMENT)
-        if data is None or not len(idx.ground_truth_times):
+        if not len(idx.ground_truth_times):
             return {}
+        times = np.asarray(self.times)
+        truth = [(i, g) for i, t in enumerate(times)
+                 if (g := ground_truth_transform(idx, float(t))) is not None]
+        if not truth:
+            return {}
+        write_tum3d(self.out / "ground_truth.tum", times[[i for i, _ in truth]],
+                    np.array([g for _, g in truth]))
+        est = np.array([self.base_poses[i][:3, 3] for i, _ in truth])
+        ref = np.array([g[:3, 3] for _, g in truth])
+        first, g0 = truth[0]
+        world_from_map = g0 @ invert(self.base_poses[first])
+        out: dict[str, Any] = {
+            "ate_rms_m": aligned_position_rms(est, ref),
+            "ate_unaligned_m": float(np.sqrt(np.mean(np.sum(
+                (apply(world_from_map, est) - ref) ** 2, axis=1))))}
+        if self.slam is not None:
+            out["false_closures"] = false_closures_3d(self.slam, idx)
+        data = idx.attachments.get(WORLD3D_ATTACHMENT)
+        if data is None:
+            return out
         try:
             world = World3D.from_json(data.decode())
         except (KeyError, TypeError, ValueError, UnicodeDecodeError) as exc:
             log.warning("%s: the world attachment is malformed (%s)", self.log_path, exc)
-            return {}
-        out = {"ate_rms_m": trajectory_error(np.asarray(self.times),
-                                             np.asarray(self.base_poses), idx)}
-        if self.slam is not None:
-            out["false_closures"] = false_closures_3d(self.slam, idx)
+            return out
         P, y = world_test_points(world, self.test_clouds, idx, self.sampling)
         if len(y) and y.min() < y.max():
+            if np.abs(world_from_map - np.eye(4)).max() > 1e-9:  # frames that differ
+                P = apply(invert(world_from_map), P)
             out.update(auc=roc_auc(y, self.hmap.occupancy(P)), auc_test_points=len(y))
         return out
 
 
-def trajectory_error(times: np.ndarray, poses: np.ndarray, index: CloudLogIndex) -> float:
-    """RMS distance (m) between base_link's estimated and true positions, in the map
-    frame as they stand (no alignment: both start at the first odometry pose)."""
-    d = [np.linalg.norm(T[:3, 3] - gt[:3, 3]) for t, T in zip(times, poses, strict=True)
-         if (gt := ground_truth_transform(index, float(t))) is not None]
-    return float(np.sqrt(np.mean(np.square(d)))) if d else float("nan")
+def repeats_dropped(clouds, stats):
+    """The clouds, without one that repeats the previous cloud's points exactly (a driver
+    re-sending stale data: registered, it would hold the robot still against its
+    odometry); each counted in ``stats``."""
+    previous = None
+    for rec in clouds:
+        if previous is not None and rec.points.shape == previous.shape and \
+                np.array_equal(rec.points, previous):
+            stats.skipped[Skip.REPEATED_CLOUD] += 1
+            stats.scans -= 1
+            continue
+        previous = rec.points
+        yield rec
 
 
 def false_closures_3d(slam: SlamSystem3D, index: CloudLogIndex, max_error_m: float = 0.3,

@@ -23,6 +23,7 @@ from ..errors import InputError, SlamHilbertError
 from ..evaluation.protocols import fit_warning
 from ..io.files import write_json, write_text_atomic
 from ..io.mcap_records import ReadStats
+from ..io.window import ScanWindow
 from ..progress import CompileWatch
 from ..telemetry import Skip, Stage, StageTimer
 from .run_folder import prepare_run_folder, write_manifest
@@ -33,6 +34,7 @@ Progress = Callable[[int, int], None]
 
 STOP_SIGNALS = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}
 EXIT_STATUS = {"SIGINT": 130, "SIGTERM": 143}  # 128 + signal number, as shells report
+STEP_NOTE_AFTER = 2.0  # s a step runs before it is announced
 
 
 class ReplayFailed(SlamHilbertError):
@@ -164,10 +166,53 @@ class ReplayPipeline:
                               f"scans share one stamp (skipped: {counts})")
         return None
 
+    @contextmanager
+    def step(self, what: str) -> Iterator[None]:
+        """A step after the scans (map thread, rebuild, pictures) that may take long: said
+        once it has run ``STEP_NOTE_AFTER`` seconds, and then again with its time when it
+        ends, so a run is never silent for long and a short step says nothing."""
+        if not self.notify:
+            yield
+            return
+        t = time.perf_counter()
+        said = threading.Event()
+
+        def announce() -> None:
+            said.set()
+            self.notify(f"{what} …")
+
+        timer = threading.Timer(STEP_NOTE_AFTER, announce)
+        timer.daemon = True
+        timer.start()
+        try:
+            yield
+        finally:
+            timer.cancel()
+            if said.is_set():
+                self.notify(f"{what}: {time.perf_counter() - t:.1f} s")
+
+    def write_graph(self, graph: Any) -> None:
+        """``graph.g2o``: the final pose graph (SLAM runs), for GTSAM, g2o and the like."""
+        if graph is None or not graph.isam.calculateEstimate().size():
+            return
+        from ..slam.graph_file import write_g2o
+
+        self.metrics["graph"] = write_g2o(self.out / "graph.g2o", graph.isam)
+
+    def window(self) -> ScanWindow:
+        """The part of the log replayed (``[input] start / duration / max_scans``)."""
+        inp = self.cfg.input
+        return ScanWindow(inp.start, inp.duration, inp.max_scans)
+
+    def expect(self, count: int | None) -> None:
+        """The scans the progress bar counts to: the file's count, cut by the window."""
+        limit = self.cfg.input.max_scans
+        self.expected_scans = min(count, limit) if count and limit else count or limit
+
     def check_fit(self, occupancy, X: np.ndarray, y: np.ndarray) -> None:
         """The map's AUC on its own training samples (``training_auc``) and a warning in
         ``metrics["warnings"]`` and the log when it is near chance."""
-        auc, warning = fit_warning(occupancy, X, y)
+        auc, warning = fit_warning(occupancy, X, y, n_trained=self.metrics.get("samples"))
         self.metrics["training_auc"] = auc
         if warning:
             self.metrics.setdefault("warnings", []).append(warning)

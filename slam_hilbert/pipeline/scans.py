@@ -10,9 +10,11 @@ import numpy as np
 
 from ..errors import SlamHilbertError
 from ..evaluation.protocols import ate_rms, world_auc
+from ..geometry.se2 import compose, interpolate_poses, inverse, transform_points
 from ..io.mcap_index import LogIndex, index_log, read_world
 from ..io.mcap_reader import read_log
 from ..io.mcap_records import message_count
+from ..io.window import clip_records
 from ..maps.mapping import make_map
 from ..sim.world2d import World
 from ..slam.odom_lag import resolve_odom_time_offset
@@ -37,7 +39,7 @@ class ScanReplayPipeline(ReplayPipeline):
                                repair_reversing=inp.odom_repair_reversing,
                                max_odom_speed=inp.max_odom_speed,
                                max_odom_turn_rate=inp.max_odom_turn_rate)
-        self.expected_scans = message_count(self.log_path, self.index.scan_topic)
+        self.expect(message_count(self.log_path, self.index.scan_topic))
 
     def estimate_odometry_offset(self) -> None:
         with self.timer.stage(Stage.ODOMETRY_OFFSET):
@@ -50,10 +52,11 @@ class ScanReplayPipeline(ReplayPipeline):
         outputs are written."""
         inp = self.cfg.input
         self.system = SlamSystem(self.cfg, make_map(self.cfg), self.timer)
-        records = read_log(self.log_path, reorder_window=inp.reorder_window,
-                           max_odom_gap=inp.max_odom_gap, stats=self.stats,
-                           index=self.index, odom_time_offset=self.offset,
-                           max_range=inp.max_range, max_beams=inp.max_beams)
+        records = clip_records(read_log(self.log_path, reorder_window=inp.reorder_window,
+                                        max_odom_gap=inp.max_odom_gap, stats=self.stats,
+                                        index=self.index, odom_time_offset=self.offset,
+                                        max_range=inp.max_range, max_beams=inp.max_beams),
+                               self.window(), self.stats, lambda rec: rec.scan.stamp)
         try:
             for i, rec in enumerate(records):
                 self.system.step(rec)
@@ -86,6 +89,7 @@ class ScanReplayPipeline(ReplayPipeline):
         self.metrics = self._metrics()
         write_trajectories(self.out, times, poses,
                            np.array([kf.stamp for kf in system.keyframes]), key_poses)
+        self.write_graph(system.graph)
         if system.hmap.is_fitted:
             self.check_fit(system.hmap.occupancy, *self._training_sample(key_poses))
             truth = self._truth_metrics(times, poses, keyscans)
@@ -124,6 +128,23 @@ class ScanReplayPipeline(ReplayPipeline):
                               "relative_pose": [round(float(v), 5) for v in c.relative]}
                              for c in system.closures]}
 
+    def _in_map_frame(self, times: np.ndarray, poses: np.ndarray):
+        """The map's occupancy of points of the simulator's world: the map frame is the
+        odometry frame of the first scan, which leaves the world's where the odometry had
+        drifted before it (a replay from ``--start``); the first scan's true and
+        estimated poses relate the two."""
+        idx, occupancy = self.index, self.system.hmap.occupancy
+        inside = (times >= idx.ground_truth_times[0]) & (times <= idx.ground_truth_times[-1])
+        if not inside.any():
+            return occupancy
+        k = int(np.argmax(inside))
+        truth = interpolate_poses(times[k : k + 1], idx.ground_truth_times,
+                                  idx.ground_truth_poses)[0]
+        map_from_world = compose(poses[k], inverse(truth))
+        if np.abs(map_from_world).max() < 1e-9:  # the usual case: the frames agree
+            return occupancy
+        return lambda P: occupancy(transform_points(map_from_world, P))
+
     def _truth_metrics(self, times: np.ndarray, poses: np.ndarray, keyscans) -> dict:
         """AUC against the true world and ATE, for simulated logs that carry them."""
         idx = self.index
@@ -136,7 +157,9 @@ class ScanReplayPipeline(ReplayPipeline):
             log.warning("%s: the world attachment is malformed (%s); no ground-truth scores",
                         self.log_path, exc)
             return {}
-        return {"auc": world_auc(self.system.hmap.occupancy, world, keyscans,
+        return {"auc": world_auc(self._in_map_frame(times, poses), world, keyscans,
                                  idx.ground_truth_times, idx.ground_truth_poses),
                 "ate_rms_m": ate_rms(times, poses, idx.ground_truth_times,
-                                     idx.ground_truth_poses)}
+                                     idx.ground_truth_poses),
+                "ate_unaligned_m": ate_rms(times, poses, idx.ground_truth_times,
+                                           idx.ground_truth_poses, align=False)}

@@ -243,6 +243,9 @@ def lidar_points(world: World3D, sensor_pose: np.ndarray, dirs: np.ndarray,
     return dirs * r[:, None]
 
 
+MAX_SIM_BYTES = 8 * 2**30  # bytes of clouds a simulated 3D log may hold
+
+
 def simulate_3d(out: str | Path, cfg: LidarSimConfig | None = None) -> dict:
     """Drive the robot and write a 3D MCAP log (layout in the module docstring)."""
     from ..io.cloud_log import WORLD3D_ATTACHMENT
@@ -253,6 +256,12 @@ def simulate_3d(out: str | Path, cfg: LidarSimConfig | None = None) -> dict:
         raise InputError(f"unknown 3D world {cfg.world!r}; choose one of {sorted(WORLDS_3D)}")
     if cfg.duration <= 0 or cfg.rings < 1 or cfg.azimuths < 1:
         raise InputError("duration must be > 0, rings and azimuths >= 1")
+    size = cfg.duration * cfg.scan_rate * cfg.rings * cfg.azimuths * 12  # float32 x y z
+    if size > MAX_SIM_BYTES:
+        raise InputError(f"{cfg.duration:g} s of a {cfg.rings} x {cfg.azimuths} lidar at "
+                         f"{cfg.scan_rate:g} Hz is ~{size / 2**30:,.1f} GiB of clouds (at most "
+                         f"{MAX_SIM_BYTES / 2**30:.0f} GiB): simulate "
+                         f"{MAX_SIM_BYTES / size * cfg.duration:,.0f} s or less")
     world = WORLDS_3D[cfg.world]()
     rng = np.random.default_rng(cfg.seed)
     t_odom = np.arange(0, cfg.duration, 1.0 / cfg.odom_rate)

@@ -28,12 +28,16 @@ from ..geometry.se3 import apply, increment, invert
 NORMAL_NEIGHBOURS = 16
 MAX_ROTATION_STEP = 0.2  # rad per Gauss–Newton iteration
 PRUNE_EVERY = 10  # insertions between drops of the points out of range
+KEY_MASK = (1 << 21) - 1  # voxel index bits per axis of a packed key
 RECENT_SHARE = 0.05  # recent points, as a share of the settled ones, before a full rebuild
 
 
 def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
-    """One int64 per point naming its voxel (21 bits per axis, ±1 M voxels)."""
-    c = np.floor(points / voxel).astype(np.int64) + (1 << 20)
+    """One int64 per point naming its voxel: each axis's voxel index modulo 2**21, so any
+    coordinate packs without spilling into the next axis's bits, and two voxels share a
+    key only when 2**21 voxels (629 km at 0.3 m) apart on an axis, never within one cloud
+    or local map."""
+    c = np.floor(points / voxel).astype(np.int64) & KEY_MASK
     return (c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2]
 
 

@@ -23,6 +23,13 @@ from .icp3d import Registration, VoxelHashMap, first_per_voxel, register
 
 MIN_MOTION = 0.1  # m: corrections of smaller moves say little about the prior's error
 MIN_INLIERS = 0.3  # share of the cloud within the threshold for a registration to count
+MIN_CLOUD_POINTS = 50  # points in range below which a cloud is not registered at all
+SEARCH_BELOW = 0.6  # share of inliers under which the headings are searched
+SEARCH_STEP = np.radians(5.0)  # rad between the headings tried
+SEARCH_POINTS = 400  # cloud points that score a heading
+SEARCH_REACH = 1.0  # m: a point within this of the map scores, and coarse ICP's threshold
+SWITCH_TURN = np.radians(10.0)  # rad: odometry and constant velocity this far apart in
+# heading (a jump) are both tried, as a translation beyond the threshold is
 
 
 @dataclass
@@ -40,7 +47,7 @@ class LidarOdometryConfig:
 
 
 class LidarOdometry:
-    """Poses of base_link in the odometry frame, one per ``step``."""
+    """Poses of base_link in the front end's frame (the first cloud's), one per ``step``."""
 
     def __init__(self, cfg: LidarOdometryConfig | None = None) -> None:
         self.cfg = cfg or LidarOdometryConfig()
@@ -52,6 +59,8 @@ class LidarOdometry:
         self.last: Registration | None = None
         self.failures = 0  # registrations that kept the prior
         self.prior_switches = 0  # registrations that started from constant velocity
+        self.empty_clouds = 0  # clouds with too few points in range to register
+        self.searches = 0  # poor fits that searched the headings
         self.last_cloud = np.zeros((0, 3))  # the last cloud in base_link, range-filtered
 
     def threshold(self) -> float:
@@ -64,8 +73,8 @@ class LidarOdometry:
     def predict(self, odom: np.ndarray | None) -> np.ndarray:
         """The motion prior: the last pose moved by the odometry increment (or by the last
         increment again, without odometry)."""
-        if not self.poses:
-            return np.eye(4) if odom is None else odom.copy()
+        if not self.poses:  # the front end's frame is the first cloud's own: coordinates
+            return np.eye(4)  # stay small even where the odometry's are UTM's
         last = self.poses[-1]
         if odom is not None and self._odom_prev is not None:
             return orthonormalised(last @ (invert(self._odom_prev) @ odom))
@@ -82,31 +91,69 @@ class LidarOdometry:
         """Registration from the motion prior; when odometry gives the prior and constant
         velocity disagrees with it by more than the threshold (wheels that slipped, a
         jump in the log), from both, keeping the fit with more inliers (then the lower
-        rms). Returns the registration and the prior it started from."""
+        rms); when the fit is still poor (a turn the prior did not foresee: frames far
+        apart, no odometry), from the best headings of a coarse search too
+        (``_heading_search``). Returns the registration and the prior it started from."""
         c = self.cfg
         sigma = (c.prior_rot_sigma, c.prior_trans_sigma)
         best = register(source, self.map, guess, threshold, sigma), guess
-        if self._odom_prev is None or len(self.poses) < 2:
+        if self._odom_prev is not None and len(self.poses) >= 2:
+            cv = self._constant_velocity()
+            apart = invert(guess) @ cv  # a jump in the odometry's place or its heading
+            if (np.linalg.norm(apart[:3, 3]) > threshold
+                    or np.linalg.norm(rotation_log(apart[:3, :3])) > SWITCH_TURN):
+                other = register(source, self.map, cv, threshold, sigma), cv
+                if _better(other[0], best[0]):
+                    self.prior_switches += 1
+                    best = other
+        if best[0].inliers >= SEARCH_BELOW:
             return best
-        cv = self._constant_velocity()
-        if np.linalg.norm((invert(guess) @ cv)[:3, 3]) <= threshold:
-            return best
-        other = register(source, self.map, cv, threshold, sigma), cv
-        if (other[0].inliers, -other[0].rms) > (best[0].inliers, -best[0].rms):
-            self.prior_switches += 1
-            return other
+        self.searches += 1
+        for start in self._heading_search(source, best[1], max(threshold, SEARCH_REACH)):
+            coarse = register(source, self.map, start, max(threshold, SEARCH_REACH),
+                              (np.inf, np.inf))
+            fine = register(source, self.map, coarse.pose, threshold, (np.inf, np.inf))
+            if _better(fine, best[0]):
+                best = fine, start
         return best
+
+    def _heading_search(self, source: np.ndarray, guess: np.ndarray, reach: float,
+                        keep: int = 3) -> list[np.ndarray]:
+        """The ``keep`` headings about base_link's vertical axis (every ``SEARCH_STEP``
+        all round, the guess's place kept) under which most of a subsample of the cloud
+        lies within ``reach`` of the map: starts for ICP when the prior turned wrong."""
+        pts = source[:: max(1, len(source) // SEARCH_POINTS)]
+        starts, scores = [], []
+        for yaw in np.arange(SEARCH_STEP, 2 * np.pi - 1e-9, SEARCH_STEP):
+            cz, sz = np.cos(yaw), np.sin(yaw)
+            turn = np.eye(4)
+            turn[:2, :2] = [[cz, -sz], [sz, cz]]
+            T = guess @ turn
+            d, _ = self.map.nearest(apply(T, pts), distance_upper_bound=reach)
+            starts.append(T)
+            scores.append(np.isfinite(d).mean())
+        order = np.argsort(scores, kind="stable")[::-1][:keep]
+        return [starts[i] for i in order]
 
     def step(self, points: np.ndarray, mount: np.ndarray, odom: np.ndarray | None = None
              ) -> np.ndarray:
         """Register one cloud (``points`` in the sensor frame, ``mount`` = T_base_sensor,
         ``odom`` = T_odom_base from the log, or None) and add it to the map; returns
-        base_link's pose (4×4) in the front end's frame (the first odometry pose's frame)."""
+        base_link's pose (4×4) in the front end's frame (the first cloud's base_link). A
+        cloud with fewer than ``MIN_CLOUD_POINTS`` points in range keeps the prior and
+        counts as a failure."""
         c = self.cfg
         rng = np.linalg.norm(points, axis=1)
         pts = apply(mount, points[(rng >= c.min_range) & (rng <= c.max_range)])
         self.last_cloud = pts
         guess = self.predict(odom)
+        if len(pts) < MIN_CLOUD_POINTS:  # nothing to register (all out of range): the prior
+            self.failures += 1
+            self.empty_clouds += 1
+            self.last = None
+            self.poses.append(guess)
+            self._odom_prev = odom
+            return guess
         if len(self.map) == 0:
             pose = guess
             self.last = None
@@ -130,3 +177,8 @@ class LidarOdometry:
         self.poses.append(pose)
         self._odom_prev = odom
         return pose
+
+
+def _better(a: Registration, b: Registration) -> bool:
+    """Whether registration ``a`` fits better than ``b``: more inliers, then lower rms."""
+    return (a.inliers, -a.rms) > (b.inliers, -b.rms)

@@ -86,7 +86,6 @@ def export_extent(bounds: tuple[float, ...], resolution: float,
 
 
 CELL_RULES = ("max", "centre")
-OT_CLAMP = 10.0  # log-odds kept in an .ot tree at most (OctoMap's own clamp: -2 / 3.5)
 
 
 def cell_log_odds(hmap, centres: np.ndarray, resolution: float, rule: str = "max",
@@ -147,18 +146,21 @@ class Reach:
 
 def export_octree(hmap, path: str | Path, resolution: float,
               bounds: tuple[float, ...] | None = None, unknown_band: float = 0.05,
-              rule: str = "max", samples: int = 3, chunk: int = 1 << 18) -> dict:
+              rule: str = "max", samples: int = 3, chunk: int = 1 << 18,
+              progress=None) -> dict:
     """Write a 3D Hilbert map as an OctoMap tree at ``resolution`` m: every cell of
     ``bounds`` (xmin xmax ymin ymax zmin zmax; default the map's stored bounds, else
     the extent of its nonzero weights widened by the kernel's width, so a map trained
     only through ``partial_fit`` exports too) whose log-odds by ``rule`` (see
     ``cell_log_odds``) is beyond ±``unknown_band`` becomes a leaf: occupied (> 0) or
     free in a ``.bt`` (OctoMap's binary, maximum-likelihood form), with that log-odds
-    (within ±``OT_CLAMP``) in an ``.ot`` (its full form: planners that read
-    probabilities see the map's). Returns the cells set and, in OctoMap's terms, the
-    leaves of the written tree (``leaves``, ``occupied_leaves``, ``free_leaves``; a
-    ``.bt`` is pruned as it is written) and the size."""
-    from .render2d import weights_extent
+    (within OctoMap's clamping thresholds, −2 and 3.5 by default, which a reader of the
+    file applies: the file does not store them) in an ``.ot`` (its full form: planners
+    that read probabilities see the map's). Returns the cells set and, in OctoMap's
+    terms, the leaf nodes of the written tree as OctoMap reads it back (``leaves``,
+    ``occupied_leaves``, ``free_leaves``; a ``.bt`` is pruned as it is written) and the
+    size. ``progress(i, n)``: cells of the box done."""
+    from .render2d import bounds_problem, weights_extent
     from .render3d import voxel_centres
 
     full = Path(path).suffix.lower() == ".ot"
@@ -169,8 +171,10 @@ def export_octree(hmap, path: str | Path, resolution: float,
     if getattr(hmap.features, "dim_", None) != 3:
         raise InputError("only 3D maps can be written as OctoMap trees")
     if bounds is None:  # the kernel's width (the sparse radius, ℓ for RBF kinds) as margin
-        bounds = (getattr(hmap, "map_metadata_", {}).get("bounds")
-                  or weights_extent(hmap, pad=1.0 / hmap.features._kernel_scale()))
+        stored = getattr(hmap, "map_metadata_", {}).get("bounds")
+        bounds = (tuple(float(v) for v in stored)
+                  if stored is not None and bounds_problem(stored, 3) is None
+                  else weights_extent(hmap, pad=1.0 / hmap.features._kernel_scale()))
     if bounds is None:
         raise InputError("the map has no nonzero weights to take its extent from; pass "
                          "bounds")
@@ -179,9 +183,7 @@ def export_octree(hmap, path: str | Path, resolution: float,
                          f"{len(bounds)}")
     lo, hi = export_extent(bounds, resolution)
     tree = _octomap().OcTree(float(resolution))
-    if full:
-        tree.setClampingThresMin(float(1.0 / (1.0 + np.exp(OT_CLAMP))))
-        tree.setClampingThresMax(float(1.0 / (1.0 + np.exp(-OT_CLAMP))))
+    clamp = (tree.getClampingThresMinLog(), tree.getClampingThresMaxLog())
     C = voxel_centres(tuple(v for pair in zip(lo, hi, strict=True) for v in pair), resolution)
     n_occ = n_free = 0
     reach = Reach.of(hmap, resolution)
@@ -192,7 +194,7 @@ def export_octree(hmap, path: str | Path, resolution: float,
         if full:
             known = np.abs(f) > unknown_band
             update = tree.updateNode
-            for x, v in zip(c[known], np.clip(f[known], -OT_CLAMP, OT_CLAMP), strict=True):
+            for x, v in zip(c[known], np.clip(f[known], *clamp), strict=True):
                 update(x, float(v), lazy_eval=True)
         else:
             if len(occ):
@@ -201,6 +203,8 @@ def export_octree(hmap, path: str | Path, resolution: float,
                 tree.updateNodes(free, False, lazy_eval=True)
         n_occ += len(occ)
         n_free += len(free)
+        if progress:
+            progress(s + len(c), len(C))
     if n_occ + n_free == 0:
         raise InputError(f"no cell of the map is known at {resolution} m (every cell's "
                          f"log-odds is within ±{unknown_band}); nothing written")
@@ -209,11 +213,25 @@ def export_octree(hmap, path: str | Path, resolution: float,
         tree.write(str(path).encode())
     else:
         tree.writeBinary(str(path).encode())  # OctoMap prunes the tree as it writes it
-    occupied_leaves, free_leaves = (len(a) for a in read_octree(path).extractPointCloud())
+    occupied_leaves, free_leaves = count_leaves(read_octree(path))
     return {"occupied_cells": n_occ, "free_cells": n_free, "resolution": float(resolution),
             "rule": rule, "leaves": occupied_leaves + free_leaves,
             "occupied_leaves": occupied_leaves, "free_leaves": free_leaves,
             "bytes": Path(path).stat().st_size}
+
+
+def count_leaves(tree) -> tuple[int, int]:
+    """(occupied, free) leaf nodes of a tree, each pruned leaf once whatever its size, as
+    OctoMap's ``getNumLeafNodes`` counts them (``extractPointCloud`` would expand pruned
+    leaves to the finest cells)."""
+    occupied = free = 0
+    occupied_at = tree.getOccupancyThres()
+    for leaf in tree.begin_leafs():
+        if leaf.getOccupancy() > occupied_at:
+            occupied += 1
+        else:
+            free += 1
+    return occupied, free
 
 
 def tree_occupancy(tree, X: np.ndarray) -> np.ndarray:

@@ -231,16 +231,72 @@ def weights_extent(hmap, pad: float = 0.0) -> tuple[float, ...] | None:
 
 
 def saved_map_bounds(hmap, map_path: str | Path) -> tuple[float, ...]:
-    """A saved map's bounds (stored, else the extent of its nonzero features): 4 numbers
-    in 2D, 6 in 3D."""
+    """A saved map's bounds (xmin, xmax, ymin, ymax[, zmin, zmax]): the stored ones when
+    they are 2 × D finite numbers with min ≤ max, else (with a warning naming what is
+    wrong) the extent of its nonzero features; an error when there is neither."""
+    import logging
+
     from ..errors import SlamHilbertError
 
-    b = hmap.map_metadata_.get("bounds")
+    dim = getattr(hmap.features, "dim_", None)
+    stored = hmap.map_metadata_.get("bounds")
+    b = None
+    if stored is not None:
+        problem = bounds_problem(stored, dim)
+        if problem is None:
+            b = tuple(float(v) for v in stored)
+        else:
+            logging.getLogger(__name__).warning(
+                "%s: the stored bounds %s (%s); using the extent of the map's weights",
+                map_path, _short(stored), problem)
     if b is None:
         b = weights_extent(hmap)
         if b is None:
-            raise SlamHilbertError(f"{map_path}: cannot infer the map's extent")
-    return tuple(float(v) for v in b)
+            raise SlamHilbertError(f"{map_path}: cannot infer the map's extent (no valid "
+                                   "stored bounds and no nonzero weights)")
+    return b
+
+
+def _stored_heights(hmap) -> list[float] | None:
+    """The slice heights a replay drew its ``map.png`` at, when the map file says."""
+    h = hmap.map_metadata_.get("slice_heights")
+    try:
+        v = [float(x) for x in h] if h is not None else None
+    except (TypeError, ValueError):
+        return None
+    return v if v and all(np.isfinite(v)) else None
+
+
+def _trajectory_beside(map_path: str | Path) -> np.ndarray | None:
+    """Positions ``(N, 3)`` of the ``trajectory.tum`` in the map's folder, if readable."""
+    from ..errors import SlamHilbertError
+    from ..io.tum import read_tum_positions
+
+    path = Path(map_path).with_name("trajectory.tum")
+    try:
+        return read_tum_positions(path) if path.is_file() else None
+    except (SlamHilbertError, OSError, ValueError):
+        return None
+
+
+def bounds_problem(b, dim: int | None) -> str | None:
+    """Why ``b`` is not a map's bounds, or None."""
+    try:
+        v = np.asarray(b, dtype=np.float64).ravel()
+    except (TypeError, ValueError):
+        return "are not numbers"
+    if np.ndim(b) != 1 or len(v) not in (4, 6) or (dim and len(v) != 2 * dim):
+        return f"are not {2 * (dim or 2)} numbers"
+    if not np.isfinite(v).all():
+        return "are not all finite"
+    if (v[1::2] < v[0::2]).any():
+        return "have a minimum above its maximum"
+    return None
+
+
+def _short(b) -> str:
+    text = repr(b)
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def blurred_raster(hmap, bounds: tuple[float, float, float, float], resolution: float,
@@ -270,13 +326,17 @@ def blurred_raster(hmap, bounds: tuple[float, float, float, float], resolution: 
 
 
 def render_map_file(map_path: str | Path, out: str | Path, resolution: float,
-                    position_sigma: float = 0.0) -> Raster | None:
+                    position_sigma: float = 0.0, heights: list[float] | None = None,
+                    notify=None, progress=None) -> Raster | None:
     """Render a saved map (``map.npz``) over its stored bounds (or, for maps saved without
     them, the extent of its nonzero features) into a picture at ``resolution`` m per
     pixel. With ``position_sigma`` > 0 (m) every pixel is the predictive occupancy of a
     position known to N(x, σ² I): the map as a robot with that much position uncertainty
-    should read it. A 3D map is drawn as slices and a 3D overview (``render3d``); the
-    raster is returned for 2D maps."""
+    should read it. A 3D map is drawn as slices at ``heights`` (default: those of the
+    replay's own picture) and a 3D overview (``render3d``), with the run's trajectory
+    when ``trajectory.tum`` lies beside the map; the raster is returned for 2D maps.
+    ``notify(text)`` hears of a coarser resolution than asked; ``progress(i, n)`` of the
+    3D panels drawn."""
     from ..maps.hilbert_map import load_map
 
     check_picture_suffix(out)
@@ -286,16 +346,23 @@ def render_map_file(map_path: str | Path, out: str | Path, resolution: float,
     cov = np.eye(dim) * position_sigma**2 if position_sigma > 0 else None
     suffix = f", position σ {position_sigma} m" if cov is not None else ""
     if dim == 3:
-        from .render3d import save_slices_png, slice_heights
+        from .render3d import save_slices_png, slice_heights, slice_resolution
 
         if cov is not None:
             raise InputError("--position-sigma draws 2D maps; a 3D map is drawn without it")
-
-        pos = hmap.features.center_positions(np.flatnonzero(hmap.coef_ > 0)) if hasattr(
-            hmap.features, "center_positions") else np.zeros((0, 3))
-        save_slices_png(lambda X: hmap.occupancy(X, covariances=cov), b,
-                        slice_heights(pos[:, 2]), resolution, out,
-                        f"3D Hilbert map at {resolution} m{suffix}")
+        if not heights:
+            heights = _stored_heights(hmap)
+        if not heights:
+            pos = hmap.features.center_positions(np.flatnonzero(hmap.coef_ > 0)) if hasattr(
+                hmap.features, "center_positions") else np.zeros((0, 3))
+            heights = slice_heights(pos[:, 2])
+        res = slice_resolution(b, resolution)
+        if res > resolution and notify:
+            notify(f"slices drawn at {res:.3g} m, not {resolution:g} m: at most 1,000,000 "
+                   "pixels a slice")
+        save_slices_png(lambda X: hmap.occupancy(X, covariances=cov), b, heights,
+                        resolution, out, "3D Hilbert map at {res} m" + suffix,
+                        _trajectory_beside(map_path), progress=progress)
         return None
     check_image_size(b, resolution)
     if position_sigma >= resolution:

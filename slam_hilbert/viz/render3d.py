@@ -68,13 +68,22 @@ def slice_heights(hits_z: np.ndarray, n: int = 4, inset: float = 0.25) -> list[f
     return [float(np.round(h, 2)) for h in np.linspace(lo, hi, n)]
 
 
+def slice_resolution(bounds: Bounds3D, resolution: float, max_pixels: int = 1_000_000
+                     ) -> float:
+    """The resolution a slice is drawn at: ``resolution``, or coarser when a slice over
+    ``bounds`` would pass ``max_pixels``."""
+    xmin, xmax, ymin, ymax = bounds[:4]
+    return max(resolution, float(np.sqrt((xmax - xmin) * (ymax - ymin) / max_pixels)))
+
+
 def save_slices_png(occupancy: Callable[[np.ndarray], np.ndarray], bounds: Bounds3D,
                     heights: list[float], resolution: float, path: str | Path,
                     title: str = "", trajectory: np.ndarray | None = None,
-                    max_pixels: int = 1_000_000) -> float:
+                    max_pixels: int = 1_000_000, progress=None) -> float:
     """Slices z = h of the map (one panel per height) beside a 3D overview of the occupied
     cells coloured by height; returns the slice resolution used (coarser than asked when a
-    slice would pass ``max_pixels``)."""
+    slice would pass ``max_pixels``, see ``slice_resolution``). ``{res}`` in ``title``
+    becomes that resolution. ``progress(i, n)`` after each panel."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -85,7 +94,7 @@ def save_slices_png(occupancy: Callable[[np.ndarray], np.ndarray], bounds: Bound
     if not heights:
         raise InputError("no slice heights")
     xmin, xmax, ymin, ymax, zmin, zmax = bounds
-    res = max(resolution, float(np.sqrt((xmax - xmin) * (ymax - ymin) / max_pixels)))
+    res = slice_resolution(bounds, resolution, max_pixels)
     nx, ny = max(1, int(np.ceil((xmax - xmin) / res))), max(1, int(np.ceil((ymax - ymin) / res)))
     xs, ys = xmin + (np.arange(nx) + 0.5) * res, ymin + (np.arange(ny) + 0.5) * res
     gx, gy = np.meshgrid(xs, ys)
@@ -109,6 +118,8 @@ def save_slices_png(occupancy: Callable[[np.ndarray], np.ndarray], bounds: Bound
             if trajectory is not None and len(trajectory):
                 ax.plot(trajectory[:, 0], trajectory[:, 1], "-", color="gold", lw=0.8)
             ax.set_title(f"z = {h:.2f} m", fontsize=9)
+            if progress:
+                progress(k + 1, n + 2)
             if k // cols == rows - 1:
                 ax.set_xlabel("x [m]")
             if k % cols == 0:
@@ -117,6 +128,8 @@ def save_slices_png(occupancy: Callable[[np.ndarray], np.ndarray], bounds: Bound
         ax3 = fig.add_subplot(grid[:, cols], projection="3d")
         vres = voxel_resolution(bounds, 2 * res, 400_000)
         pts, _p = occupied_voxels(occupancy, bounds, vres)
+        if progress:
+            progress(n + 1, n + 2)
         top = max(heights)
         pts = pts[pts[:, 2] <= top]  # a ceiling would hide the rest
         if len(pts) > 60_000:
@@ -132,10 +145,12 @@ def save_slices_png(occupancy: Callable[[np.ndarray], np.ndarray], bounds: Bound
                       fontsize=9)
         fig.colorbar(sc, ax=ax3, label="height z [m]", shrink=0.6, pad=0.1)
         if title:
-            fig.suptitle(title, fontsize=10)
+            fig.suptitle(title.replace("{res}", f"{res:.3g}"), fontsize=10)
         fmt = Path(path).suffix.lstrip(".").lower() or "png"
         with atomic_open(path, "wb") as fh:
             fig.savefig(fh, dpi=100, format=fmt)
+        if progress:
+            progress(n + 2, n + 2)
     finally:
         plt.close(fig)
     return res

@@ -106,8 +106,10 @@ def test_offset_matches_the_relations_on_real_logs(shared_data, tmp_path, name):
 def test_replay_applies_and_reports_the_estimated_offset(sim_log, tmp_path, capsys):
     """End to end through the command line: a log whose odometry runs 0.12 s late maps
     as the original does (ATE and AUC against the simulator's truth) with the default
-    "auto"; forced to zero, the map lands off the true world (the first keyframe is
-    anchored at the odometry pose of 0.12 s earlier)."""
+    "auto"; forced to zero, the trajectory lands off the true one (the first keyframe is
+    anchored at the odometry pose of 0.12 s earlier). The world AUC is scored in the
+    frame the first scan's true pose gives the map, so that rigid offset alone does
+    not show there; the unaligned trajectory error does."""
     from slam_hilbert.cli.main import main
 
     log = tmp_path / "late.mcap"
@@ -124,4 +126,4 @@ def test_replay_applies_and_reports_the_estimated_offset(sim_log, tmp_path, caps
     assert auto["odom_time_offset_s"] == pytest.approx(0.12)
     assert auto["ate_rms_m"] == pytest.approx(orig["ate_rms_m"], abs=1e-3)
     assert auto["auc"] == pytest.approx(orig["auc"], abs=1e-3) and auto["auc"] > 0.99
-    assert zero["auc"] < auto["auc"] - 0.05
+    assert zero["ate_unaligned_m"] > auto["ate_unaligned_m"] + 0.03

@@ -110,14 +110,51 @@ def test_front_end_survives_an_odometry_jump_by_constant_velocity():
     mount = make_transform(np.array([0.2, 0.0, 0.6]), euler_to_quaternion(0.0, 0.14, 0.0))
     errors = []
     jump = make_transform(np.array([-0.2, -0.1, 2.3]), euler_to_quaternion(-0.08, -0.06, 0.0))
+    start = _pose(8.0, 9.5, 0.0, z=0.0)
     for k in range(30):
         truth = _pose(8.0 + 0.15 * k, 9.5, 0.0, z=0.0)
         odom = truth @ jump if k == 20 else truth
         pose = fe.step(_cloud(world, truth @ mount, seed=k), mount, odom)
-        errors.append(transform_error(truth, pose))  # the first odometry pose is the frame
+        # the front end's frame is the first cloud's base_link
+        errors.append(transform_error(invert(start) @ truth, pose))
     e = np.array(errors)
     assert e[:, 0].max() < 0.03 and np.degrees(e[:, 1]).max() < 0.5, e.round(3)
     assert fe.prior_switches >= 1
+
+
+def test_front_end_survives_a_jump_of_the_odometry_s_heading():
+    """The odometry's frame turns 90° about the robot between two clouds (a heading
+    reset, a bad IMU message) and stays turned: the one increment across the jump says
+    the robot spun, constant velocity is tried beside it and wins, and every later
+    increment is right again, so the track never turns with it."""
+    world = aisles_world()
+    fe = LidarOdometry(LidarOdometryConfig())
+    mount = make_transform(np.array([0.2, 0.0, 0.6]), euler_to_quaternion(0.0, 0.14, 0.0))
+    start = _pose(8.0, 9.5, 0.0, z=0.0)
+    turned = None
+    errors = []
+    for k in range(30):
+        truth = _pose(8.0 + 0.15 * k, 9.5, 0.0, z=0.0)
+        if k == 20:  # about the robot's place at the jump
+            turned = truth @ _pose(0.0, 0.0, np.pi / 2, z=0.0) @ invert(truth)
+        odom = turned @ truth if turned is not None else truth
+        pose = fe.step(_cloud(world, truth @ mount, seed=k), mount, odom)
+        errors.append(transform_error(invert(start) @ truth, pose))
+    e = np.array(errors)
+    assert e[:, 0].max() < 0.03 and np.degrees(e[:, 1]).max() < 0.5, e.round(3)
+    assert fe.prior_switches >= 1 and fe.failures == 0
+
+
+def test_a_cloud_with_nothing_in_range_is_a_counted_failure_that_keeps_the_prior():
+    world = aisles_world()
+    fe = LidarOdometry(LidarOdometryConfig())
+    mount = np.eye(4)
+    for k in range(6):
+        truth = _pose(8.0 + 0.15 * k, 9.5, 0.0)
+        cloud = _cloud(world, truth, seed=k) if k != 3 else np.zeros((10, 3))
+        pose = fe.step(cloud, mount, truth)
+    assert fe.failures == 1 and fe.empty_clouds == 1
+    assert transform_error(invert(_pose(8.0, 9.5, 0.0)) @ truth, pose)[0] < 0.03
 
 
 def test_loop_verification_finds_a_place_from_a_wrong_guess_and_rejects_another_place():
