@@ -1,5 +1,6 @@
 """3D SLAM on simulated lidar logs with drift and loops, beside the same log with its true
-poses and beside KISS-ICP (the anchor: ``pip install kiss-icp``; skipped when absent).
+poses and beside KISS-ICP and GenZ-ICP (the anchors: ``pip install kiss-icp genz-icp``;
+skipped when absent).
 
 Logs (written once into ``--cache``), all with the simulator's drifting odometry:
 * ``aisles``: the 16 × 360 lidar at 10 Hz, one 200 m lap of a 48 × 30 m hall with four
@@ -8,10 +9,11 @@ Logs (written once into ``--cache``), all with the simulator's drifting odometry
 * ``walk``: the warehouse with a random walk of 10 cm and 2° per cloud on the odometry.
 
 Each replay runs in its own process (``python -m slam_hilbert replay``), so wall time and
-peak RSS are the run's own. KISS-ICP gets the clouds in base_link's frame and the log's
-odometry increment as its motion guess; its ATE is given as it stands (both start at the
-first odometry pose) and after the best rigid alignment to the truth; the project's
-``ate_rms_m`` is the aligned figure (``ate_unaligned_m`` beside it).
+peak RSS are the run's own. The anchors get the clouds in base_link's frame, each with its
+own constant-velocity model, and KISS-ICP once more with the log's odometry increment as
+its guess; their ATE is given as it stands (both start at the first odometry pose) and
+after the best rigid alignment to the truth; the project's ``ate_rms_m`` is the aligned
+figure (``ate_unaligned_m`` beside it).
 
     python experiments/bench_slam3d.py [--quick] [--cache DIR] [--logs aisles walk]
 """
@@ -64,34 +66,44 @@ def replay(log: Path, out: Path, *extra: str) -> dict:
     return m
 
 
-def kiss_icp(log: Path) -> dict | None:
-    """KISS-ICP on the log's clouds with the odometry increment as its guess."""
+def anchor(name: str, log: Path, odometry_guess: bool) -> dict | None:
+    """KISS-ICP or GenZ-ICP on the log's clouds in base_link's frame, with its own
+    motion model or (KISS-ICP) the odometry increment as its guess; ATE as it stands
+    (both start at the first odometry pose) and after the best rigid alignment."""
     try:
-        from kiss_icp.config import load_config
-        from kiss_icp.kiss_icp import KissICP
+        if name == "kiss_icp":
+            from kiss_icp.config import load_config
+            from kiss_icp.kiss_icp import KissICP as Odometry
+        else:
+            from genz_icp.config import load_config
+            from genz_icp.genz_icp import GenZICP as Odometry
     except ImportError:
         return None
     cfg = load_config(None)
     cfg.data.max_range, cfg.data.min_range, cfg.data.deskew = 40.0, 0.5, False
-    cfg.mapping.voxel_size = 0.3  # the project's voxel, close to KISS-ICP's max_range / 100
-    kiss = KissICP(cfg)
+    cfg.mapping.voxel_size = 0.3  # the project's voxel, close to max_range / 100
+    odo = Odometry(cfg)
     idx = index_cloud_log(log)
     est, gt, prev = [], [], None
     t = time.perf_counter()
     for rec in read_clouds(log, idx):
-        if prev is not None:
-            kiss.last_delta = invert(prev) @ rec.odom_pose
+        if odometry_guess and prev is not None:
+            odo.last_delta = invert(prev) @ rec.odom_pose
         prev = rec.odom_pose
-        kiss.register_frame(apply(rec.mount, rec.points), np.zeros(len(rec.points)))
+        odo.register_frame(apply(rec.mount, rec.points), np.zeros(len(rec.points)))
         if not est:
-            start = rec.odom_pose @ invert(kiss.last_pose)
-        est.append((start @ kiss.last_pose)[:3, 3])
+            start = rec.odom_pose @ invert(odo.last_pose)
+        est.append((start @ odo.last_pose)[:3, 3])
         gt.append(ground_truth_transform(idx, rec.stamp)[:3, 3])
     wall = time.perf_counter() - t
     est, gt = np.array(est), np.array(gt)
     return {"ate_rms_m": float(np.sqrt(np.mean(np.sum((est - gt) ** 2, axis=1)))),
             "ate_aligned_m": aligned_position_rms(est, gt),
             "clouds_per_s": round(len(est) / wall, 1)}
+
+
+ANCHORS = {"kiss_icp_odometry": ("kiss_icp", True), "kiss_icp": ("kiss_icp", False),
+           "genz_icp": ("genz_icp", False)}
 
 
 def main() -> None:
@@ -121,15 +133,16 @@ def main() -> None:
                "auc": slam["auc"], "auc_given_poses": given["auc"],
                "clouds_per_s": slam["clouds_per_s"], "peak_rss_mib": slam["peak_rss_mib"],
                "frontend_failures": slam["frontend_failures"],
-               "stage_s": slam["stage_s"], "kiss_icp": kiss_icp(log)}
+               "stage_s": slam["stage_s"],
+               **{key: anchor(name, log, guess) for key, (name, guess) in ANCHORS.items()}}
         rows[name] = row
-        k = row["kiss_icp"] or {}
+        anchors = "  ".join(f"{key} {(row[key] or {}).get('ate_aligned_m', float('nan')):.3f}"
+                            for key in ANCHORS)
         print(f"{name:10s} clouds {row['clouds']:5d}  loops {row['loop_closures']:3d} "
               f"(false {row['false_closures']})  ATE {row['ate_rms_m']:.3f} m  "
               f"AUC {row['auc']:.4f} (given poses {row['auc_given_poses']:.4f})  "
               f"{row['clouds_per_s']:.1f} clouds/s  peak {row['peak_rss_mib']:.0f} MiB  | "
-              f"KISS-ICP ATE {k.get('ate_rms_m', float('nan')):.3f} m "
-              f"(aligned {k.get('ate_aligned_m', float('nan')):.3f})", flush=True)
+              f"aligned ATE: {anchors}", flush=True)
         args.out.write_text(json.dumps(rows, indent=2) + "\n")  # after each log: kept
 
 

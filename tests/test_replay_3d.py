@@ -126,3 +126,20 @@ def test_a_front_end_left_with_no_points_says_so(tmp_path):
     m = _replay(tmp_path / "a.mcap", tmp_path / "run", "--config", str(tmp_path / "far.toml"))
     assert m["frontend_failures"] == m["frontend_empty_clouds"] == m["scans"]
     assert any("scan matching failed on" in w for w in m.get("warnings", []))
+
+
+def test_deskewed_sweeps_map_and_track_as_instantaneous_clouds_do(tmp_path):
+    """A spinning lidar's clouds taken while the robot drives 1.5 m/s and turns (each
+    column at its own time, Ouster's ``t`` field): deskewed by the motion over the sweep
+    they track and map close to clouds taken all at once; read as they come, the
+    distortion (up to 15 cm, 6° of turn a sweep) costs both."""
+    sweep = LidarSimConfig(duration=8.0, speed=1.5, rings=16, azimuths=256, sweep=True,
+                           fov_up=np.radians(22.5), fov_down=np.radians(-22.5))
+    simulate_3d(tmp_path / "sweep.mcap", sweep)
+    (tmp_path / "raw.toml").write_text("[lidar]\ndeskew = false\n")
+    on = _replay(tmp_path / "sweep.mcap", tmp_path / "on")
+    off = _replay(tmp_path / "sweep.mcap", tmp_path / "off", "--config",
+                  str(tmp_path / "raw.toml"))
+    assert on["deskewed_clouds"] == on["scans"] and off["deskewed_clouds"] == 0
+    assert on["ate_rms_m"] <= 0.02 and on["ate_rms_m"] < off["ate_rms_m"] / 2
+    assert on["auc"] >= 0.98 and on["auc"] > off["auc"] + 0.02

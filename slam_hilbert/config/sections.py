@@ -248,6 +248,9 @@ class Lidar3DConfig:
     initial_threshold: float = setting(0.5, positive, "m: correspondence distance before the "
                                        "adaptive one has data")
     max_threshold: float = setting(2.0, positive, "m: the adaptive distance's upper bound")
+    odom_prior_rot: float = setting(0.3, positive, "rad: how firmly a registration is held "
+                                    "to the odometry's turn where the geometry says little")
+    odom_prior_trans: float = setting(1.0, positive, "m: ... and to its translation")
     keyframe_distance: float = setting(1.0, positive, "m travelled between keyframes")
     odometry_factors: bool = setting(False, None, "the log's odometry as graph factors on "
                                      "the axes where it beats the front end")
@@ -256,6 +259,8 @@ class Lidar3DConfig:
     loop_radius: float = setting(2.0, positive, "m: gate radius beyond 3 sigma")
     loop_min_inliers: float = setting(0.7, ratio, "share of a cloud on the submap to close")
     loop_max_rms: float = setting(0.06, positive, "m: fit a closure must reach")
+    deskew: bool = setting(True, None, "undo the motion during a sweep of clouds whose "
+                           "points carry a time (t, time, timestamp, offset_time)")
 
 
 @dataclass

@@ -258,7 +258,7 @@ def read_clouds(path: str | Path, index: CloudLogIndex, stats: ReadStats | None 
         stats.scans += 1
         yield CloudRecord(msg.stamp, msg.points, frame, sensor,
                           base if base is not None else sensor,
-                          mount if mount is not None else np.eye(4), odom)
+                          mount if mount is not None else np.eye(4), odom, msg.times)
 
     def decoded() -> Iterator:
         for _topic, data in iter_messages(path, {index.cloud_topic}, stats):

@@ -69,34 +69,36 @@ def _stamps_from_names(files: list[Path]) -> np.ndarray | None:
     return v * scale
 
 
-def read_times(folder: Path, n: int) -> np.ndarray | None:
-    """``times.txt``'s stamps (s) for ``n`` frames, or None without the file."""
-    path = folder / "times.txt"
+def _numbers(path: Path, what: str, ndmin: int) -> np.ndarray | None:
+    """The numbers of a text file beside the frames, or None when there is none."""
     if not path.exists():
         return None
     try:
-        t = np.loadtxt(path, ndmin=1, dtype=np.float64)
+        return np.loadtxt(path, ndmin=ndmin, dtype=np.float64)
     except ValueError as exc:
-        raise LogFormatError(f"{path}: not one number a line ({exc})") from exc
-    if len(t) != n:
-        raise LogFormatError(f"{path}: {len(t)} stamps for {n} frames")
-    if not (np.isfinite(t).all() and (np.diff(t) > 0).all()):
-        raise LogFormatError(f"{path}: stamps that are not finite and increasing")
+        raise LogFormatError(f"{path}: not {what} ({exc})") from exc
+
+
+def read_times(folder: Path, n: int) -> np.ndarray | None:
+    """``times.txt``'s stamps (s) for ``n`` frames, or None without the file."""
+    t = _numbers(folder / "times.txt", "one number a line", 1)
+    if t is not None and len(t) != n:
+        raise LogFormatError(f"{folder / 'times.txt'}: {len(t)} stamps for {n} frames")
+    if t is not None and not (np.isfinite(t).all() and (np.diff(t) > 0).all()):
+        raise LogFormatError(f"{folder / 'times.txt'}: stamps that are not finite and "
+                             "increasing")
     return t
 
 
 def read_poses(folder: Path, n: int) -> np.ndarray | None:
     """``poses.txt``'s 4×4 poses ``(n, 4, 4)``, or None without the file."""
-    path = folder / "poses.txt"
-    if not path.exists():
+    rows = _numbers(folder / "poses.txt", "12 numbers a line", 2)
+    if rows is None:
         return None
-    try:
-        rows = np.loadtxt(path, ndmin=2, dtype=np.float64)
-    except ValueError as exc:
-        raise LogFormatError(f"{path}: not 12 numbers a line ({exc})") from exc
     if rows.shape != (n, 12) or not np.isfinite(rows).all():
-        raise LogFormatError(f"{path}: {rows.shape[0]} lines of {rows.shape[1]} numbers; "
-                             f"expected {n} lines of 12 finite numbers (a 3 x 4 pose each)")
+        raise LogFormatError(f"{folder / 'poses.txt'}: {rows.shape[0]} lines of "
+                             f"{rows.shape[1]} numbers; expected {n} lines of 12 finite "
+                             "numbers (a 3 x 4 pose each)")
     T = np.tile(np.eye(4), (n, 1, 1))
     T[:, :3, :] = rows.reshape(n, 3, 4)
     return T

@@ -16,10 +16,9 @@ import numpy as np
 from .._jit import jit
 from ..errors import LogFormatError
 from .cloud_files import read_ply
+from .pointcloud2 import POINT_TIME_FIELDS
 
 FRAME_SUFFIXES = (".bin", ".pcd", ".ply")
-# per-point time fields: name -> seconds per unit (None: already seconds)
-TIME_FIELDS = {"t": 1e-9, "time": None, "timestamp": None, "offset_time": 1e-9}
 _PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4",
               ("U", 8): "u8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4", ("I", 8): "i8"}
 
@@ -103,11 +102,10 @@ def read_pcd(path: str | Path) -> Frame:
     kind = header["DATA"][0].lower() if header["DATA"] else ""
     columns = _pcd_columns(p, raw[pos:], kind, fields, dtypes, counts, n)
     xyz = np.column_stack([columns[f].astype(np.float64) for f in ("x", "y", "z")])
-    name = next((f for f in TIME_FIELDS if f in columns), None)
+    name = next((f for f in POINT_TIME_FIELDS if f in columns), None)
     if name is None:
         return _finite(xyz, None)
-    scale = TIME_FIELDS[name]
-    times = columns[name].astype(np.float64) * (scale or 1.0)
+    times = columns[name].astype(np.float64) * POINT_TIME_FIELDS[name]
     return _finite(xyz, times, absolute=name == "timestamp")
 
 

@@ -32,6 +32,12 @@ class CloudMsg:
     non_finite: int
     height: int
     width: int
+    times: np.ndarray | None = None  # s of each point after the cloud's first, if given
+
+
+# per-point time fields of common drivers, in the order tried, and seconds per unit:
+# Ouster ``t`` (ns), Velodyne ``time`` (s), Hesai ``timestamp`` (s), Livox ``offset_time`` (ns)
+POINT_TIME_FIELDS = {"t": 1e-9, "time": 1.0, "timestamp": 1.0, "offset_time": 1e-9}
 
 
 def encode_point_cloud2(stamp: float, frame_id: str, points: np.ndarray,
@@ -119,8 +125,17 @@ def decode_point_cloud2(data: bytes, what: str = "PointCloud2") -> CloudMsg:
     if n_points and (point_step == 0 or row_step < width * point_step or needed > n_bytes):
         raise LogFormatError(f"{what}: {height}x{width} points of {point_step} bytes do not "
                              f"fit {n_bytes} data bytes (row_step {row_step})")
-    dt = np.dtype({"names": list("xyz"), "formats": formats,
-                   "offsets": [fields[a][0] for a in "xyz"], "itemsize": point_step})
+    names, offsets = list("xyz"), [fields[a][0] for a in "xyz"]
+    time_field = next((f for f in POINT_TIME_FIELDS if f in fields
+                       and fields[f][1] in DATATYPES
+                       and fields[f][0] + np.dtype(DATATYPES[fields[f][1]]).itemsize
+                       <= point_step), None)
+    if time_field is not None:
+        names.append("time_")
+        formats.append(order + DATATYPES[fields[time_field][1]])
+        offsets.append(fields[time_field][0])
+    dt = np.dtype({"names": names, "formats": formats, "offsets": offsets,
+                   "itemsize": point_step})
     if not n_points:
         return CloudMsg(stamp, frame, np.zeros((0, 3)), 0, int(height), int(width))
     if row_step == width * point_step:
@@ -130,5 +145,12 @@ def decode_point_cloud2(data: bytes, what: str = "PointCloud2") -> CloudMsg:
                                             offset=i * row_step) for i in range(height)])
     pts = np.column_stack([rec[a].astype(np.float64) for a in "xyz"])
     ok = np.isfinite(pts).all(axis=1)
-    return CloudMsg(stamp, frame, pts[ok], int((~ok).sum()), int(height), int(width))
+    times = None
+    if time_field is not None:
+        raw = rec["time_"].astype(np.float64) * POINT_TIME_FIELDS[time_field]
+        ok &= np.isfinite(raw)
+        if ok.any():
+            times = raw[ok] - raw[ok].min()
+    return CloudMsg(stamp, frame, pts[ok], int((~ok).sum()), int(height), int(width),
+                    times)
 

@@ -13,13 +13,14 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
-from ..errors import InputError, SlamHilbertError
+from ..errors import InputError, LogFormatError, SlamHilbertError
 from ..evaluation.metrics import aligned_position_rms, roc_auc
-from ..geometry.se3 import apply, invert, transform_error
+from ..geometry.se3 import apply, invert, rotation_log, transform_error
 from ..io.cloud_log import (
     BASE_FRAME,
     WORLD3D_ATTACHMENT,
@@ -33,7 +34,7 @@ from ..io.tum import write_tum3d
 from ..io.window import clip_records
 from ..maps.map_thread import MapThread
 from ..maps.mapping import make_map
-from ..sensors.cloud import CloudRecord, CloudSamplingConfig, ray_samples
+from ..sensors.cloud import CloudRecord, CloudSamplingConfig, deskewed, ray_samples
 from ..sim.world3d import World3D
 from ..slam.lidar_odometry import MIN_CLOUD_POINTS
 from ..slam.system3d import SlamSystem3D
@@ -99,6 +100,7 @@ class CloudReplayPipeline(ReplayPipeline):
         self.fit_X: list[np.ndarray] = []
         self.fit_y: list[np.ndarray] = []
         self.point_counts: Counter = Counter()
+        self.deskewed_clouds = 0
         self.n_samples = 0
         self.slam = (SlamSystem3D.from_config(self.cfg.lidar) if self.cfg.poses == "slam"
                      else None)
@@ -113,6 +115,7 @@ class CloudReplayPipeline(ReplayPipeline):
                                  self.cfg.input.reorder_window, self.cfg.input.max_points)
             for i, rec in enumerate(clip_records(repeats_dropped(clouds, self.stats),
                                                  self.window(), self.stats)):
+                rec = self._deskew(rec)
                 points = thin_points(rec.points, rec.sensor_pose[:3, 3], self.sampling,
                                      self.rng)
                 if len(points) < len(rec.points):
@@ -157,6 +160,42 @@ class CloudReplayPipeline(ReplayPipeline):
             self.stats.skipped[Skip.CLOSE_POINTS] += self.point_counts["too_close"]
         if self.failure is None and not self.stopped_by and self.n_samples == 0:
             self.failure = self._nothing_to_map()
+
+    def _deskew(self, rec: CloudRecord) -> CloudRecord:
+        """``rec`` with its sweep undone (``[lidar] deskew``, clouds with point times):
+        the sensor taken to move at a constant velocity through the sweep, read from the
+        transform tree over the sweep itself (the odometry, or the given poses), else
+        (no odometry) SLAM's motion between the last two clouds."""
+        if not self.cfg.lidar.deskew or rec.point_times is None or not len(rec.points):
+            return rec
+        motion = self._tree_motion(rec)
+        if motion is None and self.slam is not None:
+            motion = self.slam.motion()
+        if motion is None:
+            return rec
+        step, dt = motion
+        sensor = invert(rec.mount) @ step @ rec.mount  # the sensor's own motion
+        self.deskewed_clouds += 1
+        return replace(rec, points=deskewed(rec.points, rec.point_times,
+                                            rotation_log(sensor[:3, :3]) / dt,
+                                            sensor[:3, 3] / dt))
+
+    def _tree_motion(self, rec: CloudRecord) -> tuple[np.ndarray, float] | None:
+        """base_link's motion over ``rec``'s sweep from the transform tree: in the
+        odometry's frame for SLAM, the fixed frame for given poses; None where the tree
+        does not cover the sweep."""
+        tree = self.index.tree
+        sweep = float(rec.point_times.max())
+        try:
+            frame = (tree.parent(BASE_FRAME) if self.slam is not None
+                     else tree.root(BASE_FRAME))
+        except LogFormatError:  # a cycle: the tree cannot say
+            return None
+        if sweep <= 0 or frame is None or frame == BASE_FRAME:
+            return None
+        a = tree.lookup(frame, BASE_FRAME, rec.stamp)
+        b = tree.lookup(frame, BASE_FRAME, rec.stamp + sweep)
+        return (invert(a) @ b, sweep) if a is not None and b is not None else None
 
     def _keep_fit_sample(self, X: np.ndarray, y: np.ndarray, i: int) -> None:
         """Heights of returns for the picture's slices; a thin sample for check_fit."""
@@ -302,6 +341,8 @@ class CloudReplayPipeline(ReplayPipeline):
                 "slam_counts": dict(slam.counts) if slam else {},
                 "frontend_failures": slam.frontend.failures if slam else 0,
                 "frontend_empty_clouds": slam.frontend.empty_clouds if slam else 0,
+                "frontend_heading_searches": slam.frontend.searches if slam else 0,
+                "deskewed_clouds": self.deskewed_clouds,
                 "frontend_prior_switches": slam.frontend.prior_switches if slam else 0,
                 "closures": [{"from": c.i, "to": c.j,
                               "inliers": round(c.registration.inliers, 3),

@@ -24,7 +24,8 @@ class CloudRecord:
     """One cloud: finite points ``(N, 3)`` in the sensor frame, the sensor's pose
     ``T_fixed_sensor`` (4×4) and base_link's ``T_fixed_base`` in the log's fixed frame;
     for SLAM the sensor's mounting ``T_base_sensor`` and the odometry ``T_odom_base``
-    (base_link in its parent frame; None when the log has no base_link)."""
+    (base_link in its parent frame; None when the log has no base_link), and each
+    point's time in the sweep when the driver gives it."""
 
     stamp: float
     points: np.ndarray
@@ -33,6 +34,7 @@ class CloudRecord:
     base_pose: np.ndarray
     mount: np.ndarray = field(default_factory=lambda: np.eye(4))
     odom_pose: np.ndarray | None = None
+    point_times: np.ndarray | None = None  # s of each point after the first (a sweep)
 
 
 @dataclass(frozen=True)
@@ -90,3 +92,20 @@ def ray_samples(points: np.ndarray, sensor_pose: np.ndarray,
     X = np.vstack([hits, free])
     y = np.concatenate([np.ones(len(hits)), np.zeros(len(free))])
     return X, y, {"too_close": int(close.sum()), "no_return": int(far.sum())}
+
+
+def deskewed(points: np.ndarray, times: np.ndarray, omega: np.ndarray,
+             velocity: np.ndarray) -> np.ndarray:
+    """A sweep's points ``(N, 3)``, each measured in the sensor's frame at its own time
+    ``times`` (s after the sweep's first point), carried into the frame at the first
+    point: the sensor moving at the constant body velocity ``omega`` (rad/s) and
+    ``velocity`` (m/s), both in its own frame (first order in the motion over a sweep:
+    R(ω t) p + v t)."""
+    theta = times[:, None] * omega[None, :]  # (N, 3) rotation vectors
+    angle = np.linalg.norm(theta, axis=1, keepdims=True)
+    small = angle < 1e-9
+    a = np.where(small, 1.0, np.sin(angle) / np.where(small, 1.0, angle))
+    b = np.where(small, 0.5, (1.0 - np.cos(angle)) / np.where(small, 1.0, angle) ** 2)
+    cross = np.cross(theta, points)
+    rotated = points + a * cross + b * np.cross(theta, cross)
+    return rotated + times[:, None] * velocity[None, :]

@@ -207,6 +207,11 @@ class LidarSimConfig:
     # odometry far worse than wheels', for testing what scan matching recovers
     odom_walk_trans: float = 0.0
     odom_walk_rot: float = 0.0
+    # a spinning lidar's sweep: each azimuth column measured at its own time while the
+    # robot moves (motion-distorted clouds), with the time in an Ouster ``t`` field (ns
+    # after the sweep's first column, which the cloud's stamp is); off: every beam of a
+    # cloud at its stamp
+    sweep: bool = False
 
 
 # common lidars: rings, azimuth steps, vertical field of view (rad), range (m)
@@ -214,7 +219,7 @@ LIDAR_MODELS = {
     "vlp16": {"rings": 16, "azimuths": 360, "fov_up": np.radians(15.0),
               "fov_down": np.radians(-15.0), "max_range": 30.0},
     "os1-64": {"rings": 64, "azimuths": 1024, "fov_up": np.radians(22.5),
-               "fov_down": np.radians(-22.5), "max_range": 60.0},
+               "fov_down": np.radians(-22.5), "max_range": 60.0, "sweep": True},
 }
 
 
@@ -241,6 +246,28 @@ def lidar_points(world: World3D, sensor_pose: np.ndarray, dirs: np.ndarray,
     r[rng.random(r.shape) < cfg.dropout] = np.nan
     r[~np.isfinite(r)] = np.nan
     return dirs * r[:, None]
+
+
+SWEEP_SLICES = 32  # azimuth slices of a sweep that share one sensor pose (~3 ms at 10 Hz)
+
+
+def _sweep(world: World3D, planar: World, cfg: LidarSimConfig, t: float,
+           mount: np.ndarray, dirs: np.ndarray, rng: np.random.Generator
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """One motion-distorted sweep starting at ``t``: column ``a`` of ``A`` measured at
+    ``t + a / (A · scan_rate)`` from the sensor's true pose then, in that pose's frame;
+    returns the points ``(R, 3)`` (ring-major, NaN without a return) and their times
+    after ``t``."""
+    col = np.tile(np.arange(cfg.azimuths), cfg.rings)  # ring-major, as lidar_directions
+    times = col / (cfg.azimuths * cfg.scan_rate)
+    slice_of = col * SWEEP_SLICES // cfg.azimuths
+    mid = (np.arange(SWEEP_SLICES) + 0.5) / (SWEEP_SLICES * cfg.scan_rate)
+    poses = route_poses(planar, cfg, t + mid)
+    pts = np.empty((len(dirs), 3))
+    for k, pose in enumerate(poses):
+        rows = slice_of == k
+        pts[rows] = lidar_points(world, planar_transform(pose) @ mount, dirs[rows], cfg, rng)
+    return pts, times
 
 
 MAX_SIM_BYTES = 8 * 2**30  # bytes of clouds a simulated 3D log may hold
@@ -284,7 +311,7 @@ def simulate_3d(out: str | Path, cfg: LidarSimConfig | None = None) -> dict:
             if k % per == 0 and k and (cfg.odom_walk_trans or cfg.odom_walk_rot):
                 walk = walk @ increment(np.concatenate([
                     rng.normal(0, cfg.odom_walk_rot, 3), rng.normal(0, cfg.odom_walk_trans, 3)]))
-            T_odom = walk @ planar_transform(odom[k])
+            T_odom = planar_transform(odom[k]) @ walk  # on the body: each cloud's error
             T_true = planar_transform(truth[k])
             odom7, correction7 = _pose7(T_odom), _pose7(T_true @ invert(T_odom))
             w.write_odometry(t0 + t, odom7)
@@ -292,8 +319,13 @@ def simulate_3d(out: str | Path, cfg: LidarSimConfig | None = None) -> dict:
             w.write_tf3d(t0 + t, "map", "odom", correction7[:3], correction7[3:])
             if k % per == 0:
                 w.write_odometry(t0 + t, _pose7(T_true), topic="/ground_truth", frame_id="map")
-                pts = lidar_points(world, T_true @ mount, dirs, cfg, rng)
-                w.write_cloud(t0 + t, pts, frame_id="lidar", height=cfg.rings)
+                if cfg.sweep:
+                    pts, times = _sweep(world, planar, cfg, t, mount, dirs, rng)
+                    w.write_cloud(t0 + t, pts, frame_id="lidar", height=cfg.rings,
+                                  extra={"t": np.round(times * 1e9).astype(np.uint32)})
+                else:
+                    pts = lidar_points(world, T_true @ mount, dirs, cfg, rng)
+                    w.write_cloud(t0 + t, pts, frame_id="lidar", height=cfg.rings)
                 n_clouds += 1
     return {"scans": n_clouds, "world": world.name, "duration_s": cfg.duration,
             "rays_per_cloud": len(dirs)}

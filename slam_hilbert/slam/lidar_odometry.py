@@ -8,12 +8,13 @@ displacement of a point at ``max_range``), within [voxel, ``max_threshold``], an
 start: a wide first threshold on a map of one or two sweeps tilts the whole map by a few
 tenths of a degree for good, measured on the simulated aisles). A registration
 that fails (too few inliers, or a result off the prior by more than the threshold and
-the prior's own spread allow) keeps the prior and is counted in ``failures``. The cloud is
+``MISS_SLACK`` allow) keeps the prior and is counted in ``failures``. The cloud is
 registered at 1.5 voxels and merged into the map at 0.5 voxels, both first-per-voxel.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,8 +24,10 @@ from .icp3d import Registration, VoxelHashMap, first_per_voxel, register
 
 MIN_MOTION = 0.1  # m: corrections of smaller moves say little about the prior's error
 MIN_INLIERS = 0.3  # share of the cloud within the threshold for a registration to count
+MISS_SLACK = 0.9  # m a fit may land from its prior beyond the threshold before it fails
 MIN_CLOUD_POINTS = 50  # points in range below which a cloud is not registered at all
-SEARCH_BELOW = 0.6  # share of inliers under which the headings are searched
+SEARCH_BELOW = 0.85  # share of the usual inliers (the last clouds') under which the
+# headings are searched
 SEARCH_STEP = np.radians(5.0)  # rad between the headings tried
 SEARCH_POINTS = 400  # cloud points that score a heading
 SEARCH_REACH = 1.0  # m: a point within this of the map scores, and coarse ICP's threshold
@@ -42,8 +45,10 @@ class LidarOdometryConfig:
     max_per_voxel: int = 20
     initial_threshold: float = 0.5
     max_threshold: float = 2.0
-    prior_rot_sigma: float = 0.05
-    prior_trans_sigma: float = 0.3
+    prior_rot_sigma: float = 0.3  # the odometry prior's hold (rad, m)
+    prior_trans_sigma: float = 1.0
+    cv_rot_sigma: float = 0.3  # the constant-velocity prior's (rad, m)
+    cv_trans_sigma: float = 1.0
 
 
 class LidarOdometry:
@@ -61,6 +66,7 @@ class LidarOdometry:
         self.prior_switches = 0  # registrations that started from constant velocity
         self.empty_clouds = 0  # clouds with too few points in range to register
         self.searches = 0  # poor fits that searched the headings
+        self._inliers: deque[float] = deque(maxlen=20)  # the last registrations' inliers
         self.last_cloud = np.zeros((0, 3))  # the last cloud in base_link, range-filtered
 
     def threshold(self) -> float:
@@ -96,17 +102,22 @@ class LidarOdometry:
         (``_heading_search``). Returns the registration and the prior it started from."""
         c = self.cfg
         sigma = (c.prior_rot_sigma, c.prior_trans_sigma)
-        best = register(source, self.map, guess, threshold, sigma), guess
+        # constant velocity is a guess, not a measurement: held far more loosely
+        loose = (c.cv_rot_sigma, c.cv_trans_sigma)
+        best = register(source, self.map, guess, threshold,
+                        sigma if self._odom_prev is not None else loose), guess
         if self._odom_prev is not None and len(self.poses) >= 2:
             cv = self._constant_velocity()
             apart = invert(guess) @ cv  # a jump in the odometry's place or its heading
             if (np.linalg.norm(apart[:3, 3]) > threshold
                     or np.linalg.norm(rotation_log(apart[:3, :3])) > SWITCH_TURN):
-                other = register(source, self.map, cv, threshold, sigma), cv
+                other = register(source, self.map, cv, threshold, loose), cv
                 if _better(other[0], best[0]):
                     self.prior_switches += 1
                     best = other
-        if best[0].inliers >= SEARCH_BELOW:
+        usual = float(np.median(self._inliers)) if len(self._inliers) >= 3 else 0.95
+        self._inliers.append(best[0].inliers)
+        if best[0].inliers >= SEARCH_BELOW * usual:
             return best
         self.searches += 1
         for start in self._heading_search(source, best[1], max(threshold, SEARCH_REACH)):
@@ -164,7 +175,7 @@ class LidarOdometry:
             pose = self.last.pose
             miss = invert(guess) @ pose
             if (not np.isfinite(pose).all() or self.last.inliers < MIN_INLIERS
-                    or np.linalg.norm(miss[:3, 3]) > threshold + 3 * c.prior_trans_sigma):
+                    or np.linalg.norm(miss[:3, 3]) > threshold + MISS_SLACK):
                 self.failures += 1
                 pose = guess
             step = invert(self.poses[-1]) @ pose

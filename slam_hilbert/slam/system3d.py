@@ -76,7 +76,9 @@ class SlamSystem3D:
         fe = LidarOdometryConfig(voxel=cfg.voxel, max_range=cfg.map_radius,
                                  min_range=cfg.min_range, max_per_voxel=cfg.max_per_voxel,
                                  initial_threshold=cfg.initial_threshold,
-                                 max_threshold=cfg.max_threshold)
+                                 max_threshold=cfg.max_threshold,
+                                 prior_rot_sigma=cfg.odom_prior_rot,
+                                 prior_trans_sigma=cfg.odom_prior_trans)
         loops = LoopClosure3DConfig(min_travel=cfg.loop_min_travel, radius=cfg.loop_radius,
                                     min_inliers=cfg.loop_min_inliers,
                                     max_rms=cfg.loop_max_rms, voxel=cfg.voxel)
@@ -96,6 +98,14 @@ class SlamSystem3D:
         self.cloud_kf.append(len(self.kf_front) - 1)
         self.cloud_front.append(front)
         return made
+
+    def motion(self) -> tuple[np.ndarray, float] | None:
+        """base_link's last motion between clouds (4×4, in its own frame) and the seconds
+        it took: the constant-velocity guess of the motion during the next sweep."""
+        if len(self.cloud_front) < 2 or not self.stamps[-1] > self.stamps[-2]:
+            return None
+        return (invert(self.cloud_front[-2]) @ self.cloud_front[-1],
+                self.stamps[-1] - self.stamps[-2])
 
     def _is_keyframe(self, front: np.ndarray) -> bool:
         if not self.kf_front:
