@@ -87,6 +87,7 @@ def test_bad_paths_are_one_line_errors(tmp_path, capsys):
 
 
 @pytest.mark.slow
+@pytest.mark.venv
 def test_demo_runs_from_a_plain_install_in_any_folder(tmp_path):
     """``pip install .`` (not editable) into a fresh environment, then ``slam-hilbert
     demo`` from an unrelated folder: the demo log comes from the installed package."""

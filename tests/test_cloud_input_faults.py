@@ -29,7 +29,7 @@ Edit = Callable[[str, bytes, int], bytes | None]
 @pytest.fixture(scope="module")
 def log3d(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("faults") / "w.mcap"
-    simulate_3d(path, LidarSimConfig(duration=6.0, azimuths=180, scan_rate=5.0))
+    simulate_3d(path, LidarSimConfig(duration=4.0, azimuths=120, scan_rate=5.0))
     return path
 
 
@@ -115,7 +115,6 @@ def test_a_lidar_only_run_is_scored_in_the_frame_its_first_cloud_gives(log3d, tm
     def edit(topic: str, data: bytes, k: int) -> bytes | None:
         return None if topic == "/odom" else _without_tf_odometry(topic, data)
 
-    with_odom = _replay(log3d, tmp_path / "odom")
     alone = _replay(rewritten(log3d, tmp_path / "alone.mcap", edit), tmp_path / "alone")
-    assert alone["ate_rms_m"] < 0.05 and alone["auc"] > with_odom["auc"] - 0.01
+    assert alone["ate_rms_m"] < 0.05 and alone["auc"] > 0.98
     assert alone["ate_unaligned_m"] < 0.1

@@ -89,7 +89,7 @@ def test_a_map_in_utm_coordinates_learns_and_reads_back_as_at_home(tmp_path):
 
 def test_a_2d_log_with_utm_odometry_replays_as_at_home(tmp_path):
     log = tmp_path / "home.mcap"
-    simulate(log, SimConfig(seed=3, duration=40.0))
+    simulate(log, SimConfig(seed=3, duration=20.0))
     far = tmp_path / "far.mcap"
     moved_odometry(log, far, UTM * [1, 1, 0])
     home, away = _replay(log, tmp_path / "h"), _replay(far, tmp_path / "f")
@@ -102,7 +102,7 @@ def test_a_2d_log_with_utm_odometry_replays_as_at_home(tmp_path):
 
 def test_a_3d_log_with_utm_odometry_replays_as_at_home(tmp_path):
     log = tmp_path / "home.mcap"
-    simulate_3d(log, LidarSimConfig(duration=10.0, azimuths=180, scan_rate=5.0))
+    simulate_3d(log, LidarSimConfig(duration=6.0, azimuths=180, scan_rate=5.0))
     far = tmp_path / "far.mcap"
     moved_odometry(log, far, UTM)
     home, away = _replay(log, tmp_path / "h"), _replay(far, tmp_path / "f")

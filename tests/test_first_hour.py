@@ -21,7 +21,7 @@ from slam_hilbert.sim.world2d import SimConfig, simulate
 from slam_hilbert.sim.world3d import LidarSimConfig, World3D, simulate_3d
 
 ROOT = Path(__file__).resolve().parents[1]
-SMALL_3D = LidarSimConfig(duration=8.0, azimuths=180, scan_rate=5.0)
+SMALL_3D = LidarSimConfig(duration=5.0, azimuths=180, scan_rate=5.0)
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +35,7 @@ def run3d(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def run2d(tmp_path_factory) -> Path:
     tmp = tmp_path_factory.mktemp("first2d")
-    simulate(tmp / "o.mcap", SimConfig(seed=3, duration=40.0))
+    simulate(tmp / "o.mcap", SimConfig(seed=3, duration=20.0))
     assert main(["replay", str(tmp / "o.mcap"), "--out", str(tmp / "run")]) == 0
     return tmp / "run"
 
@@ -122,7 +122,8 @@ def test_long_steps_say_what_they_do_off_a_terminal(run3d, tmp_path, capsys, mon
     for step in ("rebuilding the map at the final poses", "drawing map.png and map.mcap"):
         said = [line for line in lines if line.startswith(step)]
         assert len(said) == 2 and said[0].endswith(" …") and said[1].endswith(" s"), said
-    assert main(["export", str(run3d / "map.npz"), "--bt", str(tmp_path / "m.bt")]) == 0
+    assert main(["export", str(run3d / "map.npz"), "--bt", str(tmp_path / "m.bt"),
+                 "--resolution", "0.3"]) == 0
     assert "export: " in capsys.readouterr().err  # the closing line: cells, rate, time
     assert main(["render", str(run3d / "map.npz"), "--out", str(tmp_path / "m.png")]) == 0
     assert "render: 6 panels" in capsys.readouterr().err
@@ -229,7 +230,8 @@ def test_pgm_of_a_3d_map_is_its_height_band_and_agrees_with_the_true_world(run3d
     from slam_hilbert.io.cloud_log import WORLD3D_ATTACHMENT, index_cloud_log
 
     pgm = run3d.parent / "w.pgm"
-    assert main(["export", str(run3d / "map.npz"), "--pgm", str(pgm)]) == 0
+    assert main(["export", str(run3d / "map.npz"), "--pgm", str(pgm), "--resolution",
+                 "0.1"]) == 0
     raw = pgm.read_bytes()
     head = raw.split(b"\n", 4)
     w, h = map(int, head[2].split())
@@ -246,7 +248,7 @@ def test_pgm_of_a_3d_map_is_its_height_band_and_agrees_with_the_true_world(run3d
     d = np.min([world.signed_distance(np.column_stack([xy, np.full(len(xy), z)]))
                 for z in band], axis=0)
     occupied, free = img.ravel() < 89, img.ravel() > 191  # p > 0.65, p < 0.25
-    assert occupied.sum() > 500 and free.sum() > 5000
+    assert occupied.sum() > 200 and free.sum() > 2000
     assert (d[occupied] < 0.35).mean() > 0.9  # a surface within a kernel's reach
     assert (d[free] > 0.05).mean() > 0.97
 

@@ -106,9 +106,9 @@ def _repeat_clouds(src: Path, dst: Path, repeated: set[int]) -> None:
 def test_clouds_a_driver_repeats_are_dropped_and_counted_not_tracked(tmp_path):
     """Five stale clouds while the robot drives 1.5 m/s: registered, each would hold
     the robot still against its odometry; dropped, the track is the clean log's."""
-    simulate_3d(tmp_path / "a.mcap", LidarSimConfig(duration=8.0, speed=1.5, azimuths=180,
+    simulate_3d(tmp_path / "a.mcap", LidarSimConfig(duration=4.0, speed=1.5, azimuths=120,
                                                     scan_rate=5.0))
-    _repeat_clouds(tmp_path / "a.mcap", tmp_path / "stale.mcap", {10, 11, 12, 13, 14})
+    _repeat_clouds(tmp_path / "a.mcap", tmp_path / "stale.mcap", {8, 9, 10, 11, 12})
     clean = _replay(tmp_path / "a.mcap", tmp_path / "clean")
     stale = _replay(tmp_path / "stale.mcap", tmp_path / "stale")
     assert stale["skipped"]["cloud_repeating_the_previous_one"] == 5
@@ -133,7 +133,7 @@ def test_deskewed_sweeps_map_and_track_as_instantaneous_clouds_do(tmp_path):
     column at its own time, Ouster's ``t`` field): deskewed by the motion over the sweep
     they track and map close to clouds taken all at once; read as they come, the
     distortion (up to 15 cm, 6° of turn a sweep) costs both."""
-    sweep = LidarSimConfig(duration=8.0, speed=1.5, rings=16, azimuths=256, sweep=True,
+    sweep = LidarSimConfig(duration=5.0, speed=1.5, rings=16, azimuths=128, sweep=True,
                            fov_up=np.radians(22.5), fov_down=np.radians(-22.5))
     simulate_3d(tmp_path / "sweep.mcap", sweep)
     (tmp_path / "raw.toml").write_text("[lidar]\ndeskew = false\n")

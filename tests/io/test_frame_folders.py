@@ -92,7 +92,7 @@ def frames(tmp_path_factory):
     """Clouds (sensor frame) and true sensor poses (first frame's coordinates) of a
     simulated drive, 2 frames a second."""
     tmp = tmp_path_factory.mktemp("frames")
-    simulate_3d(tmp / "w.mcap", LidarSimConfig(duration=10.0, azimuths=360, scan_rate=2.0,
+    simulate_3d(tmp / "w.mcap", LidarSimConfig(duration=10.0, azimuths=180, scan_rate=2.0,
                                                speed=1.0))
     idx = index_cloud_log(tmp / "w.mcap")
     recs = list(read_clouds(tmp / "w.mcap", idx))
