@@ -182,11 +182,11 @@ def test_render_draws_the_replays_slices_or_the_heights_asked_with_the_trajector
     from PIL import Image
 
     from slam_hilbert.maps.hilbert_map import load_map
-    from slam_hilbert.viz.render2d import _stored_heights, _trajectory_beside
+    from slam_hilbert.viz.render2d import stored_slice_heights, trajectory_beside
 
-    heights = _stored_heights(load_map(run3d / "map.npz"))
+    heights = stored_slice_heights(load_map(run3d / "map.npz"))
     assert heights and len(heights) == 4  # what the replay's map.png was drawn at
-    traj = _trajectory_beside(run3d / "map.npz")
+    traj = trajectory_beside(run3d / "map.npz")
     assert traj.shape == (len(np.loadtxt(run3d / "trajectory.tum")), 3)
     out = run3d.parent / "two.png"
     assert main(["render", str(run3d / "map.npz"), "--out", str(out), "--z", "0.5",

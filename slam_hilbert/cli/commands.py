@@ -208,9 +208,9 @@ def _height_band(args: argparse.Namespace, bounds: tuple[float, ...]) -> tuple[f
     beside the map), else above the map's floor (its lowest surface)."""
     import numpy as np
 
-    from ..viz.render2d import _trajectory_beside
+    from ..viz.render2d import trajectory_beside
 
-    traj = _trajectory_beside(args.map)
+    traj = trajectory_beside(args.map)
     base = (float(np.median(traj[:, 2])) if traj is not None and len(traj)
             else bounds[4] + 0.5)  # the bounds hold a 0.5 m margin below the floor
     z_lo = args.z_min if args.z_min is not None else base + ROBOT_BAND[0]

@@ -125,13 +125,15 @@ def frame_folder_to_mcap(folder: str | Path, out: str | Path, as_tf: bool = Fals
                      topic="/tf_static")
         for k, f in enumerate(files):
             frame = read_frame(f)
-            if stamps is None:
-                if frame.absolute_start is not None and k == 0:
-                    source = "point times"
-                t = (frame.absolute_start if source == "point times"
-                     and frame.absolute_start is not None else k / DEFAULT_RATE)
-            else:
+            if stamps is None and k == 0:  # absolute point times, else a fixed rate
+                source = ("point times" if frame.absolute_start is not None
+                          else f"none: {DEFAULT_RATE:g} Hz assumed")
+            if stamps is not None:
                 t = float(stamps[k])
+            elif source == "point times" and frame.absolute_start is not None:
+                t = frame.absolute_start
+            else:
+                t = k / DEFAULT_RATE
             if not cursor.keep(t, True):
                 if cursor.done:
                     break
@@ -149,8 +151,7 @@ def frame_folder_to_mcap(folder: str | Path, out: str | Path, as_tf: bool = Fals
             points += len(frame.points)
             if progress:
                 progress(1)
-    if stamps is None and source != "point times":
-        source = f"none: {DEFAULT_RATE:g} Hz assumed"
+    if source.startswith("none"):
         log.warning("%s: no times.txt, numeric names or absolute point times; frames taken "
                     "%g s apart", folder, 1.0 / DEFAULT_RATE)
     if written == 0:

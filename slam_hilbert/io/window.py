@@ -68,20 +68,17 @@ class WindowCursor:
             if not is_scan:
                 return True  # before the first scan: the odometry it will need
             self.t0 = t
-        begin = self.t0 + w.start
-        if is_scan:
-            full = w.max_scans is not None and self.kept >= w.max_scans
-            if t < begin or full or t > self._end():
-                if t > self._end() + w.margin or (full and t > self.last_kept + w.margin):
-                    self.done = True
-                return False
-            self.kept += 1
-            self.last_kept = t
-            return True
-        if t > self._end() + w.margin:
+        begin, end = self.t0 + w.start, self._end()
+        if t > end + w.margin:
             self.done = True
             return False
-        return t >= begin - w.margin
+        if not is_scan:
+            return t >= begin - w.margin
+        if t < begin or t > end or (w.max_scans is not None and self.kept >= w.max_scans):
+            return False
+        self.kept += 1
+        self.last_kept = t
+        return True
 
 
 def clip_records(records: Iterable[Any], window: ScanWindow, stats: Any = None,

@@ -193,7 +193,7 @@ class ReplayPipeline:
 
     def write_graph(self, graph: Any) -> None:
         """``graph.g2o``: the final pose graph (SLAM runs), for GTSAM, g2o and the like."""
-        if graph is None or not graph.isam.calculateEstimate().size():
+        if graph is None or not graph.isam.getFactorsUnsafe().size():
             return
         from ..slam.graph_file import write_g2o
 

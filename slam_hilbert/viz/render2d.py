@@ -257,7 +257,7 @@ def saved_map_bounds(hmap, map_path: str | Path) -> tuple[float, ...]:
     return b
 
 
-def _stored_heights(hmap) -> list[float] | None:
+def stored_slice_heights(hmap) -> list[float] | None:
     """The slice heights a replay drew its ``map.png`` at, when the map file says."""
     h = hmap.map_metadata_.get("slice_heights")
     try:
@@ -267,7 +267,7 @@ def _stored_heights(hmap) -> list[float] | None:
     return v if v and all(np.isfinite(v)) else None
 
 
-def _trajectory_beside(map_path: str | Path) -> np.ndarray | None:
+def trajectory_beside(map_path: str | Path) -> np.ndarray | None:
     """Positions ``(N, 3)`` of the ``trajectory.tum`` in the map's folder, if readable."""
     from ..errors import SlamHilbertError
     from ..io.tum import read_tum_positions
@@ -351,7 +351,7 @@ def render_map_file(map_path: str | Path, out: str | Path, resolution: float,
         if cov is not None:
             raise InputError("--position-sigma draws 2D maps; a 3D map is drawn without it")
         if not heights:
-            heights = _stored_heights(hmap)
+            heights = stored_slice_heights(hmap)
         if not heights:
             pos = hmap.features.center_positions(np.flatnonzero(hmap.coef_ > 0)) if hasattr(
                 hmap.features, "center_positions") else np.zeros((0, 3))
@@ -362,7 +362,7 @@ def render_map_file(map_path: str | Path, out: str | Path, resolution: float,
                    "pixels a slice")
         save_slices_png(lambda X: hmap.occupancy(X, covariances=cov), b, heights,
                         resolution, out, "3D Hilbert map at {res} m" + suffix,
-                        _trajectory_beside(map_path), progress=progress)
+                        trajectory_beside(map_path), progress=progress)
         return None
     check_image_size(b, resolution)
     if position_sigma >= resolution:
