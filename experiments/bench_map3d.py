@@ -51,7 +51,7 @@ def core_rate(log: Path) -> dict:
     index = index_cloud_log(log)
     batches, pending, n = [], [], 0
     for rec in read_clouds(log, index):
-        pts = thin_points(rec.points, rec.sensor_pose[:3, 3], sampling, rng)
+        pts = thin_points(rec.points, sampling, rng)
         X, y, _ = ray_samples(pts, rec.sensor_pose, sampling, rng)
         pending.append((X, y))
         n += len(y)

@@ -29,7 +29,12 @@ from slam_hilbert.io.cloud_log import TransformTree, index_cloud_log, read_cloud
 from slam_hilbert.io.mcap_writer import LogWriter
 from slam_hilbert.io.tum import read_tum
 from slam_hilbert.maps.hilbert_map import load_map
-from slam_hilbert.sensors.cloud import CloudSamplingConfig, ray_samples, voxel_downsample
+from slam_hilbert.sensors.cloud import (
+    CloudSamplingConfig,
+    deskewed,
+    ray_samples,
+    voxel_downsample,
+)
 from slam_hilbert.sim.world3d import LidarSimConfig, simulate_3d, warehouse_world
 
 TILTED = LidarSimConfig(duration=12.0, mount_xyz=(0.3, 0.1, 0.8),
@@ -99,6 +104,19 @@ def test_voxel_downsample_keeps_one_centroid_per_voxel():
     out = voxel_downsample(pts, 0.1)
     np.testing.assert_allclose(out, [[0.02, 0.03, 0.04], [0.51, 0.0, 0.0]])
     assert voxel_downsample(pts, 0.0) is pts
+
+
+def test_deskew_moves_each_point_by_the_exact_motion_at_its_time():
+    """Each point is carried by exp(ω t) and v t of its own time (Rodrigues, checked against
+    SciPy's rotation vectors); a sweep without rotation is only translated."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(5)
+    pts, t = rng.normal(scale=10.0, size=(2000, 3)), rng.uniform(0.0, 0.1, 2000)
+    omega, v = np.array([0.3, -0.2, 1.5]), np.array([1.0, 0.2, 0.0])
+    truth = Rotation.from_rotvec(t[:, None] * omega).apply(pts) + t[:, None] * v
+    assert np.abs(deskewed(pts, t, omega, v) - truth).max() < 1e-12
+    assert np.abs(deskewed(pts, t, np.zeros(3), v) - (pts + t[:, None] * v)).max() < 1e-12
 
 
 def test_point_files_text_and_ply(tmp_path):
@@ -281,8 +299,7 @@ def test_a_3d_log_with_nothing_to_map_fails_with_the_reason(tmp_path, capsys, ca
     assert not (out / "map.npz").exists()
 
 
-def test_min_range_drops_the_robots_own_body_and_dense_clouds_are_thinned(tmp_path, capsys,
-                                                                          monkeypatch):
+def test_min_range_drops_the_robots_own_body_and_dense_clouds_are_thinned(tmp_path):
     """``[input] min_range`` drops returns from the robot's body (a ring at 0.3 m); a
     cloud whose rays would give more samples than the budget is thinned, counted, and
     the replay stays within it."""
@@ -295,8 +312,8 @@ def test_min_range_drops_the_robots_own_body_and_dense_clouds_are_thinned(tmp_pa
     path = _cloud_log(tmp_path / "body.mcap", [("map", "base_link"), ("base_link", "lidar")],
                       np.vstack([world, body]))
     cfg = tmp_path / "c.toml"
-    cfg.write_text("poses = \"given\"\n\n[input]\nmin_range = 0.5\n")  # every cloud sampled
-    monkeypatch.setattr(p3, "MAX_CLOUD_SAMPLES", 150_000)
+    cfg.write_text("poses = \"given\"\n\n[input]\nmin_range = 0.5\n\n"  # every cloud sampled
+                   "[sampling]\ncloud_budget = 150000\n")
     assert main(["replay", str(path), "--out", str(tmp_path / "r"), "--config", str(cfg)]) == 0
     m = json.loads((tmp_path / "r" / "metrics.json").read_text())
     thinned = m["skipped"]["cloud_points_thinned_to_the_sample_budget"]
@@ -308,5 +325,32 @@ def test_min_range_drops_the_robots_own_body_and_dense_clouds_are_thinned(tmp_pa
     kept = 1 - thinned / (2 * 100_500)
     assert close >= 0.8 * 2 * 500 * kept
     pts = rng.uniform(-1, 1, (50, 3))
-    sampling = CloudSamplingConfig(1.0, 0.1, 2.0, 30.0)
-    assert len(p3.thin_points(pts, np.zeros(3), sampling, rng, budget=10_000)) == 50
+    sampling = CloudSamplingConfig(1.0, 0.1, 2.0, 30.0, budget=10_000)
+    assert len(p3.thin_points(pts, sampling, rng)) == 50
+    # the budget counts each ray from the sensor (the points' frame), wherever it stands:
+    # 1,000 rays of 10 m give 11,000 samples, so 10,000 leave 909 of them
+    far = 10.0 * pts[:1] / np.linalg.norm(pts[:1]) * np.ones((1000, 1))
+    assert len(p3.thin_points(far, sampling, rng)) == 909
+
+
+def test_truth_tests_of_a_long_log_stay_evenly_spread_in_bounded_memory(monkeypatch):
+    """Every fifth cloud is tested; past the cap, every second test is dropped and the
+    spacing doubles, so the tests stay even over the whole log and never pass the cap."""
+    import slam_hilbert.pipeline.cloud_truth as ct
+
+    monkeypatch.setattr(ct, "MAX_TEST_CLOUDS", 10)
+
+    class Marked(ct.WorldTests):
+        def add(self, rec):
+            self._P.append(rec)
+            self._y.append(rec)
+
+    tests = Marked(None, None, CloudSamplingConfig())
+    for i in range(23):
+        tests.offer(i)
+    assert tests._P == list(range(0, 23, 5))
+    for i in range(23, 1000):
+        tests.offer(i)
+        assert len(tests._P) <= 10
+    gaps = np.diff(tests._P)
+    assert len(set(gaps)) == 1 and gaps[0] >= 100 and tests._P[0] == 0

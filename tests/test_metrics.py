@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from slam_hilbert import InputError, roc_auc
-from slam_hilbert.evaluation.metrics import relations_error
+from slam_hilbert.evaluation.metrics import average_ranks, relations_error
 from slam_hilbert.evaluation.protocols import ate_rms
 from slam_hilbert.geometry.se2 import compose
 
@@ -28,6 +28,8 @@ def test_roc_auc_equals_pairwise_count_with_ties():
     assert roc_auc([0, 0, 1], [0.1, 0.2, 0.9]) == 1.0
     with pytest.raises(InputError):
         roc_auc([1, 1], [0.1, 0.2])
+    # ties share the mean of their ranks
+    assert average_ranks(np.array([3.0, 1.0, 3.0, 2.0])).tolist() == [3.5, 1.0, 3.5, 2.0]
 
 
 def test_relations_metric_on_a_trajectory_with_known_error():

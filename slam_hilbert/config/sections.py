@@ -109,6 +109,9 @@ class SamplesConfig:
     no_return_length: float = setting(2.0, between(0.0, 1000.0))
     voxel: float = setting(0.0, between(0.0, 100.0),
                       "m: 3D clouds keep one return per voxel (0 = all)")
+    cloud_budget: int = setting(50_000, at_least(1000),
+                                "training samples one 3D cloud may give: more, and its "
+                                "returns are thinned at random to fit")
 
 
 @dataclass

@@ -18,10 +18,21 @@ def roc_auc(y_true: np.ndarray, scores: np.ndarray) -> float:
     n_neg = float(len(y) - n_pos)
     if n_pos == 0 or n_neg == 0:
         raise InputError("roc_auc needs both occupied (1) and free (0) samples")
-    from scipy.stats import rankdata  # scipy.stats takes 0.35 s to import
-
-    ranks = rankdata(s)
+    ranks = average_ranks(s)
     return float((ranks[y == 1].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
+
+
+def average_ranks(values: np.ndarray) -> np.ndarray:
+    """1-based ranks of ``values`` ``(N,)``, tied values sharing the mean of their ranks
+    (``scipy.stats.rankdata``'s default, without its 0.35 s import)."""
+    order = np.argsort(values, kind="mergesort")
+    ordered = values[order]
+    new_group = np.r_[True, ordered[1:] != ordered[:-1]]
+    starts = np.flatnonzero(new_group)
+    ends = np.r_[starts[1:], len(values)]
+    ranks = np.empty(len(values))
+    ranks[order] = ((starts + ends + 1) / 2.0)[np.cumsum(new_group) - 1]
+    return ranks
 
 
 def mean_nll(y_true: np.ndarray, prob: np.ndarray, eps: float = 1e-12) -> float:

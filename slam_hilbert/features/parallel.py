@@ -9,6 +9,7 @@ kernel that writes one value per row into an output slice.
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
@@ -16,6 +17,18 @@ from functools import lru_cache
 import numpy as np
 
 CORES = os.cpu_count() or 1
+_this_thread = threading.local()
+
+
+def cores() -> int:
+    """Cores the calling thread's kernels may spread over: all, unless it keeps to one."""
+    return getattr(_this_thread, "cores", CORES)
+
+
+def keep_to_one_core() -> None:
+    """The calling thread's kernels run on it alone: a thread beside another busy one (the
+    map thread beside the front end) leaves that one its core instead of taking both."""
+    _this_thread.cores = 1
 
 
 @lru_cache(maxsize=1)
@@ -26,10 +39,10 @@ def thread_pool() -> ThreadPoolExecutor:
 def rows_on_cores(kernel: Callable[[int, int], tuple[np.ndarray, ...]], n_rows: int,
                   rows_per_thread: int) -> tuple[np.ndarray, ...]:
     """``kernel(a, b)`` → (indptr ``(b − a + 1,)``, arrays…) for rows a … b − 1, run on up
-    to ``CORES`` threads of at least ``rows_per_thread`` rows each, joined in row order:
+    to ``cores()`` threads of at least ``rows_per_thread`` rows each, joined in row order:
     each part's indptr is shifted by the totals (last entries) of the parts before it, the
     other arrays are concatenated."""
-    parts = min(CORES, n_rows // rows_per_thread)
+    parts = min(cores(), n_rows // rows_per_thread)
     if parts <= 1:
         return kernel(0, n_rows)
     bounds = np.linspace(0, n_rows, parts + 1).astype(int)
@@ -41,9 +54,10 @@ def rows_on_cores(kernel: Callable[[int, int], tuple[np.ndarray, ...]], n_rows: 
 
 
 def map_chunks(run: Callable[[int], None], n: int, chunk: int) -> None:
-    """``run(start)`` for starts 0, chunk, 2 chunk … < n, on every core when n > chunk."""
+    """``run(start)`` for starts 0, chunk, 2 chunk … < n, on every core (of ``cores()``)
+    when n > chunk."""
     starts = range(0, n, chunk)
-    if n > chunk:
+    if n > chunk and cores() > 1:
         list(thread_pool().map(run, starts))
     else:
         for s in starts:

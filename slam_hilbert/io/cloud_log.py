@@ -37,6 +37,8 @@ log = logging.getLogger(__name__)
 
 WORLD3D_ATTACHMENT = "world3d.json"
 BASE_FRAME = "base_link"
+REORDER_BYTES = 64 << 20  # decoded clouds held to restore stamp order, at most (~30 of a
+# 64-beam lidar: 3 s at 10 Hz; 256 of them held 0.5 GB)
 
 
 @dataclass
@@ -273,8 +275,12 @@ def read_clouds(path: str | Path, index: CloudLogIndex, stats: ReadStats | None 
                 continue
             yield msg
 
-    for msg in in_stamp_order(decoded(), reorder_window):
+    for msg in in_stamp_order(decoded(), reorder_window, REORDER_BYTES, _cloud_bytes):
         yield from emit(msg)
+
+
+def _cloud_bytes(msg) -> int:
+    return msg.points.nbytes + (msg.times.nbytes if msg.times is not None else 0)
 
 
 def ground_truth_transform(index: CloudLogIndex, t: float) -> np.ndarray | None:

@@ -126,15 +126,23 @@ def iter_messages(path: Path, topics: set[str], stats: ReadStats | None,
                 yield (topic, rec.data, rec.log_time * 1e-9) if with_time else (topic, rec.data)
 
 
-def in_stamp_order(messages: Iterable, window: int) -> Iterator:
-    """Decoded messages (with ``.stamp``) through a reorder buffer of ``window`` messages:
-    out of file order by up to that many, they come out in stamp order (ties in file
-    order); older stragglers come out late, for the caller to count and skip."""
+def in_stamp_order(messages: Iterable, window: int, max_bytes: float = float("inf"),
+                   size=None) -> Iterator:
+    """Decoded messages (with ``.stamp``) through a reorder buffer of ``window`` messages
+    (and, with ``size(msg)`` their bytes, of at most ``max_bytes``: a real lidar's clouds
+    are megabytes each): out of file order by up to that many, they come out in stamp
+    order (ties in file order); older stragglers come out late, for the caller to count
+    and skip."""
     heap: list = []
+    held = 0.0
     for counter, msg in enumerate(messages):
-        heapq.heappush(heap, (msg.stamp, counter, msg))
-        if len(heap) > window:
-            yield heapq.heappop(heap)[2]
+        weight = size(msg) if size is not None else 0
+        heapq.heappush(heap, (msg.stamp, counter, msg, weight))
+        held += weight
+        while len(heap) > window or (held > max_bytes and len(heap) > 1):
+            out = heapq.heappop(heap)
+            held -= out[3]
+            yield out[2]
     while heap:
         yield heapq.heappop(heap)[2]
 

@@ -14,6 +14,7 @@ from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 
+from ..features.parallel import keep_to_one_core
 from ..telemetry import Stage, StageTimer
 
 MAX_QUEUED_INPUTS = 1 << 20  # samples waiting for the map thread at most (~100 MB)
@@ -24,7 +25,9 @@ class MapThread:
 
     def __init__(self, timer: StageTimer, background: bool) -> None:
         self.timer = timer
-        self._thread = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="map")
+        # on its own core: the front end (or tracking) keeps the other
+        self._thread = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="map",
+                                           initializer=keep_to_one_core)
                         if background else None)
         self._queued: deque[tuple[Future, int]] = deque()  # job, its samples
         self._queued_inputs = 0  # samples in the queue

@@ -37,7 +37,7 @@ class CloudMapper:
     def __init__(self, cfg: RunConfig) -> None:
         self.cfg = cfg
         self.hmap: HilbertMap = make_map(cfg)
-        self.samples: list[tuple[np.ndarray, np.ndarray]] = []  # base frame
+        self.samples: list[tuple[np.ndarray, np.ndarray]] = []  # base frame, compact
         self.trained_at: list[np.ndarray] = []  # the pose each keyframe was last shown at
         self.n_samples = 0
         self.rng = np.random.default_rng(cfg.map.seed)
@@ -47,8 +47,10 @@ class CloudMapper:
                          or (a.distribution == "auto" and kind in CLOSED_FORM_KINDS))
 
     def add(self, X_base: np.ndarray, y: np.ndarray, pose: np.ndarray) -> None:
-        """A new keyframe's samples, trained at ``pose`` (4×4, map frame)."""
-        self.samples.append((X_base, y))
+        """A new keyframe's samples, trained at ``pose`` (4×4, map frame); kept for
+        re-presentation as float32 points (base frame, within the sensor's range: 10 µm
+        steps at 100 m) and byte labels, a third of float64's memory over a long log."""
+        self.samples.append((X_base.astype(np.float32), y.astype(np.uint8)))
         self.trained_at.append(pose.copy())
         self._fit(apply(pose, X_base), y)
         self.n_samples += len(y)

@@ -19,60 +19,62 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError, LogFormatError, SlamHilbertError
-from ..evaluation.metrics import aligned_position_rms, roc_auc
-from ..geometry.se3 import apply, invert, rotation_log, transform_error
+from ..geometry.se3 import apply, invert, rotation_log
 from ..io.cloud_log import (
     BASE_FRAME,
-    WORLD3D_ATTACHMENT,
     CloudLogIndex,
-    ground_truth_transform,
     index_cloud_log,
     read_clouds,
 )
 from ..io.mcap_records import message_count
+from ..io.prefetch import prefetched
 from ..io.tum import write_tum3d
 from ..io.window import clip_records
 from ..maps.map_thread import MapThread
 from ..maps.mapping import make_map
 from ..sensors.cloud import CloudRecord, CloudSamplingConfig, deskewed, ray_samples
-from ..sim.world3d import World3D
-from ..slam.lidar_odometry import MIN_CLOUD_POINTS
+from ..slam.lidar_odometry import MIN_CLOUD_POINTS, FrontEndCloud
 from ..slam.system3d import SlamSystem3D
 from ..telemetry import Skip, Stage
 from ..viz.foxglove import FoxgloveWriter
 from ..viz.render3d import occupied_voxels, save_slices_png, slice_heights, voxel_resolution
 from .cloud_mapping import CloudMapper
+from .cloud_truth import WorldTests, truth_metrics
 from .replay import ReplayPipeline
 
 log = logging.getLogger(__name__)
 
 TRAIN_BATCH = 1 << 16  # samples per partial_fit: clouds are gathered up to this many
 FAILED_SHARE = 0.1  # clouds whose registration failed, as a share, before a warning
-TEST_RAYS_PER_CLOUD = 2000  # rays of a test cloud (every fifth) the truth AUC samples
 
 
 def sampling_of(cfg) -> CloudSamplingConfig:
     """The 3D sampling rules of a run configuration."""
     s = cfg.sampling
     return CloudSamplingConfig(s.free_per_metre, s.hit_margin, s.no_return_length,
-                               cfg.input.max_range, cfg.input.min_range, voxel=s.voxel)
+                               cfg.input.max_range, cfg.input.min_range, voxel=s.voxel,
+                               budget=s.cloud_budget)
 
 
-MAX_CLOUD_SAMPLES = 4_000_000  # training samples one cloud may give (~100 MB); more: thinned
-
-
-def thin_points(points: np.ndarray, origin: np.ndarray, sampling: CloudSamplingConfig,
-                rng: np.random.Generator, budget: int | None = None) -> np.ndarray:
-    """The points of a cloud, a random subset when their rays would give more than
-    ``budget`` samples (a hit and ``free_per_metre`` free samples per metre of each ray),
-    so one dense cloud cannot exhaust memory; the subset keeps the points' order."""
-    budget = MAX_CLOUD_SAMPLES if budget is None else budget
-    reach = np.minimum(np.linalg.norm(points - origin, axis=1), sampling.max_range)
+def budget_index(points: np.ndarray, sampling: CloudSamplingConfig,
+                 rng: np.random.Generator) -> np.ndarray | None:
+    """Which points ``(N, 3)`` of a cloud (sensor frame) to keep, in order, when their rays
+    would give more than ``sampling.budget`` samples (a hit and ``free_per_metre`` free
+    samples per metre of each ray): a random subset, so that a dense cloud costs the map
+    a bounded time and memory; None when all fit."""
+    reach = np.minimum(np.sqrt(np.einsum("ij,ij->i", points, points)), sampling.max_range)
     expected = len(points) + sampling.free_per_metre * float(reach.sum())
-    if expected <= budget:
-        return points
-    keep = max(1, int(len(points) * budget / expected))
-    return points[np.sort(rng.choice(len(points), keep, replace=False))]
+    if expected <= sampling.budget:
+        return None
+    keep = max(1, int(len(points) * sampling.budget / expected))
+    return np.sort(rng.choice(len(points), keep, replace=False))
+
+
+def thin_points(points: np.ndarray, sampling: CloudSamplingConfig,
+                rng: np.random.Generator) -> np.ndarray:
+    """The points of a cloud within its sample budget (``budget_index``)."""
+    keep = budget_index(points, sampling, rng)
+    return points if keep is None else points[keep]
 
 
 class CloudReplayPipeline(ReplayPipeline):
@@ -96,11 +98,11 @@ class CloudReplayPipeline(ReplayPipeline):
         self.times: list[float] = []
         self.base_poses: list[np.ndarray] = []
         self.hit_z: list[np.ndarray] = []
-        self.test_clouds: list[CloudRecord] = []
+        self.tests = WorldTests.of_log(self.index, self.sampling, self.log_path)
         self.fit_X: list[np.ndarray] = []
         self.fit_y: list[np.ndarray] = []
         self.point_counts: Counter = Counter()
-        self.deskewed_clouds = 0
+        self._tree_deskews = self._slam_deskews = 0  # counted by each thread apart
         self.n_samples = 0
         self.slam = (SlamSystem3D.from_config(self.cfg.lidar) if self.cfg.poses == "slam"
                      else None)
@@ -113,17 +115,20 @@ class CloudReplayPipeline(ReplayPipeline):
         try:
             clouds = read_clouds(self.log_path, self.index, self.stats,
                                  self.cfg.input.reorder_window, self.cfg.input.max_points)
-            for i, rec in enumerate(clip_records(repeats_dropped(clouds, self.stats),
-                                                 self.window(), self.stats)):
-                rec = self._deskew(rec)
-                points = thin_points(rec.points, rec.sensor_pose[:3, 3], self.sampling,
-                                     self.rng)
+            records = clip_records(repeats_dropped(clouds, self.stats), self.window(),
+                                   self.stats)
+            # read, decoded, windowed, thinned and (mostly) deskewed on a thread of their
+            # own while SLAM registers the cloud before
+            for i, (rec, keep, cloud) in enumerate(prefetched(self._ready(records))):
+                if cloud is None and self.slam is not None:  # its sweep waited for SLAM
+                    motion = self.slam.motion()
+                    rec = self._deskewed(rec, motion)
+                    self._slam_deskews += int(motion is not None and self._skewed(rec))
+                points = rec.points if keep is None else rec.points[keep]
                 if len(points) < len(rec.points):
                     self.stats.skipped[Skip.THINNED_POINTS] += len(rec.points) - len(points)
-                if i % 5 == 0:  # test rays of the true world
-                    self.test_clouds.append(rec)
                 if self.slam is not None:
-                    self._slam_step(rec, points)
+                    self._slam_step(rec, points, cloud)
                 else:
                     X, y, counts = ray_samples(points, rec.sensor_pose, self.sampling,
                                                self.rng)
@@ -161,21 +166,41 @@ class CloudReplayPipeline(ReplayPipeline):
         if self.failure is None and not self.stopped_by and self.n_samples == 0:
             self.failure = self._nothing_to_map()
 
-    def _deskew(self, rec: CloudRecord) -> CloudRecord:
-        """``rec`` with its sweep undone (``[lidar] deskew``, clouds with point times):
-        the sensor taken to move at a constant velocity through the sweep, read from the
-        transform tree over the sweep itself (the odometry, or the given poses), else
-        (no odometry) SLAM's motion between the last two clouds."""
-        if not self.cfg.lidar.deskew or rec.point_times is None or not len(rec.points):
-            return rec
-        motion = self._tree_motion(rec)
-        if motion is None and self.slam is not None:
-            motion = self.slam.motion()
-        if motion is None:
+    def _ready(self, records):
+        """(record, the indices its map samples keep or None for all, its front-end form
+        or None) of each record, in order, for the reader's thread: the budget drawn
+        from a generator of its own (the main thread's draws stay as they were), the
+        sweep undone by the transform tree's motion (``[lidar] deskew``, clouds with
+        point times), the cloud prepared for the front end. A sweep whose motion only
+        SLAM knows (no odometry) is left as it is, with no front-end form, for the main
+        thread to deskew by SLAM's last motion when its turn comes."""
+        thin_rng = np.random.default_rng([self.cfg.map.seed, 2])
+        for rec in records:
+            keep = budget_index(rec.points, self.sampling, thin_rng)
+            self.tests.offer(rec)  # test rays of the true world, as the log has it
+            motion = self._tree_motion(rec) if self._skewed(rec) else None
+            if motion is not None:
+                rec = self._deskewed(rec, motion)
+                self._tree_deskews += 1
+            elif self._skewed(rec) and self.slam is not None:
+                yield rec, keep, None
+                continue
+            yield rec, keep, (self.slam.frontend.prepare(rec.points, rec.mount)
+                              if self.slam is not None else None)
+
+    def _skewed(self, rec: CloudRecord) -> bool:
+        """Whether ``rec``'s sweep is to be undone: point times and ``[lidar] deskew``."""
+        return self.cfg.lidar.deskew and rec.point_times is not None and len(rec.points) > 0
+
+    def _deskewed(self, rec: CloudRecord, motion: tuple[np.ndarray, float] | None
+                  ) -> CloudRecord:
+        """``rec`` with its sweep undone, the sensor taken to move at a constant velocity
+        through it: ``motion`` is base_link's (4×4, its own frame) over the seconds
+        given (None: ``rec`` as it is)."""
+        if motion is None or not self._skewed(rec):
             return rec
         step, dt = motion
         sensor = invert(rec.mount) @ step @ rec.mount  # the sensor's own motion
-        self.deskewed_clouds += 1
         return replace(rec, points=deskewed(rec.points, rec.point_times,
                                             rotation_log(sensor[:3, :3]) / dt,
                                             sensor[:3, 3] / dt))
@@ -204,13 +229,14 @@ class CloudReplayPipeline(ReplayPipeline):
             self.fit_X.append(X[::50])
             self.fit_y.append(y[::50])
 
-    def _slam_step(self, rec: CloudRecord, points: np.ndarray) -> None:
+    def _slam_step(self, rec: CloudRecord, points: np.ndarray,
+                   cloud: FrontEndCloud | None = None) -> None:
         """One cloud through 3D SLAM; a keyframe's samples (base frame) go to the map at
         its estimate, and a closure re-presents the keyframes it moved. Map work runs on
         the map thread (``[map] background``) in the order it is queued, with its inputs
         fixed when queued (poses copied, marginals read here: iSAM2 is not shared)."""
         with self.timer.stage(Stage.TRACKING):
-            k = self.slam.step(rec)
+            k = self.slam.step(rec, cloud)
         if k is None:
             return
         X_base, y, counts = ray_samples(points, rec.mount, self.sampling, self.rng)
@@ -292,7 +318,9 @@ class CloudReplayPipeline(ReplayPipeline):
         if not self.hmap.is_fitted:
             return
         self.check_fit(self.hmap.occupancy, np.vstack(self.fit_X), np.concatenate(self.fit_y))
-        self.metrics.update(self._truth_metrics())
+        self.metrics.update(truth_metrics(
+            self.index, self.times, self.base_poses, self.out, self.slam, self.tests,
+            self.hmap.occupancy))
         bounds = self.bounds()
         z = np.concatenate(self.hit_z) if self.hit_z else np.zeros(0)
         heights = slice_heights(z)  # stored, so that ``render`` draws the same slices
@@ -342,7 +370,7 @@ class CloudReplayPipeline(ReplayPipeline):
                 "frontend_failures": slam.frontend.failures if slam else 0,
                 "frontend_empty_clouds": slam.frontend.empty_clouds if slam else 0,
                 "frontend_heading_searches": slam.frontend.searches if slam else 0,
-                "deskewed_clouds": self.deskewed_clouds,
+                "deskewed_clouds": self._tree_deskews + self._slam_deskews,
                 "frontend_prior_switches": slam.frontend.prior_switches if slam else 0,
                 "closures": [{"from": c.i, "to": c.j,
                               "inliers": round(c.registration.inliers, 3),
@@ -353,48 +381,6 @@ class CloudReplayPipeline(ReplayPipeline):
                 "no_returns_as_free": int(self.point_counts["no_return"]),
                 "skipped": dict(st.skipped), "repaired": dict(st.repaired),
                 "log_truncated": st.truncated}
-
-    def _truth_metrics(self) -> dict[str, Any]:
-        """Scores against the simulator's truth: ATE after the best rigid alignment (as
-        ``evo_ape --align``; ``ground_truth.tum`` is written beside the trajectory), and
-        the AUC against the world on test points along the true rays of every fifth
-        cloud (occupied within 0.1 m of a surface, free beyond 0.25 m), carried into the
-        map frame by the first cloud's true and estimated poses (the map frame is the
-        odometry frame of the first cloud, or that cloud's own without odometry)."""
-        idx = self.index
-        if not len(idx.ground_truth_times):
-            return {}
-        times = np.asarray(self.times)
-        truth = [(i, g) for i, t in enumerate(times)
-                 if (g := ground_truth_transform(idx, float(t))) is not None]
-        if not truth:
-            return {}
-        write_tum3d(self.out / "ground_truth.tum", times[[i for i, _ in truth]],
-                    np.array([g for _, g in truth]))
-        est = np.array([self.base_poses[i][:3, 3] for i, _ in truth])
-        ref = np.array([g[:3, 3] for _, g in truth])
-        first, g0 = truth[0]
-        world_from_map = g0 @ invert(self.base_poses[first])
-        out: dict[str, Any] = {
-            "ate_rms_m": aligned_position_rms(est, ref),
-            "ate_unaligned_m": float(np.sqrt(np.mean(np.sum(
-                (apply(world_from_map, est) - ref) ** 2, axis=1))))}
-        if self.slam is not None:
-            out["false_closures"] = false_closures_3d(self.slam, idx)
-        data = idx.attachments.get(WORLD3D_ATTACHMENT)
-        if data is None:
-            return out
-        try:
-            world = World3D.from_json(data.decode())
-        except (KeyError, TypeError, ValueError, UnicodeDecodeError) as exc:
-            log.warning("%s: the world attachment is malformed (%s)", self.log_path, exc)
-            return out
-        P, y = world_test_points(world, self.test_clouds, idx, self.sampling)
-        if len(y) and y.min() < y.max():
-            if np.abs(world_from_map - np.eye(4)).max() > 1e-9:  # frames that differ
-                P = apply(invert(world_from_map), P)
-            out.update(auc=roc_auc(y, self.hmap.occupancy(P)), auc_test_points=len(y))
-        return out
 
 
 def repeats_dropped(clouds, stats):
@@ -410,44 +396,3 @@ def repeats_dropped(clouds, stats):
             continue
         previous = rec.points
         yield rec
-
-
-def false_closures_3d(slam: SlamSystem3D, index: CloudLogIndex, max_error_m: float = 0.3,
-                      max_error_rad: float = np.radians(3.0)) -> int:
-    """Closures whose relative pose is off the true one by more than the bounds."""
-    stamps = slam.keyframe_stamps()
-    bad = 0
-    for c in slam.closures:
-        gi = ground_truth_transform(index, float(stamps[c.i]))
-        gj = ground_truth_transform(index, float(stamps[c.j]))
-        if gi is None or gj is None:
-            continue
-        dt, dr = transform_error(invert(gi) @ gj, c.relative)
-        bad += int(dt > max_error_m or dr > max_error_rad)
-    return bad
-
-
-def world_test_points(world: World3D, clouds: list[CloudRecord], index: CloudLogIndex,
-                      sampling: CloudSamplingConfig, seed: int = 0,
-                      occupied_within: float = 0.1, free_beyond: float = 0.25
-                      ) -> tuple[np.ndarray, np.ndarray]:
-    """Points along the rays of ``clouds`` cast from the true sensor pose (ground truth ∘
-    the sensor's mounting), labelled by the world's signed distance."""
-    rng = np.random.default_rng(seed)
-    cfg = CloudSamplingConfig(2.0, 0.0, sampling.no_return_length, sampling.max_range,
-                              sampling.min_range)
-    parts = []
-    for rec in clouds:
-        gt = ground_truth_transform(index, rec.stamp)
-        mount = index.tree.lookup(BASE_FRAME, rec.frame_id, rec.stamp)
-        if gt is None or mount is None:
-            continue
-        pts = rec.points[:: -(-len(rec.points) // TEST_RAYS_PER_CLOUD)]
-        X, _y, _ = ray_samples(pts, gt @ mount, cfg, rng)
-        parts.append(X)
-    if not parts:
-        return np.zeros((0, 3)), np.zeros(0)
-    P = np.vstack(parts)
-    d = world.signed_distance(P)
-    keep = (d <= occupied_within) | (d > free_beyond)
-    return P[keep], (d[keep] <= occupied_within).astype(float)

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError
-from ..geometry.se3 import apply
+from ..geometry.se3 import apply, skew
 from .scan import SamplingConfig, free_along_rays
 
 
@@ -45,6 +45,7 @@ class CloudSamplingConfig(SamplingConfig):
     max_range: float = 100.0
     min_range: float = 0.05
     voxel: float = 0.0
+    budget: int = 4_000_000  # samples one cloud may give (``thin_points``)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -100,12 +101,15 @@ def deskewed(points: np.ndarray, times: np.ndarray, omega: np.ndarray,
     ``times`` (s after the sweep's first point), carried into the frame at the first
     point: the sensor moving at the constant body velocity ``omega`` (rad/s) and
     ``velocity`` (m/s), both in its own frame (first order in the motion over a sweep:
-    R(ω t) p + v t)."""
-    theta = times[:, None] * omega[None, :]  # (N, 3) rotation vectors
-    angle = np.linalg.norm(theta, axis=1, keepdims=True)
-    small = angle < 1e-9
-    a = np.where(small, 1.0, np.sin(angle) / np.where(small, 1.0, angle))
-    b = np.where(small, 0.5, (1.0 - np.cos(angle)) / np.where(small, 1.0, angle) ** 2)
-    cross = np.cross(theta, points)
-    rotated = points + a * cross + b * np.cross(theta, cross)
+    R(ω t) p + v t). The rotation's axis is the same for every point, so Rodrigues'
+    formula needs one cross-product matrix and a sine and cosine per point."""
+    speed = float(np.linalg.norm(omega))
+    rotated = points
+    if speed > 1e-12:
+        axis = omega / speed
+        angle = times * speed
+        c, s = np.cos(angle)[:, None], np.sin(angle)[:, None]
+        across = points @ skew(axis).T  # axis × p
+        along = (points @ axis)[:, None] * axis  # (axis · p) axis
+        rotated = points * c + across * s + along * (1.0 - c)
     return rotated + times[:, None] * velocity[None, :]

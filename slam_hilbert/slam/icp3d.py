@@ -23,7 +23,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .._jit import HAVE_NUMBA
 from ..geometry.se3 import apply, increment, invert
+from .icp3d_kernels import plane_fits, point_to_plane_system
 
 NORMAL_NEIGHBOURS = 16
 MAX_ROTATION_STEP = 0.2  # rad per Gauss–Newton iteration
@@ -50,9 +52,14 @@ def first_per_voxel(points: np.ndarray, voxel: float) -> np.ndarray:
     return points[np.sort(first)]
 
 
-def plane_normals(points: np.ndarray, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def plane_normals(points: np.ndarray, neighbours: np.ndarray, compiled: bool | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """Unit normals ``(N, 3)`` of the planes through each point's neighbours ``(N, k)``
-    (rows of ``points``), and their planarity in [0, 1] (1: a plane, 0: a line)."""
+    (rows of ``points``), and their planarity in [0, 1] (1: a plane, 0: a line); by the
+    compiled kernel when numba is there (``compiled`` None), 13× faster than NumPy's
+    batched ``eigh``."""
+    if HAVE_NUMBA if compiled is None else compiled:
+        return plane_fits(points, neighbours)
     nb = points[neighbours]
     centred = nb - nb.mean(axis=1, keepdims=True)
     cov = np.einsum("nki,nkj->nij", centred, centred) / neighbours.shape[1]
@@ -63,6 +70,77 @@ def plane_normals(points: np.ndarray, neighbours: np.ndarray) -> tuple[np.ndarra
     return vecs[:, :, 0], np.clip(planarity, 0.0, 1.0)
 
 
+class GrowingRows:
+    """An array's rows appended in place: a buffer that doubles when full, the rows in use
+    a view of it, so that a map of 0.3 M points is not copied whole for each cloud's few
+    thousand new ones."""
+
+    def __init__(self, width: int, dtype: type = np.float64) -> None:
+        self._buf = np.zeros((16, width) if width else 16, dtype)
+        self._n = 0
+
+    @property
+    def rows(self) -> np.ndarray:
+        return self._buf[: self._n]
+
+    def append(self, rows: np.ndarray) -> None:
+        end = self._n + len(rows)
+        if end > len(self._buf):
+            grown = np.zeros((max(end, 2 * len(self._buf)), *self._buf.shape[1:]),
+                             self._buf.dtype)
+            grown[: self._n] = self._buf[: self._n]
+            self._buf = grown
+        self._buf[self._n : end] = rows
+        self._n = end
+
+    def keep(self, mask: np.ndarray) -> None:
+        """Only the rows where ``mask`` is true, in order (a new buffer: views of the old
+        one, such as a k-d tree's data, stay as they were)."""
+        kept = self.rows[mask]
+        self._buf = np.zeros((max(16, 2 * len(kept)), *self._buf.shape[1:]), self._buf.dtype)
+        self._n = 0
+        self.append(kept)
+
+
+class VoxelCounts:
+    """How many map points each voxel key holds: sorted unique keys and their counts, so
+    a cloud's thousands of voxels are looked up and updated in a few array operations."""
+
+    def __init__(self) -> None:
+        self.keys = np.zeros(0, np.int64)
+        self.counts = np.zeros(0, np.int64)
+
+    def _locate(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Where each of ``keys`` is (or would go) in the sorted keys, and whether it is there."""
+        pos = np.searchsorted(self.keys, keys)
+        if not len(self.keys):
+            return pos, np.zeros(len(keys), bool)
+        return pos, self.keys[np.minimum(pos, len(self.keys) - 1)] == keys
+
+    def count(self, keys: np.ndarray) -> np.ndarray:
+        """Points held in each of ``keys`` (0 for a voxel not in the map)."""
+        pos, found = self._locate(keys)
+        held = np.zeros(len(keys), np.int64)
+        held[found] = self.counts[pos[found]]
+        return held
+
+    def add(self, keys: np.ndarray, n: np.ndarray) -> None:
+        """``n`` more points in each of the sorted unique ``keys``."""
+        keys, n = keys[n > 0], n[n > 0]
+        pos, found = self._locate(keys)
+        self.counts[pos[found]] += n[found]
+        self.keys = np.insert(self.keys, pos[~found], keys[~found])
+        self.counts = np.insert(self.counts, pos[~found], n[~found])
+
+    def remove(self, keys: np.ndarray) -> None:
+        """One point fewer for each entry of ``keys`` (keys held in the map)."""
+        uniq, n = np.unique(keys, return_counts=True)
+        pos = np.searchsorted(self.keys, uniq)
+        self.counts[pos] -= n
+        kept = self.counts > 0
+        self.keys, self.counts = self.keys[kept], self.counts[kept]
+
+
 class VoxelHashMap:
     """Points ``(N, 3)`` in the odometry frame with their normals; see the module text."""
 
@@ -71,18 +149,31 @@ class VoxelHashMap:
         self.voxel = voxel
         self.max_per_voxel = max_per_voxel
         self.max_distance = max_distance
-        self.points = np.zeros((0, 3))
-        self.normals = np.zeros((0, 3))
-        self.planarity = np.zeros(0)
-        self._keys = np.zeros(0, np.int64)
-        self._counts: dict[int, int] = {}  # points per voxel key
+        self._points, self._normals = GrowingRows(3), GrowingRows(3)
+        self._planarity, self._keys = GrowingRows(0), GrowingRows(0, np.int64)
+        self._voxels = VoxelCounts()  # points per voxel key
         self._adds = 0
         self._settled: cKDTree | None = None  # over points[:_n_settled]
         self._recent: cKDTree | None = None  # over points[_n_settled:]
         self._n_settled = 0
 
     def __len__(self) -> int:
-        return len(self.points)
+        return len(self._points.rows)
+
+    @property
+    def points(self) -> np.ndarray:
+        """The map's points ``(N, 3)`` (odometry frame; a view: read, never write)."""
+        return self._points.rows
+
+    @property
+    def normals(self) -> np.ndarray:
+        """Each point's unit normal ``(N, 3)``."""
+        return self._normals.rows
+
+    @property
+    def planarity(self) -> np.ndarray:
+        """How planar each point's neighbourhood is ``(N,)``, in [0, 1]."""
+        return self._planarity.rows
 
     @property
     def ready(self) -> bool:
@@ -136,28 +227,23 @@ class VoxelHashMap:
         if self._adds % PRUNE_EVERY == 0 and len(self.points):
             near = np.linalg.norm(self.points - origin, axis=1) <= self.max_distance
             if not near.all():
-                for key, n in zip(*np.unique(self._keys[~near], return_counts=True),
-                                  strict=True):
-                    self._counts[int(key)] -= int(n)
-                self.points, self.normals = self.points[near], self.normals[near]
-                self.planarity, self._keys = self.planarity[near], self._keys[near]
+                self._voxels.remove(self._keys.rows[~near])
+                for rows in (self._points, self._normals, self._planarity, self._keys):
+                    rows.keep(near)
                 self._settled = None  # indices moved: both trees are rebuilt below
         keys = voxel_keys(points, self.voxel)
         order = np.argsort(keys, kind="stable")
         uniq, first, n_in = np.unique(keys[order], return_index=True, return_counts=True)
-        room = np.array([self.max_per_voxel - self._counts.get(int(k), 0) for k in uniq],
-                        dtype=np.int64).reshape(-1)
+        room = self.max_per_voxel - self._voxels.count(uniq)
         rank = np.arange(len(order)) - np.repeat(first, n_in)
         take = order[rank < np.repeat(room, n_in)]
         if not len(take) and self.ready:
             return
         take = np.sort(take)
-        for k, n in zip(uniq, np.minimum(n_in, np.maximum(room, 0)), strict=True):
-            if n > 0:
-                self._counts[int(k)] = self._counts.get(int(k), 0) + int(n)
+        self._voxels.add(uniq, np.minimum(n_in, np.maximum(room, 0)))
         added = points[take]
-        self.points = np.vstack([self.points, added])
-        self._keys = np.concatenate([self._keys, keys[take]])
+        self._points.append(added)
+        self._keys.append(keys[take])
         self._rebuild()
         k = min(NORMAL_NEIGHBOURS, len(self.points))
         normals = np.tile([0.0, 0.0, 1.0], (len(added), 1))
@@ -165,8 +251,8 @@ class VoxelHashMap:
         if k >= 3 and len(added):
             nb = self.neighbours(added, k)
             normals, planarity = plane_normals(self.points, nb)
-        self.normals = np.vstack([self.normals, normals])
-        self.planarity = np.concatenate([self.planarity, planarity])
+        self._normals.append(normals)
+        self._planarity.append(planarity)
 
 
 @dataclass
@@ -196,12 +282,17 @@ class Registration:
 
 def register(source: np.ndarray, target: VoxelHashMap, guess: np.ndarray,
              threshold: float, prior_sigma: tuple[float, float] = (0.05, 0.5),
-             max_iterations: int = 30, tol: float = 1e-5) -> Registration:
+             max_iterations: int = 30, tol: float = 1e-4, compiled: bool | None = None
+             ) -> Registration:
     """Point-to-plane ICP of ``source`` points ``(N, 3)`` (their own frame) onto
     ``target`` from ``guess`` (4×4); correspondences farther than ``threshold`` (m) are
     ignored. ``prior_sigma`` (rad, m) holds the result near the guess where the data say
-    nothing (none: ``(inf, inf)``)."""
+    nothing (none: ``(inf, inf)``). A step under ``tol`` (rad and m) ends it: KISS-ICP's
+    criterion, 0.1 mm (a tenth of that took 8.4 iterations a cloud instead of 6.0 on the
+    64-beam log, for the same track). Each iteration's system is summed by a compiled
+    loop when numba is there (``compiled`` None), else by NumPy."""
     T = guess.copy()
+    compiled = HAVE_NUMBA if compiled is None else compiled
     prior = np.diag([prior_sigma[0] ** -2] * 3 + [prior_sigma[1] ** -2] * 3)
     scale2 = (threshold / 3.0) ** 2
     H = np.zeros((6, 6))
@@ -211,18 +302,15 @@ def register(source: np.ndarray, target: VoxelHashMap, guess: np.ndarray,
     for it in range(1, max_iterations + 1):  # noqa: B007 - reported below
         P = apply(T, source)
         dist, idx = target.nearest(P, distance_upper_bound=threshold)
-        ok = np.isfinite(dist)
-        share = float(ok.mean())
-        if ok.sum() < 6:
+        if compiled:
+            H_it, g, rms_it, matched = point_to_plane_system(
+                P, dist, idx, target.points, target.normals, target.planarity, scale2)
+        else:
+            H_it, g, rms_it, matched = _point_to_plane_system(P, dist, idx, target, scale2)
+        share = matched / len(P)
+        if matched < 6:
             break
-        P, idx = P[ok], idx[ok]
-        n = target.normals[idx]
-        r = np.einsum("ij,ij->i", P - target.points[idx], n)
-        J = np.hstack([np.cross(P, n), n])  # d r / d(ω, v) for p → exp(ω) p + v
-        w = scale2 / (scale2 + r * r) ** 2 * target.planarity[idx]
-        H = J.T @ (J * w[:, None])
-        g = J.T @ (w * r)
-        rms = float(np.sqrt(np.average(r * r, weights=w + 1e-12)))
+        H, rms = H_it, float(rms_it)
         # the prior, on the accumulated step from the guess (small-angle form)
         D = T @ invert(guess)
         dev = np.concatenate([_vee(D[:3, :3]), D[:3, 3]])
@@ -239,6 +327,22 @@ def register(source: np.ndarray, target: VoxelHashMap, guess: np.ndarray,
         if np.linalg.norm(delta[:3]) < tol and np.linalg.norm(delta[3:]) < tol:
             break
     return Registration(T, H, rms, share, it)
+
+
+def _point_to_plane_system(P: np.ndarray, dist: np.ndarray, idx: np.ndarray,
+                           target: VoxelHashMap, scale2: float
+                           ) -> tuple[np.ndarray, np.ndarray, float, int]:
+    """``icp3d_kernels.point_to_plane_system`` in NumPy (the interpreted path)."""
+    ok = np.isfinite(dist)
+    if ok.sum() < 6:
+        return np.zeros((6, 6)), np.zeros(6), np.inf, int(ok.sum())
+    P, idx = P[ok], idx[ok]
+    n = target.normals[idx]
+    r = np.einsum("ij,ij->i", P - target.points[idx], n)
+    J = np.hstack([np.cross(P, n), n])  # d r / d(ω, v) for p → exp(ω) p + v
+    w = scale2 / (scale2 + r * r) ** 2 * target.planarity[idx]
+    rms = float(np.sqrt(np.average(r * r, weights=w + 1e-12)))
+    return J.T @ (J * w[:, None]), J.T @ (w * r), rms, int(ok.sum())
 
 
 def _vee(R: np.ndarray) -> np.ndarray:

@@ -9,7 +9,8 @@ start: a wide first threshold on a map of one or two sweeps tilts the whole map 
 tenths of a degree for good, measured on the simulated aisles). A registration
 that fails (too few inliers, or a result off the prior by more than the threshold and
 ``MISS_SLACK`` allow) keeps the prior and is counted in ``failures``. The cloud is
-registered at 1.5 voxels and merged into the map at 0.5 voxels, both first-per-voxel.
+merged into the map at 0.5 voxels and registered at 1.5 voxels (drawn from the first set:
+kiss-icp's double down-sampling), both first-per-voxel (``prepare``).
 """
 
 from __future__ import annotations
@@ -33,6 +34,17 @@ SEARCH_POINTS = 400  # cloud points that score a heading
 SEARCH_REACH = 1.0  # m: a point within this of the map scores, and coarse ICP's threshold
 SWITCH_TURN = np.radians(10.0)  # rad: odometry and constant velocity this far apart in
 # heading (a jump) are both tried, as a translation beyond the threshold is
+
+
+@dataclass
+class FrontEndCloud:
+    """A cloud as the front end uses it (base_link frame): the points within range, the
+    first per 1.5 voxels (registered) and the first per 0.5 voxels (merged into the map;
+    the registration's set is drawn from it, as kiss-icp's double down-sampling)."""
+
+    points: np.ndarray
+    source: np.ndarray
+    insert: np.ndarray
 
 
 @dataclass
@@ -146,16 +158,28 @@ class LidarOdometry:
         order = np.argsort(scores, kind="stable")[::-1][:keep]
         return [starts[i] for i in order]
 
-    def step(self, points: np.ndarray, mount: np.ndarray, odom: np.ndarray | None = None
-             ) -> np.ndarray:
-        """Register one cloud (``points`` in the sensor frame, ``mount`` = T_base_sensor,
-        ``odom`` = T_odom_base from the log, or None) and add it to the map; returns
-        base_link's pose (4×4) in the front end's frame (the first cloud's base_link). A
-        cloud with fewer than ``MIN_CLOUD_POINTS`` points in range keeps the prior and
-        counts as a failure."""
+    def prepare(self, points: np.ndarray, mount: np.ndarray) -> FrontEndCloud:
+        """A cloud (``points`` in the sensor frame, ``mount`` = T_base_sensor) made ready
+        for ``step``: in base_link, within range, down-sampled for registration and for
+        the map. Reads only the settings, so a reader thread may prepare the next cloud
+        while this one is registered."""
         c = self.cfg
-        rng = np.linalg.norm(points, axis=1)
+        rng = np.sqrt(np.einsum("ij,ij->i", points, points))
         pts = apply(mount, points[(rng >= c.min_range) & (rng <= c.max_range)])
+        insert = first_per_voxel(pts, 0.5 * c.voxel)
+        return FrontEndCloud(pts, first_per_voxel(insert, 1.5 * c.voxel), insert)
+
+    def step(self, points: np.ndarray, mount: np.ndarray, odom: np.ndarray | None = None,
+             prepared: FrontEndCloud | None = None) -> np.ndarray:
+        """Register one cloud (``points`` in the sensor frame, ``mount`` = T_base_sensor,
+        ``odom`` = T_odom_base from the log, or None; ``prepared``: the same cloud through
+        ``prepare``, when done already) and add it to the map; returns base_link's pose
+        (4×4) in the front end's frame (the first cloud's base_link). A cloud with fewer
+        than ``MIN_CLOUD_POINTS`` points in range keeps the prior and counts as a
+        failure."""
+        c = self.cfg
+        cloud = prepared if prepared is not None else self.prepare(points, mount)
+        pts = cloud.points
         self.last_cloud = pts
         guess = self.predict(odom)
         if len(pts) < MIN_CLOUD_POINTS:  # nothing to register (all out of range): the prior
@@ -169,9 +193,8 @@ class LidarOdometry:
             pose = guess
             self.last = None
         else:
-            source = first_per_voxel(pts, 1.5 * c.voxel)
             threshold = self.threshold()
-            self.last, guess = self._register(source, guess, threshold)
+            self.last, guess = self._register(cloud.source, guess, threshold)
             pose = self.last.pose
             miss = invert(guess) @ pose
             if (not np.isfinite(pose).all() or self.last.inliers < MIN_INLIERS
@@ -184,7 +207,7 @@ class LidarOdometry:
                 self._corrections.append(
                     float(np.linalg.norm(miss[:3, 3]) + c.max_range
                           * np.linalg.norm(rotation_log(miss[:3, :3]))))
-        self.map.add(apply(pose, first_per_voxel(pts, 0.5 * c.voxel)), pose[:3, 3])
+        self.map.add(apply(pose, cloud.insert), pose[:3, 3])
         self.poses.append(pose)
         self._odom_prev = odom
         return pose

@@ -19,7 +19,7 @@ from ..config import Lidar3DConfig
 from ..geometry.se3 import invert, rotation_log
 from ..sensors.cloud import CloudRecord
 from .icp3d import first_per_voxel
-from .lidar_odometry import LidarOdometry, LidarOdometryConfig
+from .lidar_odometry import FrontEndCloud, LidarOdometry, LidarOdometryConfig
 from .loop_closure3d import (
     LoopClosure3DConfig,
     LoopResult,
@@ -85,9 +85,10 @@ class SlamSystem3D:
         return cls(fe, loops, cfg.keyframe_distance, cfg.keyframe_rotation,
                    odometry_factors=cfg.odometry_factors)
 
-    def step(self, rec: CloudRecord) -> int | None:
+    def step(self, rec: CloudRecord, prepared: FrontEndCloud | None = None) -> int | None:
+        """One cloud (``prepared``: its ``frontend.prepare`` form, when made already)."""
         self.closed = False
-        front = self.frontend.step(rec.points, rec.mount, rec.odom_pose)
+        front = self.frontend.step(rec.points, rec.mount, rec.odom_pose, prepared)
         if self._anchor is None:
             self._anchor = rec.odom_pose.copy() if rec.odom_pose is not None else np.eye(4)
             self._front0 = front.copy()

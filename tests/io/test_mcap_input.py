@@ -114,3 +114,19 @@ def test_several_scan_topics_need_a_choice(tmp_path):
     with pytest.raises(TopicError, match="/front"):
         index_log(q)
     assert index_log(q, scan_topic="/rear").scan_topic == "/rear"
+
+
+def test_the_reorder_buffer_is_bounded_by_bytes_as_well_as_by_messages():
+    """A message two places early comes out in order through a buffer of three messages;
+    with each message 1 MB and a 1.5 MB budget only one is held, so it comes out late
+    (for the reader to count and skip) however many messages the window allows."""
+    from types import SimpleNamespace
+
+    from slam_hilbert.io.mcap_records import in_stamp_order
+
+    msgs = [SimpleNamespace(stamp=t) for t in (1.0, 2.0, 0.0, 3.0, 4.0)]
+    assert [m.stamp for m in in_stamp_order(msgs, 3)] == [0.0, 1.0, 2.0, 3.0, 4.0]
+    assert [m.stamp for m in in_stamp_order(msgs, 256, 3.5e6, lambda m: 1e6)] == [
+        0.0, 1.0, 2.0, 3.0, 4.0]
+    assert [m.stamp for m in in_stamp_order(msgs, 256, 1.5e6, lambda m: 1e6)] == [
+        1.0, 0.0, 2.0, 3.0, 4.0]

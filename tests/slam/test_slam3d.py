@@ -19,7 +19,14 @@ from slam_hilbert.geometry.se3 import (
 )
 from slam_hilbert.pipeline.cloud_mapping import point_covariances
 from slam_hilbert.sim.world3d import LidarSimConfig, aisles_world, lidar_directions, lidar_points
-from slam_hilbert.slam.icp3d import VoxelHashMap, first_per_voxel, register
+from slam_hilbert.slam.icp3d import (
+    GrowingRows,
+    VoxelCounts,
+    VoxelHashMap,
+    first_per_voxel,
+    plane_normals,
+    register,
+)
 from slam_hilbert.slam.lidar_odometry import LidarOdometry, LidarOdometryConfig
 from slam_hilbert.slam.loop_closure3d import LoopClosure3DConfig, submap, verify
 from slam_hilbert.slam.pose_graph3d import PoseGraph3D
@@ -35,6 +42,59 @@ def _cloud(world, T, seed=0):
     pts = lidar_points(world, T, lidar_directions(CFG), CFG, np.random.default_rng(seed))
     return pts[np.isfinite(pts).all(axis=1)]
 
+
+
+def test_plane_normals_compiled_and_numpy_agree_with_the_true_planes():
+    """Noisy patches of known planes: both paths find the plane's normal (up to sign,
+    which point-to-plane ICP does not see) and call it planar; on those and on noisy lines
+    (whose two small spreads are alike) the compiled path equals NumPy's batched eigh to
+    rounding."""
+    rng = np.random.default_rng(4)
+    k, patches, truth = 16, [], []
+    for i in range(600):
+        u, v = np.linalg.qr(rng.normal(size=(3, 3)))[0][:, :2].T
+        spread = rng.uniform(-0.3, 0.3, (k, 2))
+        if i % 2:  # a line: one direction only
+            spread[:, 1] = 0.0
+        patches.append(spread[:, :1] * u + spread[:, 1:] * v + rng.normal(scale=0.003, size=(k, 3))
+                       + rng.uniform(-30, 30, 3))
+        truth.append(np.cross(u, v))
+    pts, truth = np.vstack(patches), np.array(truth)
+    nb = np.arange(len(pts)).reshape(-1, k)
+    for compiled in (True, False):
+        normals, planarity = plane_normals(pts, nb, compiled=compiled)
+        plane = np.arange(len(nb)) % 2 == 0
+        assert np.abs(np.einsum("ij,ij->i", normals[plane], truth[plane])).min() > 0.99
+        assert planarity[plane].min() > 0.99
+        assert np.allclose(np.linalg.norm(normals, axis=1), 1.0)
+    n0, p0 = plane_normals(pts, nb, compiled=False)
+    n1, p1 = plane_normals(pts, nb, compiled=True)
+    assert np.abs(p0 - p1).max() < 1e-6
+    assert np.abs(np.abs(np.einsum("ij,ij->i", n0, n1)) - 1)[p0 > 0.5].max() < 1e-9
+
+
+def test_growing_rows_and_voxel_counts_keep_what_was_put_in():
+    """The map's buffers against plain arrays: appends across growth, a keep, and the
+    per-voxel counts against ``np.unique``."""
+    rng = np.random.default_rng(6)
+    rows, plain = GrowingRows(3), np.zeros((0, 3))
+    counts, keys = VoxelCounts(), np.zeros(0, np.int64)
+    for _ in range(30):
+        new = rng.normal(size=(int(rng.integers(0, 50)), 3))
+        rows.append(new)
+        plain = np.vstack([plain, new])
+        k = rng.integers(0, 40, len(new))
+        uniq, n = np.unique(k, return_counts=True)
+        counts.add(uniq, n)
+        keys = np.concatenate([keys, k])
+    assert np.array_equal(rows.rows, plain)
+    mask = rng.uniform(size=len(plain)) < 0.5
+    rows.keep(mask)
+    assert np.array_equal(rows.rows, plain[mask])
+    counts.remove(keys[~mask])
+    uniq, n = np.unique(keys[mask], return_counts=True)
+    assert np.array_equal(counts.count(uniq), n)
+    assert np.array_equal(counts.count(np.array([-5, 99])), [0, 0])
 
 def test_rotation_exp_and_log_are_inverse_and_adjoint_moves_twists():
     rng = np.random.default_rng(0)
@@ -64,11 +124,16 @@ def test_point_to_plane_icp_recovers_a_known_motion():
         vm.add(apply(invert(A) @ T, first_per_voxel(_cloud(world, T, seed=s), 0.15)),
                np.zeros(3))
     truth = invert(A) @ B
-    reg = register(first_per_voxel(_cloud(world, B, seed=9), 0.45), vm, np.eye(4), 1.0,
-                   (np.inf, np.inf))
+    source = first_per_voxel(_cloud(world, B, seed=9), 0.45)
+    reg = register(source, vm, np.eye(4), 1.0, (np.inf, np.inf))
     dt, dr = transform_error(truth, reg.pose)
     assert dt < 0.01 and np.degrees(dr) < 0.1, (dt, np.degrees(dr))
     assert reg.inliers > 0.9
+    # the compiled system and NumPy's are the same iterations, to rounding
+    numpy_reg = register(source, vm, np.eye(4), 1.0, (np.inf, np.inf), compiled=False)
+    assert np.abs(numpy_reg.pose - reg.pose).max() < 1e-9
+    assert numpy_reg.iterations == reg.iterations
+    assert np.allclose(numpy_reg.hessian, reg.hessian, rtol=1e-9, atol=1e-9)
 
 
 def test_voxel_map_neighbours_are_those_of_one_tree_over_all_its_points():
