@@ -36,7 +36,9 @@ class InputConfig:
 
     scan_topic: str | None = None
     odom_topic: str | None = None
-    reorder_window: int = setting(256, between(1, 100_000), "scans held to restore stamp order")
+    reorder_window: int = setting(256, between(1, 100_000),
+                                  "scans held to restore stamp order (3D clouds: at most "
+                                  "64 MB of them)")
     max_odom_gap: float = setting(5.0, positive, "s: scans inside a longer odometry gap skipped")
     odom_time_offset: float | str = setting("auto", odom_offset, "s added to scan stamps, or auto")
     odom_repair_reversing: bool = setting(True, doc="re-sign forward steps with negative speed")
