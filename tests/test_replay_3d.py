@@ -143,3 +143,20 @@ def test_deskewed_sweeps_map_and_track_as_instantaneous_clouds_do(tmp_path):
     assert on["deskewed_clouds"] == on["scans"] and off["deskewed_clouds"] == 0
     assert on["ate_rms_m"] <= 0.02 and on["ate_rms_m"] < off["ate_rms_m"] / 2
     assert on["auc"] >= 0.98 and on["auc"] > off["auc"] + 0.02
+
+
+def test_a_truncated_3d_log_keeps_every_cloud_read_before_the_cut(tmp_path):
+    """A log cut at 60 % of its bytes: the clouds before the cut (read on the reader
+    thread) are tracked and mapped, the cut is reported, and every output is written and
+    true to the simulator's world."""
+    simulate_3d(tmp_path / "a.mcap", LidarSimConfig(duration=6.0, speed=1.0, azimuths=120,
+                                                    scan_rate=5.0))
+    data = (tmp_path / "a.mcap").read_bytes()
+    (tmp_path / "cut.mcap").write_bytes(data[: int(0.6 * len(data))])
+    main(["replay", str(tmp_path / "cut.mcap"), "--out", str(tmp_path / "run")])
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert m["log_truncated"] and 5 < m["scans"] < 30
+    rows = (tmp_path / "run" / "trajectory.tum").read_text().splitlines()
+    assert len(rows) == m["scans"]
+    assert m["ate_rms_m"] < 0.05 and m["auc"] > 0.95
+    assert (tmp_path / "run" / "map.npz").exists() and (tmp_path / "run" / "map.png").exists()
