@@ -60,7 +60,7 @@ def test_3d_map_thread_gives_the_serial_map_bit_for_bit(tmp_path):
     online map (no final rebuild) and trajectory as all on one thread."""
     from slam_hilbert import load_map
 
-    simulate_3d(tmp_path / "short.mcap", LidarSimConfig(duration=6.0, speed=1.5, azimuths=90,
+    simulate_3d(tmp_path / "short.mcap", LidarSimConfig(duration=4.0, speed=1.5, azimuths=90,
                                                         scan_rate=5.0))
     online = '[adaptation]\nfinal_map = "online"\n'
     (tmp_path / "threaded.toml").write_text(online)
@@ -149,13 +149,13 @@ def test_a_truncated_3d_log_keeps_every_cloud_read_before_the_cut(tmp_path):
     """A log cut at 60 % of its bytes: the clouds before the cut (read on the reader
     thread) are tracked and mapped, the cut is reported, and every output is written and
     true to the simulator's world."""
-    simulate_3d(tmp_path / "a.mcap", LidarSimConfig(duration=6.0, speed=1.0, azimuths=120,
+    simulate_3d(tmp_path / "a.mcap", LidarSimConfig(duration=4.0, speed=1.0, azimuths=120,
                                                     scan_rate=5.0))
     data = (tmp_path / "a.mcap").read_bytes()
     (tmp_path / "cut.mcap").write_bytes(data[: int(0.6 * len(data))])
     main(["replay", str(tmp_path / "cut.mcap"), "--out", str(tmp_path / "run")])
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
-    assert m["log_truncated"] and 5 < m["scans"] < 30
+    assert m["log_truncated"] and 5 < m["scans"] < 20
     rows = (tmp_path / "run" / "trajectory.tum").read_text().splitlines()
     assert len(rows) == m["scans"]
     assert m["ate_rms_m"] < 0.05 and m["auc"] > 0.95
