@@ -11,10 +11,10 @@ from typing import Any
 import numpy as np
 
 from ..evaluation.metrics import aligned_position_rms, roc_auc
-from ..geometry.se3 import apply, invert, rotation_log, transform_error
+from ..geometry.se3 import apply, invert, transform_error
 from ..io.cloud_log import BASE_FRAME, WORLD3D_ATTACHMENT, CloudLogIndex, ground_truth_transform
 from ..io.tum import write_tum3d
-from ..sensors.cloud import CloudRecord, CloudSamplingConfig, deskewed, ray_samples
+from ..sensors.cloud import CloudRecord, CloudSamplingConfig, ray_samples, sweep_undone
 from ..sim.world3d import World3D
 from ..slam.system3d import SlamSystem3D
 
@@ -35,12 +35,11 @@ def truth_metrics(index: CloudLogIndex, times: list[float], base_poses: list[np.
     cloud (occupied within 0.1 m of a surface, free beyond 0.25 m), carried into the
     map frame by the first cloud's true and estimated poses (the map frame is the
     odometry frame of the first cloud, or that cloud's own without odometry)."""
-    idx = index
-    if not len(idx.ground_truth_times):
+    if not len(index.ground_truth_times):
         return {}
     times = np.asarray(times)
     truth = [(i, g) for i, t in enumerate(times)
-             if (g := ground_truth_transform(idx, float(t))) is not None]
+             if (g := ground_truth_transform(index, float(t))) is not None]
     if not truth:
         return {}
     write_tum3d(out_dir / "ground_truth.tum", times[[i for i, _ in truth]],
@@ -54,7 +53,7 @@ def truth_metrics(index: CloudLogIndex, times: list[float], base_poses: list[np.
         "ate_unaligned_m": float(np.sqrt(np.mean(np.sum(
             (apply(world_from_map, est) - ref) ** 2, axis=1))))}
     if slam is not None:
-        out["false_closures"] = false_closures_3d(slam, idx)
+        out["false_closures"] = false_closures_3d(slam, index)
     y, scores = tests.scored(occupancy, invert(world_from_map))
     if len(y) and y.min() < y.max():
         out.update(auc=roc_auc(y, scores), auc_test_points=len(y))
@@ -135,10 +134,9 @@ class WorldTests:
         if rec.point_times is not None and len(pts):  # a sweep: each ray where it was cast
             times = rec.point_times[::step]
             end = ground_truth_transform(self.index, rec.stamp + float(times.max()))
-            if end is not None and times.max() > 0:
-                sweep = invert(gt @ mount) @ end @ mount  # the sensor's true motion
-                pts = deskewed(pts, times, rotation_log(sweep[:3, :3]) / times.max(),
-                               sweep[:3, 3] / times.max())
+            if end is not None and times.max() > 0:  # the sensor's true motion over it
+                pts = sweep_undone(pts, times, invert(gt @ mount) @ end @ mount,
+                                   float(times.max()))
         X, _y, _ = ray_samples(pts, gt @ mount, self.rays, self.rng)
         d = self.world.signed_distance(X)
         keep = (d <= self.within) | (d > self.beyond)

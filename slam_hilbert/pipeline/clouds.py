@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError, LogFormatError, SlamHilbertError
-from ..geometry.se3 import apply, invert, rotation_log
+from ..geometry.se3 import apply, invert
 from ..io.cloud_log import (
     BASE_FRAME,
     CloudLogIndex,
@@ -32,7 +32,7 @@ from ..io.tum import write_tum3d
 from ..io.window import clip_records
 from ..maps.map_thread import MapThread
 from ..maps.mapping import make_map
-from ..sensors.cloud import CloudRecord, CloudSamplingConfig, deskewed, ray_samples
+from ..sensors.cloud import CloudRecord, CloudSamplingConfig, ray_samples, sweep_undone
 from ..slam.lidar_odometry import MIN_CLOUD_POINTS, FrontEndCloud
 from ..slam.system3d import SlamSystem3D
 from ..telemetry import Skip, Stage
@@ -122,8 +122,9 @@ class CloudReplayPipeline(ReplayPipeline):
             for i, (rec, keep, cloud) in enumerate(prefetched(self._ready(records))):
                 if cloud is None and self.slam is not None:  # its sweep waited for SLAM
                     motion = self.slam.motion()
-                    rec = self._deskewed(rec, motion)
-                    self._slam_deskews += int(motion is not None and self._skewed(rec))
+                    if motion is not None:
+                        rec = self._deskewed(rec, motion)
+                        self._slam_deskews += 1
                 points = rec.points if keep is None else rec.points[keep]
                 if len(points) < len(rec.points):
                     self.stats.skipped[Skip.THINNED_POINTS] += len(rec.points) - len(points)
@@ -178,11 +179,12 @@ class CloudReplayPipeline(ReplayPipeline):
         for rec in records:
             keep = budget_index(rec.points, self.sampling, thin_rng)
             self.tests.offer(rec)  # test rays of the true world, as the log has it
-            motion = self._tree_motion(rec) if self._skewed(rec) else None
+            skewed = self._skewed(rec)
+            motion = self._tree_motion(rec) if skewed else None
             if motion is not None:
                 rec = self._deskewed(rec, motion)
                 self._tree_deskews += 1
-            elif self._skewed(rec) and self.slam is not None:
+            elif skewed and self.slam is not None:
                 yield rec, keep, None
                 continue
             yield rec, keep, (self.slam.frontend.prepare(rec.points, rec.mount)
@@ -192,18 +194,14 @@ class CloudReplayPipeline(ReplayPipeline):
         """Whether ``rec``'s sweep is to be undone: point times and ``[lidar] deskew``."""
         return self.cfg.lidar.deskew and rec.point_times is not None and len(rec.points) > 0
 
-    def _deskewed(self, rec: CloudRecord, motion: tuple[np.ndarray, float] | None
-                  ) -> CloudRecord:
-        """``rec`` with its sweep undone, the sensor taken to move at a constant velocity
+    @staticmethod
+    def _deskewed(rec: CloudRecord, motion: tuple[np.ndarray, float]) -> CloudRecord:
+        """``rec`` (a sweep) undone, the sensor taken to move at a constant velocity
         through it: ``motion`` is base_link's (4×4, its own frame) over the seconds
-        given (None: ``rec`` as it is)."""
-        if motion is None or not self._skewed(rec):
-            return rec
+        given."""
         step, dt = motion
-        sensor = invert(rec.mount) @ step @ rec.mount  # the sensor's own motion
-        return replace(rec, points=deskewed(rec.points, rec.point_times,
-                                            rotation_log(sensor[:3, :3]) / dt,
-                                            sensor[:3, 3] / dt))
+        return replace(rec, points=sweep_undone(rec.points, rec.point_times,
+                                                invert(rec.mount) @ step @ rec.mount, dt))
 
     def _tree_motion(self, rec: CloudRecord) -> tuple[np.ndarray, float] | None:
         """base_link's motion over ``rec``'s sweep from the transform tree: in the

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError
-from ..geometry.se3 import apply, skew
+from ..geometry.se3 import apply, rotation_log, skew
 from .scan import SamplingConfig, free_along_rays
 
 
@@ -113,3 +113,11 @@ def deskewed(points: np.ndarray, times: np.ndarray, omega: np.ndarray,
         along = (points @ axis)[:, None] * axis  # (axis · p) axis
         rotated = points * c + across * s + along * (1.0 - c)
     return rotated + times[:, None] * velocity[None, :]
+
+
+def sweep_undone(points: np.ndarray, times: np.ndarray, motion: np.ndarray,
+                 seconds: float) -> np.ndarray:
+    """``deskewed`` for a sensor that moved by ``motion`` (4×4, in its own frame at the
+    sweep's start) over ``seconds``, at a constant velocity."""
+    return deskewed(points, times, rotation_log(motion[:3, :3]) / seconds,
+                    motion[:3, 3] / seconds)
