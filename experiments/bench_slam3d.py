@@ -6,7 +6,9 @@ Logs (written once into ``--cache``), all with the simulator's drifting odometry
 * ``aisles``: the 16 × 360 lidar at 10 Hz, one 200 m lap of a 48 × 30 m hall with four
   aisles, returning to the start;
 * ``warehouse``: the same lidar, 1.3 laps of the 24 × 16 m hall (56 m) at 0.8 m/s;
-* ``walk``: the warehouse with a random walk of 10 cm and 2° per cloud on the odometry.
+* ``walk``: the warehouse with a random walk of 10 cm and 2° per cloud on the odometry;
+* ``offices``: the same lidar down a furnished office corridor (2.4 m wide, 27 m) and
+  back, at 0.8 m/s: clutter, doors, a corridor degenerate along its axis.
 
 Each replay runs in its own process (``python -m slam_hilbert replay``), so wall time and
 peak RSS are the run's own. The anchors get the clouds in base_link's frame, each with its
@@ -41,8 +43,9 @@ LOGS = {
     "warehouse": LidarSimConfig(duration=90.0),
     "walk": LidarSimConfig(duration=30.0, speed=1.5, odom_walk_trans=0.10,
                            odom_walk_rot=np.radians(2.0), seed=1),
+    "offices": LidarSimConfig(world="offices", duration=80.0),
 }
-QUICK = {"aisles": 60.0, "warehouse": 75.0, "walk": 20.0}
+QUICK = {"aisles": 60.0, "warehouse": 75.0, "walk": 20.0, "offices": 70.0}
 
 
 def replay(log: Path, out: Path, *extra: str) -> dict:

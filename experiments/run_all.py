@@ -28,7 +28,8 @@ SCRIPTS = [
     ("noisy_inputs.py", True), ("table4_adaptation.py", True), ("compression.py", True),
     ("twin_rooms.py", True), ("odom_lag.py", False), ("bag_formats.py", False),
     ("table5_3d.py", True), ("uncertainty.py", True), ("compact_3d.py", True),
-    ("bench_map3d.py", True), ("bench_slam3d.py", True),
+    ("bench_map3d.py", True), ("bench_slam3d.py", True), ("budget_front.py", False),
+    ("real_geometry_3d.py", True),
 ]
 
 

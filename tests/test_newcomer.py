@@ -34,7 +34,7 @@ def test_readme_names_two_install_commands_and_a_test_command():
     assert "python -m pytest\n" in text.split("\n## ", 1)[0]
     ci = (ROOT / ".ci" / "run").read_text()
     assert 'pip install --quiet -e ".[dev]"' in ci and "\npython -m pytest\n" in ci
-    second = '-m "(realdata and slow) or venv"'
+    second = '-m "(realdata and slow) or venv or long"'
     assert f"python -m pytest {second}" in ci and f"python -m pytest {second}" in text
 
 

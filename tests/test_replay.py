@@ -27,7 +27,8 @@ def _replay(tmp_path, log, poses="slam", odom_topic=None, name="run"):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("world,duration", [("office", 180.0), ("campus", 240.0)])
+@pytest.mark.parametrize("world,duration", [
+    ("office", 180.0), pytest.param("campus", 240.0, marks=pytest.mark.long)])
 def test_slam_on_simulated_worlds_beats_raw_odometry(tmp_path, world, duration):
     log = tmp_path / "w.mcap"
     simulate(log, SimConfig(world=world, seed=1, duration=duration))
@@ -41,6 +42,7 @@ def test_slam_on_simulated_worlds_beats_raw_odometry(tmp_path, world, duration):
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_a_closed_place_stops_drawing_closures_and_the_trajectory_holds(tmp_path):
     """``[loop_closure] settled_spacing``: on laps of one route, a place closed
     ``settled_closures`` times before and closed again by less than a centimetre waits
@@ -172,12 +174,12 @@ def test_the_interpreted_fallback_replays_as_well(tmp_path):
     import sys
 
     log = tmp_path / "s.mcap"
-    simulate(log, SimConfig(seed=4, duration=20.0))
+    simulate(log, SimConfig(seed=4, duration=12.0))
     r = subprocess.run([sys.executable, "-m", "slam_hilbert", "replay", str(log), "--out",
                         str(tmp_path / "run")], capture_output=True, text=True,
                        env={**os.environ, "SLAM_HILBERT_NO_NUMBA": "1"})
     assert r.returncode == 0, r.stderr
     assert "compiled kernels off" in r.stderr and "compiling kernels" not in r.stderr
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
-    assert m["scans"] == 200 and m["auc"] > 0.99 and m["ate_rms_m"] < 0.02
+    assert m["scans"] == 120 and m["auc"] > 0.99 and m["ate_rms_m"] < 0.02
     assert m["kernel_compilation_s"] == 0

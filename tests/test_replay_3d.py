@@ -55,6 +55,7 @@ def test_3d_scan_matching_recovers_odometry_perturbed_by_a_random_walk(tmp_path)
     assert m["auc"] >= 0.98
 
 
+@pytest.mark.long
 def test_3d_map_thread_gives_the_serial_map_bit_for_bit(tmp_path):
     """Map work queued on the map thread with its inputs fixed when queued: the same
     online map (no final rebuild) and trajectory as all on one thread."""

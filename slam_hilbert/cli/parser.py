@@ -151,7 +151,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seed of every random draw (odometry noise, range noise, path)")
     p.add_argument("--world", default=None,
                    help="office, campus, twin_rooms, distinct_rooms; with --3d: warehouse, "
-                        "aisles (200 m loop) (default: office, or warehouse with --3d)")
+                        "aisles (200 m loop), offices (a furnished office corridor) "
+                        "(default: office, or warehouse with --3d)")
     p.add_argument("--duration", type=_sim_duration, default=None, metavar="S",
                    help="seconds driven (default 180; 60 with --3d; at most a day)")
     p.add_argument("--3d", dest="three_d", action="store_true",

@@ -36,6 +36,7 @@ from .ros2_msgs import (
 log = logging.getLogger(__name__)
 
 WORLD3D_ATTACHMENT = "world3d.json"
+VOXEL_WORLD_ATTACHMENT = "world3d_voxels.npz"  # a sim.voxel_world.VoxelWorld
 BASE_FRAME = "base_link"
 REORDER_BYTES = 64 << 20  # decoded clouds held to restore stamp order, at most (~30 of a
 # 64-beam lidar: 3 s at 10 Hz; 256 of them held 0.5 GB)

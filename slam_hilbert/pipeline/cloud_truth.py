@@ -10,11 +10,19 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import InputError
 from ..evaluation.metrics import aligned_position_rms, roc_auc
 from ..geometry.se3 import apply, invert, transform_error
-from ..io.cloud_log import BASE_FRAME, WORLD3D_ATTACHMENT, CloudLogIndex, ground_truth_transform
+from ..io.cloud_log import (
+    BASE_FRAME,
+    VOXEL_WORLD_ATTACHMENT,
+    WORLD3D_ATTACHMENT,
+    CloudLogIndex,
+    ground_truth_transform,
+)
 from ..io.tum import write_tum3d
 from ..sensors.cloud import CloudRecord, CloudSamplingConfig, ray_samples, sweep_undone
+from ..sim.voxel_world import VoxelWorld
 from ..sim.world3d import World3D
 from ..slam.system3d import SlamSystem3D
 
@@ -84,7 +92,7 @@ class WorldTests:
     run only has the map to query. Without a world (or with a malformed one, warned
     about) nothing is gathered."""
 
-    def __init__(self, world: World3D | None, index: CloudLogIndex,
+    def __init__(self, world: World3D | VoxelWorld | None, index: CloudLogIndex,
                  sampling: CloudSamplingConfig, seed: int = 0, occupied_within: float = 0.1,
                  free_beyond: float = 0.25) -> None:
         self.world, self.index = world, index
@@ -99,13 +107,18 @@ class WorldTests:
     @classmethod
     def of_log(cls, index: CloudLogIndex, sampling: CloudSamplingConfig, log_path: Path
                ) -> WorldTests:
-        """The tests of the world attached to the log, if any."""
-        data = index.attachments.get(WORLD3D_ATTACHMENT)
+        """The tests of the world attached to the log (solids, or a ``VoxelWorld``), if
+        any."""
+        solids = index.attachments.get(WORLD3D_ATTACHMENT)
+        voxels = index.attachments.get(VOXEL_WORLD_ATTACHMENT)
         world = None
-        if data is not None and len(index.ground_truth_times):
+        if len(index.ground_truth_times):
             try:
-                world = World3D.from_json(data.decode())
-            except (KeyError, TypeError, ValueError, UnicodeDecodeError) as exc:
+                if solids is not None:
+                    world = World3D.from_json(solids.decode())
+                elif voxels is not None:
+                    world = VoxelWorld.from_bytes(voxels)
+            except (InputError, KeyError, TypeError, ValueError, UnicodeDecodeError) as exc:
                 log.warning("%s: the world attachment is malformed (%s)", log_path, exc)
         return cls(world, index, sampling)
 
@@ -161,7 +174,7 @@ class WorldTests:
         return np.vstack(self._P).astype(np.float64), np.concatenate(self._y).astype(float)
 
 
-def world_test_points(world: World3D, clouds: list[CloudRecord], index: CloudLogIndex,
+def world_test_points(world: World3D | VoxelWorld, clouds: list[CloudRecord], index: CloudLogIndex,
                       sampling: CloudSamplingConfig, seed: int = 0
                       ) -> tuple[np.ndarray, np.ndarray]:
     """``WorldTests`` of ``clouds``: points and labels."""

@@ -33,7 +33,7 @@ from ..io.window import clip_records
 from ..maps.map_thread import MapThread
 from ..maps.mapping import make_map
 from ..sensors.cloud import CloudRecord, CloudSamplingConfig, ray_samples, sweep_undone
-from ..slam.lidar_odometry import MIN_CLOUD_POINTS, FrontEndCloud
+from ..slam.lidar_odometry import DOUBT_BELOW, MIN_CLOUD_POINTS, FrontEndCloud
 from ..slam.system3d import SlamSystem3D
 from ..telemetry import Skip, Stage
 from ..viz.foxglove import FoxgloveWriter
@@ -344,17 +344,27 @@ class CloudReplayPipeline(ReplayPipeline):
             fw.poses(float(times[-1]), poses)
 
     def _front_end_warning(self) -> None:
-        """A warning when the front end kept its motion prior on many clouds: the
-        trajectory is then mostly odometry (or constant velocity), not scan matching."""
+        """A warning when the front end kept its motion prior on many clouds (the
+        trajectory is then mostly odometry or constant velocity, not scan matching), and
+        one for any cloud whose best fit held poorly (a track that may have turned wrong
+        there: never left silent)."""
         if self.slam is None:
             return
         fe, n = self.slam.frontend, max(int(self.stats.scans), 1)
+        warnings = []
         if fe.failures > max(2, FAILED_SHARE * n):
             why = (f", {fe.empty_clouds} of them with fewer than {MIN_CLOUD_POINTS} points "
                    "in range" if fe.empty_clouds else "")
-            warning = (f"scan matching failed on {fe.failures} of {n} clouds{why}: the "
-                       "trajectory there is the motion prior's (odometry or constant "
-                       "velocity), check [lidar] and [input] max_range / min_range")
+            warnings.append(f"scan matching failed on {fe.failures} of {n} clouds{why}: the "
+                            "trajectory there is the motion prior's (odometry or constant "
+                            "velocity), check [lidar] and [input] max_range / min_range")
+        if fe.doubtful:
+            warnings.append(f"{fe.doubtful} of {n} clouds fit the local map poorly (under "
+                            f"{DOUBT_BELOW:.0%} of the usual share of points within a voxel, "
+                            "even after a heading search; the first is cloud "
+                            f"{fe.first_doubtful}): the track may be wrong there "
+                            "(frames far apart without odometry, or a scene that changed)")
+        for warning in warnings:
             self.metrics.setdefault("warnings", []).append(warning)
             log.warning("%s: %s", self.log_path, warning)
 
@@ -368,6 +378,7 @@ class CloudReplayPipeline(ReplayPipeline):
                 "frontend_failures": slam.frontend.failures if slam else 0,
                 "frontend_empty_clouds": slam.frontend.empty_clouds if slam else 0,
                 "frontend_heading_searches": slam.frontend.searches if slam else 0,
+                "frontend_doubtful_fits": slam.frontend.doubtful if slam else 0,
                 "deskewed_clouds": self._tree_deskews + self._slam_deskews,
                 "frontend_prior_switches": slam.frontend.prior_switches if slam else 0,
                 "closures": [{"from": c.i, "to": c.j,

@@ -174,7 +174,51 @@ def aisles_world() -> World3D:
                    np.asarray(planes, float), np.asarray(route, float))
 
 
-WORLDS_3D = {"warehouse": warehouse_world, "aisles": aisles_world}
+def offices_world() -> World3D:
+    """A 30 m corridor, 2.4 m wide and 2.6 m high, between two rows of six 5 × 5 m
+    offices, most doors open (1 m gaps), each office furnished differently (desks,
+    cabinets, chairs, a plant; drawn from a fixed seed): a corridor that is degenerate
+    along its axis but for door frames and what is seen through the doors, as real
+    office floors are. The route walks the corridor and back."""
+    rng = np.random.default_rng(7)
+    h, boxes, cylinders = 2.6, [], []
+    boxes += [[-0.2, -5.2, 0, 0, 7.8, h], [30, -5.2, 0, 30.2, 7.8, h],  # end walls
+              [-0.2, -5.2, 0, 30.2, -5.0, h], [-0.2, 7.6, 0, 30.2, 7.8, h]]  # outer walls
+    for side, (y0, y1) in enumerate(((-0.2, 0.0), (2.4, 2.6))):  # corridor walls, doors
+        x = 0.0
+        for room in range(6):
+            door = 5.0 * room + 1.5 + rng.uniform(0, 2.0)
+            closed = (room + side) % 4 == 3
+            if not closed:
+                boxes.append([x, y0, 0, door, y1, h])
+                x = door + 1.0
+            boxes.append([5.0 * room + 4.9, -5.0 if side == 0 else 2.6, 0,
+                          5.0 * room + 5.1, 0.0 if side == 0 else 7.6, h])  # partitions
+        boxes.append([x, y0, 0, 30.0, y1, h])
+        for room in range(6):  # furniture
+            ox, oy = 5.0 * room, (-5.0 if side == 0 else 2.6)
+            for _ in range(rng.integers(2, 5)):
+                kind = rng.integers(3)
+                cx, cy = ox + rng.uniform(0.9, 4.1), oy + rng.uniform(0.9, 4.1)
+                if kind == 0:  # a desk, turned either way
+                    wx, wy = (1.6, 0.8) if rng.random() < 0.5 else (0.8, 1.6)
+                    boxes.append([cx - wx / 2, cy - wy / 2, 0.7, cx + wx / 2, cy + wy / 2,
+                                  0.75])
+                    cylinders += [[cx + sx * (wx / 2 - 0.05), cy + sy * (wy / 2 - 0.05),
+                                   0.03, 0.0, 0.7] for sx in (-1, 1) for sy in (-1, 1)]
+                elif kind == 1:  # a cabinet
+                    boxes.append([cx - 0.25, cy - 0.5, 0, cx + 0.25, cy + 0.5,
+                                  rng.uniform(0.8, 2.0)])
+                else:  # a chair, a bin, a plant
+                    cylinders.append([cx, cy, rng.uniform(0.15, 0.35), 0.0,
+                                      rng.uniform(0.4, 1.2)])
+    planes = [[0.0, 0.0, 1.0, 0.0], [0.0, 0.0, -1.0, -h]]
+    route = np.array([[1.5, 1.2], [28.5, 1.2]], float)
+    return World3D("offices", np.asarray(boxes, float), np.asarray(cylinders, float),
+                   np.asarray(planes, float), route)
+
+
+WORLDS_3D = {"warehouse": warehouse_world, "aisles": aisles_world, "offices": offices_world}
 
 
 @dataclass

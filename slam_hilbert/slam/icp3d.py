@@ -18,7 +18,7 @@ are merged exactly: the nearest of both is the nearest of the union.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -260,13 +260,20 @@ class Registration:
     """A registration's result: ``pose`` (4×4, source frame → map frame), the
     Gauss–Newton information ``hessian`` (6×6, (ω, v) on the left, m⁻² / rad⁻²) of the
     data alone, ``rms`` of the inlier distances (m), the ``inliers`` share of source
-    points within the threshold, and ``iterations``."""
+    points within the threshold, ``iterations``, and each source point's distance to its
+    nearest map point at the last iteration's pose (m, inf beyond the threshold; the
+    final step is under the tolerance, so these are the result's up to 0.1 mm)."""
 
     pose: np.ndarray
     hessian: np.ndarray
     rms: float
     inliers: float
     iterations: int
+    distances: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    def share_within(self, reach: float) -> float:
+        """The share of source points within ``reach`` (≤ the threshold) of the map."""
+        return float((self.distances <= reach).mean()) if len(self.distances) else 0.0
 
     def covariance(self, floor_m: float = 0.005, floor_rad: float = 0.001) -> np.ndarray:
         """6×6 covariance (ω, v) on the left: σ² H⁻¹ with σ the rms distance, plus floors
@@ -297,6 +304,7 @@ def register(source: np.ndarray, target: VoxelHashMap, guess: np.ndarray,
     scale2 = (threshold / 3.0) ** 2
     H = np.zeros((6, 6))
     rms, share, it = np.inf, 0.0, 0
+    dist = np.zeros(0)
     if not target.ready or not len(source):
         return Registration(T, H, rms, share, 0)
     for it in range(1, max_iterations + 1):  # noqa: B007 - reported below
@@ -326,7 +334,7 @@ def register(source: np.ndarray, target: VoxelHashMap, guess: np.ndarray,
         T = increment(delta) @ T
         if np.linalg.norm(delta[:3]) < tol and np.linalg.norm(delta[3:]) < tol:
             break
-    return Registration(T, H, rms, share, it)
+    return Registration(T, H, rms, share, it, dist)
 
 
 def _point_to_plane_system(P: np.ndarray, dist: np.ndarray, idx: np.ndarray,

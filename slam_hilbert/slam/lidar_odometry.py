@@ -8,7 +8,10 @@ displacement of a point at ``max_range``), within [voxel, ``max_threshold``], an
 start: a wide first threshold on a map of one or two sweeps tilts the whole map by a few
 tenths of a degree for good, measured on the simulated aisles). A registration
 that fails (too few inliers, or a result off the prior by more than the threshold and
-``MISS_SLACK`` allow) keeps the prior and is counted in ``failures``. The cloud is
+``MISS_SLACK`` allow) keeps the prior and is counted in ``failures``; one that holds
+poorly even after a heading search (its share of points within a voxel of the map under
+``DOUBT_BELOW`` of the usual) is kept but not merged, and counted in ``doubtful``. The
+cloud is
 merged into the map at 0.5 voxels and registered at 1.5 voxels (drawn from the first set:
 kiss-icp's double down-sampling), both first-per-voxel (``prepare``).
 """
@@ -27,8 +30,10 @@ MIN_MOTION = 0.1  # m: corrections of smaller moves say little about the prior's
 MIN_INLIERS = 0.3  # share of the cloud within the threshold for a registration to count
 MISS_SLACK = 0.9  # m a fit may land from its prior beyond the threshold before it fails
 MIN_CLOUD_POINTS = 50  # points in range below which a cloud is not registered at all
-SEARCH_BELOW = 0.85  # share of the usual inliers (the last clouds') under which the
+SEARCH_BELOW = 0.85  # share of the usual fit (the last clouds') under which the
 # headings are searched
+DOUBT_BELOW = 0.7  # share of the usual fit under which the best fit is doubted: the cloud
+# is posed by it but not merged into the map, and counted (``doubtful``)
 SEARCH_STEP = np.radians(5.0)  # rad between the headings tried
 SEARCH_POINTS = 400  # cloud points that score a heading
 SEARCH_REACH = 1.0  # m: a point within this of the map scores, and coarse ICP's threshold
@@ -78,7 +83,9 @@ class LidarOdometry:
         self.prior_switches = 0  # registrations that started from constant velocity
         self.empty_clouds = 0  # clouds with too few points in range to register
         self.searches = 0  # poor fits that searched the headings
-        self._inliers: deque[float] = deque(maxlen=20)  # the last registrations' inliers
+        self.doubtful = 0  # clouds whose best fit held poorly: posed, not merged
+        self.first_doubtful: int | None = None  # the first such cloud's number (from 0)
+        self._fits: deque[float] = deque(maxlen=20)  # fit shares of the last good fits
         self.last_cloud = np.zeros((0, 3))  # the last cloud in base_link, range-filtered
 
     def threshold(self) -> float:
@@ -105,40 +112,53 @@ class LidarOdometry:
         return last.copy()
 
     def _register(self, source: np.ndarray, guess: np.ndarray, threshold: float
-                  ) -> tuple[Registration, np.ndarray]:
+                  ) -> tuple[Registration, np.ndarray, float]:
         """Registration from the motion prior; when odometry gives the prior and constant
         velocity disagrees with it by more than the threshold (wheels that slipped, a
-        jump in the log), from both, keeping the fit with more inliers (then the lower
-        rms); when the fit is still poor (a turn the prior did not foresee: frames far
-        apart, no odometry), from the best headings of a coarse search too
-        (``_heading_search``). Returns the registration and the prior it started from."""
+        jump in the log), from both; when the fit holds poorly (its fit share under
+        ``SEARCH_BELOW`` of the last clouds': a turn the prior did not foresee, frames
+        far apart, no odometry), from the best headings of a coarse search too
+        (``_heading_search``). The fit that holds best is kept (then the lower rms).
+        Returns the registration, the prior it started from and its fit share.
+
+        The fit share is the share of the cloud's points within one voxel of the map, not
+        the inlier share within the adaptive threshold: after a few sharp turns that
+        threshold is at its widest (2 m), and a fit 30° off kept 96 % of its points
+        within it in a real building, but only half within a voxel."""
         c = self.cfg
         sigma = (c.prior_rot_sigma, c.prior_trans_sigma)
         # constant velocity is a guess, not a measurement: held far more loosely
         loose = (c.cv_rot_sigma, c.cv_trans_sigma)
-        best = register(source, self.map, guess, threshold,
-                        sigma if self._odom_prev is not None else loose), guess
+        first = register(source, self.map, guess, threshold,
+                         sigma if self._odom_prev is not None else loose)
+        best = first, guess, first.share_within(c.voxel)
         if self._odom_prev is not None and len(self.poses) >= 2:
             cv = self._constant_velocity()
             apart = invert(guess) @ cv  # a jump in the odometry's place or its heading
             if (np.linalg.norm(apart[:3, 3]) > threshold
                     or np.linalg.norm(rotation_log(apart[:3, :3])) > SWITCH_TURN):
-                other = register(source, self.map, cv, threshold, loose), cv
-                if _better(other[0], best[0]):
+                fit = register(source, self.map, cv, threshold, loose)
+                other = fit, cv, fit.share_within(c.voxel)
+                if _better(other, best):
                     self.prior_switches += 1
                     best = other
-        usual = float(np.median(self._inliers)) if len(self._inliers) >= 3 else 0.95
-        self._inliers.append(best[0].inliers)
-        if best[0].inliers >= SEARCH_BELOW * usual:
+        if best[2] >= SEARCH_BELOW * self.usual_fit():
             return best
         self.searches += 1
-        for start in self._heading_search(source, best[1], max(threshold, SEARCH_REACH)):
+        for start in self._heading_search(source, best[1], SEARCH_REACH):
             coarse = register(source, self.map, start, max(threshold, SEARCH_REACH),
                               (np.inf, np.inf))
             fine = register(source, self.map, coarse.pose, threshold, (np.inf, np.inf))
-            if _better(fine, best[0]):
-                best = fine, start
+            candidate = fine, start, fine.share_within(c.voxel)
+            if _better(candidate, best):
+                best = candidate
         return best
+
+    def usual_fit(self) -> float:
+        """The median fit share of the last registrations that held (0.9 before three;
+        until then no fit is doubted: a map of one or two sweeps fits the next one
+        poorly within a voxel, 60 % on a 16-beam lidar)."""
+        return float(np.median(self._fits)) if len(self._fits) >= 3 else 0.9
 
     def _heading_search(self, source: np.ndarray, guess: np.ndarray, reach: float,
                         keep: int = 3) -> list[np.ndarray]:
@@ -189,30 +209,41 @@ class LidarOdometry:
             self.poses.append(guess)
             self._odom_prev = odom
             return guess
+        merge = True
         if len(self.map) == 0:
             pose = guess
             self.last = None
         else:
             threshold = self.threshold()
-            self.last, guess = self._register(cloud.source, guess, threshold)
+            self.last, guess, fit = self._register(cloud.source, guess, threshold)
             pose = self.last.pose
             miss = invert(guess) @ pose
             if (not np.isfinite(pose).all() or self.last.inliers < MIN_INLIERS
                     or np.linalg.norm(miss[:3, 3]) > threshold + MISS_SLACK):
                 self.failures += 1
                 pose = guess
+            elif len(self._fits) >= 3 and fit < DOUBT_BELOW * self.usual_fit():
+                self.doubtful += 1
+                if self.first_doubtful is None:
+                    self.first_doubtful = len(self.poses)
+                merge = False
+            else:
+                self._fits.append(fit)
             step = invert(self.poses[-1]) @ pose
             if len(self.poses) >= 2 and (np.linalg.norm(step[:3, 3]) > MIN_MOTION
                                          or len(self._corrections) < 3):
                 self._corrections.append(
                     float(np.linalg.norm(miss[:3, 3]) + c.max_range
                           * np.linalg.norm(rotation_log(miss[:3, :3]))))
-        self.map.add(apply(pose, cloud.insert), pose[:3, 3])
+        if merge:
+            self.map.add(apply(pose, cloud.insert), pose[:3, 3])
         self.poses.append(pose)
         self._odom_prev = odom
         return pose
 
 
-def _better(a: Registration, b: Registration) -> bool:
-    """Whether registration ``a`` fits better than ``b``: more inliers, then lower rms."""
-    return (a.inliers, -a.rms) > (b.inliers, -b.rms)
+def _better(a: tuple[Registration, np.ndarray, float],
+            b: tuple[Registration, np.ndarray, float]) -> bool:
+    """Whether fit ``a`` (registration, prior, fit share) holds better than ``b``: a
+    higher fit share, then lower rms."""
+    return (a[2], -a[0].rms) > (b[2], -b[0].rms)

@@ -15,23 +15,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..errors import InputError
-
-
-def _octomap():
-    try:
-        import octomap
-    except ImportError as exc:  # pragma: no cover - depends on the installation
-        raise InputError("OctoMap support needs octomap-python: pip install "
-                         "'slam_hilbert[octomap]'") from exc
-    return octomap
-
-
-def have_octomap() -> bool:
-    try:
-        _octomap()
-    except InputError:
-        return False
-    return True
+from ..io.octomap_tree import have_octomap, octomap_module  # noqa: F401 - have_octomap: re-exported
 
 
 class OctoMapBaseline:
@@ -43,7 +27,7 @@ class OctoMapBaseline:
             raise InputError("OctoMap resolution must be > 0")
         self.resolution = float(resolution)
         self.max_range = float(max_range)
-        self.tree = _octomap().OcTree(self.resolution)
+        self.tree = octomap_module().OcTree(self.resolution)
 
     def insert(self, points: np.ndarray, origin: np.ndarray) -> None:
         """One cloud: returns ``(N, 3)`` and the sensor origin (3,), fixed frame."""
@@ -182,7 +166,7 @@ def export_octree(hmap, path: str | Path, resolution: float,
         raise InputError(f"bounds must be 6 numbers (xmin xmax ymin ymax zmin zmax), got "
                          f"{len(bounds)}")
     lo, hi = export_extent(bounds, resolution)
-    tree = _octomap().OcTree(float(resolution))
+    tree = octomap_module().OcTree(float(resolution))
     clamp = (tree.getClampingThresMinLog(), tree.getClampingThresMaxLog())
     C = voxel_centres(tuple(v for pair in zip(lo, hi, strict=True) for v in pair), resolution)
     n_occ = n_free = 0
@@ -237,7 +221,7 @@ def count_leaves(tree) -> tuple[int, int]:
 def tree_occupancy(tree, X: np.ndarray) -> np.ndarray:
     """p(occupied) of each point ``(N, 3)`` in an OctoMap tree (one built here or read
     from ``.bt``): its leaf's probability, 0.5 where the tree knows nothing."""
-    null = _octomap().NullPointerException
+    null = octomap_module().NullPointerException
     out = np.full(len(X), 0.5)
     search = tree.search
     for i, x in enumerate(np.asarray(X, dtype=np.float64)):
@@ -253,5 +237,5 @@ def read_octree(path: str | Path):
     if not Path(path).exists():
         raise InputError(f"{path}: no such file")
     if Path(path).suffix.lower() == ".ot":
-        return _octomap().OcTree.read(str(path).encode())
-    return _octomap().OcTree(str(path).encode())
+        return octomap_module().OcTree.read(str(path).encode())
+    return octomap_module().OcTree(str(path).encode())

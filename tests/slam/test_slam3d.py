@@ -277,3 +277,57 @@ def test_point_covariances_match_monte_carlo_of_the_pose(seed):
     ana = point_covariances(pts, T, cov6, 0.0)
     for a, m in zip(ana, mc, strict=True):
         assert np.linalg.norm(a - m) < 0.03 * np.linalg.norm(m)
+
+
+def _walker_errors(world, steps, start, seed=0, replace=None):
+    """The front end without odometry on a walker's clouds (``walked_poses``): each
+    consecutive pair's error against the truth (m, rad), and the front end. ``replace``
+    maps a frame number to a cloud that stands in for that frame's."""
+    from slam_hilbert.sim.posed_log import walked_poses
+
+    truth = walked_poses(steps, start, 0.9, seed=seed)
+    fe = LidarOdometry(LidarOdometryConfig())
+    poses = []
+    for k, T in enumerate(truth):
+        cloud = replace[k] if replace and k in replace else _cloud(world, T, seed=k)
+        poses.append(fe.step(cloud, np.eye(4), None))
+    errors = [transform_error(invert(truth[k - 1]) @ truth[k],
+                              invert(poses[k - 1]) @ poses[k]) for k in range(1, len(truth))]
+    return np.array(errors), fe
+
+
+TURNS_APART = ([(0.0, 0.0)] * 6 + [(0.36, 0.0)] * 30
+               + [(0.0, np.radians(a)) for a in (43, 40, 35, 32, 30)] + [(0.36, 0.0)] * 20
+               + [(0.0, np.radians(a)) for a in (43, 30, 17, -40, -35, -15)]
+               + [(0.36, 0.0)] * 6)
+
+
+def test_front_end_without_odometry_holds_frames_far_apart_with_sharp_turns():
+    """A walker's frames 0.5 s apart without odometry, down a furnished office corridor
+    (degenerate along its axis but for doors and what is seen through them): it turns
+    about in five frames of 30–43° (after which the adaptive threshold is at its widest,
+    2 m, so that a fit 30° off keeps nearly every point within it), walks back, then
+    turns 43°, 30°, 17°, −40°, −35°, −15° in turn. Constant velocity foresees none of the
+    turns; the fit's share within a voxel tells the wrong fits, the heading search finds
+    the right ones, and every frame pair stays on the truth (the inlier share alone lost
+    the track here: up to 3.6 m and 174° off on one pair)."""
+    from slam_hilbert.sim.world3d import offices_world
+
+    e, fe = _walker_errors(offices_world(), TURNS_APART, (2.0, 1.15, 0.0))
+    assert e[:, 0].max() < 0.1 and np.degrees(e[:, 1]).max() < 2.0, e.round(3)
+    assert fe.searches >= 5 and fe.doubtful == 0 and fe.failures == 0
+
+
+def test_a_cloud_that_fits_nowhere_is_counted_doubtful_and_kept_out_of_the_map():
+    """One frame carries a cloud of another place (the warehouse's, in the aisles): no
+    heading fits it, so it is counted doubtful (the replay warns) and not merged, and the
+    frames after it still register to an unspoilt map: their pairs across it and after
+    it match the truth."""
+    from slam_hilbert.sim.world3d import warehouse_world
+
+    steps = [(0.3, 0.0)] * 16
+    stranger = _cloud(warehouse_world(), _pose(12.0, 3.0, 1.0, z=0.9))
+    e, fe = _walker_errors(aisles_world(), steps, (8.0, 9.5, 0.0), replace={8: stranger})
+    assert fe.doubtful == 1 and fe.first_doubtful == 8
+    fine = np.delete(e, [7, 8], axis=0)  # the pairs into and out of the stranger
+    assert fine[:, 0].max() < 0.05 and np.degrees(fine[:, 1]).max() < 1.0, e.round(3)
