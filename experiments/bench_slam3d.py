@@ -69,10 +69,9 @@ def replay(log: Path, out: Path, *extra: str) -> dict:
     return m
 
 
-def anchor(name: str, log: Path, odometry_guess: bool) -> dict | None:
-    """KISS-ICP or GenZ-ICP on the log's clouds in base_link's frame, with its own
-    motion model or (KISS-ICP) the odometry increment as its guess; ATE as it stands
-    (both start at the first odometry pose) and after the best rigid alignment."""
+def anchor_odometry(name: str, max_range: float = 40.0):
+    """A KISS-ICP or GenZ-ICP odometry (None when not installed) at the project's voxel
+    (0.3 m, close to max_range / 100), deskew off."""
     try:
         if name == "kiss_icp":
             from kiss_icp.config import load_config
@@ -83,9 +82,18 @@ def anchor(name: str, log: Path, odometry_guess: bool) -> dict | None:
     except ImportError:
         return None
     cfg = load_config(None)
-    cfg.data.max_range, cfg.data.min_range, cfg.data.deskew = 40.0, 0.5, False
-    cfg.mapping.voxel_size = 0.3  # the project's voxel, close to max_range / 100
-    odo = Odometry(cfg)
+    cfg.data.max_range, cfg.data.min_range, cfg.data.deskew = max_range, 0.5, False
+    cfg.mapping.voxel_size = 0.3
+    return Odometry(cfg)
+
+
+def anchor(name: str, log: Path, odometry_guess: bool) -> dict | None:
+    """KISS-ICP or GenZ-ICP on the log's clouds in base_link's frame, with its own
+    motion model or (KISS-ICP) the odometry increment as its guess; ATE as it stands
+    (both start at the first odometry pose) and after the best rigid alignment."""
+    odo = anchor_odometry(name)
+    if odo is None:
+        return None
     idx = index_cloud_log(log)
     est, gt, prev = [], [], None
     t = time.perf_counter()

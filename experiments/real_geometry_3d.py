@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from bench_slam3d import replay
+from bench_slam3d import anchor_odometry, replay
 from common import require
 
 from slam_hilbert.evaluation.metrics import aligned_position_rms
@@ -77,19 +77,9 @@ def write_log(path: Path, world: VoxelWorld, variant: str) -> int:
 
 def anchor(name: str, log: Path) -> dict | None:
     """KISS-ICP or GenZ-ICP with its own constant-velocity model; ATE after alignment."""
-    try:
-        if name == "kiss_icp":
-            from kiss_icp.config import load_config
-            from kiss_icp.kiss_icp import KissICP as Odometry
-        else:
-            from genz_icp.config import load_config
-            from genz_icp.genz_icp import GenZICP as Odometry
-    except ImportError:
+    odo = anchor_odometry(name, max_range=30.0)
+    if odo is None:
         return None
-    cfg = load_config(None)
-    cfg.data.max_range, cfg.data.min_range, cfg.data.deskew = 30.0, 0.5, False
-    cfg.mapping.voxel_size = 0.3
-    odo = Odometry(cfg)
     idx = index_cloud_log(log)
     est, gt = [], []
     t = time.perf_counter()

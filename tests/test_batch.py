@@ -12,6 +12,7 @@ from slam_hilbert.sim.world2d import SimConfig, simulate
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_batch_replays_every_log_and_reports_the_broken_one(tmp_path, capsys):
     pytest.importorskip("distributed")
     logs = []

@@ -100,6 +100,7 @@ def test_a_2d_log_with_utm_odometry_replays_as_at_home(tmp_path):
     assert np.abs(t_far[:, 1:3] - UTM[:2] - t_home[:, 1:3]).max() < 0.02
 
 
+@pytest.mark.long
 def test_a_3d_log_with_utm_odometry_replays_as_at_home(tmp_path):
     log = tmp_path / "home.mcap"
     simulate_3d(log, LidarSimConfig(duration=6.0, azimuths=180, scan_rate=5.0))

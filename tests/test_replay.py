@@ -61,6 +61,7 @@ def test_a_closed_place_stops_drawing_closures_and_the_trajectory_holds(tmp_path
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_identical_rooms_give_nofalse_closures(tmp_path):
     for seed in (2, 3):
         log = tmp_path / f"twins{seed}.mcap"

@@ -129,6 +129,7 @@ def test_pcd_encodings_and_time_fields_read_back_as_written(tmp_path):
     assert np.abs(read_frame(tmp_path / "a.ply").points - pts).max() < 1e-5
 
 
+@pytest.mark.long
 def test_a_kitti_folder_replays_without_odometry_onto_its_poses(frames, tmp_path, capsys):
     clouds, poses, stamps = frames
     folder = _kitti_folder(tmp_path / "seq", clouds, poses, stamps)
