@@ -26,12 +26,12 @@ from common import figure, result_paths, save_result, table
 from table5_3d import scan_split, train_hilbert
 
 from slam_hilbert.evaluation.metrics import roc_auc
+from slam_hilbert.io.octomap_tree import have_octomap
 from slam_hilbert.maps.compact import write_compact_map
 from slam_hilbert.maps.hilbert_map import load_map
 from slam_hilbert.viz.octomap_export import (
     OctoMapBaseline,
     export_octree,
-    have_octomap,
     read_octree,
     tree_occupancy,
 )

@@ -32,9 +32,10 @@ from slam_hilbert import HilbertMap
 from slam_hilbert.config import RunConfig
 from slam_hilbert.evaluation.metrics import roc_auc
 from slam_hilbert.features import make_features
+from slam_hilbert.io.octomap_tree import have_octomap
 from slam_hilbert.maps.compact import write_compact_map
 from slam_hilbert.sensors.cloud import ray_samples
-from slam_hilbert.viz.octomap_export import OctoMapBaseline, export_octree, have_octomap
+from slam_hilbert.viz.octomap_export import OctoMapBaseline, export_octree
 
 RESOLUTIONS = (0.05, 0.1, 0.2, 0.3)
 BATCH = 2000

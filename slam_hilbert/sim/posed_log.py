@@ -18,10 +18,9 @@ from ..geometry.se3 import (
     increment,
     invert,
     make_transform,
-    matrix_to_quaternion,
 )
 from .voxel_world import VoxelWorld
-from .world3d import LidarSimConfig, World3D, lidar_directions, lidar_points
+from .world3d import LidarSimConfig, World3D, lidar_directions, lidar_points, pose7
 
 START_STAMP = 1000.0  # s: the first frame's stamp
 
@@ -84,11 +83,10 @@ def write_posed_log(path: str | Path, world: World3D | VoxelWorld, poses: np.nda
         for k, T in enumerate(poses):
             t = START_STAMP + k * frame_dt
             if odometry is not None:
-                q = matrix_to_quaternion(odometry[k][:3, :3])
-                w.write_odometry(t, np.concatenate([odometry[k][:3, 3], q]))
-                w.write_tf3d(t, "odom", "base_link", odometry[k][:3, 3], q)
-            w.write_odometry(t, np.concatenate([T[:3, 3], matrix_to_quaternion(T[:3, :3])]),
-                             topic="/ground_truth", frame_id="map")
+                odom7 = pose7(odometry[k])
+                w.write_odometry(t, odom7)
+                w.write_tf3d(t, "odom", "base_link", odom7[:3], odom7[3:])
+            w.write_odometry(t, pose7(T), topic="/ground_truth", frame_id="map")
             w.write_cloud(t, lidar_points(world, T, dirs, lidar, rng), frame_id="lidar",
                           height=lidar.rings)
     return len(poses)

@@ -357,12 +357,12 @@ def simulate_3d(out: str | Path, cfg: LidarSimConfig | None = None) -> dict:
                     rng.normal(0, cfg.odom_walk_rot, 3), rng.normal(0, cfg.odom_walk_trans, 3)]))
             T_odom = planar_transform(odom[k]) @ walk  # on the body: each cloud's error
             T_true = planar_transform(truth[k])
-            odom7, correction7 = _pose7(T_odom), _pose7(T_true @ invert(T_odom))
+            odom7, correction7 = pose7(T_odom), pose7(T_true @ invert(T_odom))
             w.write_odometry(t0 + t, odom7)
             w.write_tf3d(t0 + t, "odom", "base_link", odom7[:3], odom7[3:])
             w.write_tf3d(t0 + t, "map", "odom", correction7[:3], correction7[3:])
             if k % per == 0:
-                w.write_odometry(t0 + t, _pose7(T_true), topic="/ground_truth", frame_id="map")
+                w.write_odometry(t0 + t, pose7(T_true), topic="/ground_truth", frame_id="map")
                 if cfg.sweep:
                     pts, times = _sweep(world, planar, cfg, t, mount, dirs, rng)
                     w.write_cloud(t0 + t, pts, frame_id="lidar", height=cfg.rings,
@@ -375,5 +375,6 @@ def simulate_3d(out: str | Path, cfg: LidarSimConfig | None = None) -> dict:
             "rays_per_cloud": len(dirs)}
 
 
-def _pose7(T: np.ndarray) -> np.ndarray:
+def pose7(T: np.ndarray) -> np.ndarray:
+    """A 4×4 transform as (x y z, qx qy qz qw), as odometry messages and TF carry it."""
     return np.concatenate([T[:3, 3], matrix_to_quaternion(T[:3, :3])])

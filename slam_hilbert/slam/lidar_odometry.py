@@ -112,14 +112,14 @@ class LidarOdometry:
         return last.copy()
 
     def _register(self, source: np.ndarray, guess: np.ndarray, threshold: float
-                  ) -> tuple[Registration, np.ndarray, float]:
+                  ) -> tuple[Registration, np.ndarray]:
         """Registration from the motion prior; when odometry gives the prior and constant
         velocity disagrees with it by more than the threshold (wheels that slipped, a
         jump in the log), from both; when the fit holds poorly (its fit share under
         ``SEARCH_BELOW`` of the last clouds': a turn the prior did not foresee, frames
         far apart, no odometry), from the best headings of a coarse search too
         (``_heading_search``). The fit that holds best is kept (then the lower rms).
-        Returns the registration, the prior it started from and its fit share.
+        Returns the registration and the prior it started from.
 
         The fit share is the share of the cloud's points within one voxel of the map, not
         the inlier share within the adaptive threshold: after a few sharp turns that
@@ -129,29 +129,26 @@ class LidarOdometry:
         sigma = (c.prior_rot_sigma, c.prior_trans_sigma)
         # constant velocity is a guess, not a measurement: held far more loosely
         loose = (c.cv_rot_sigma, c.cv_trans_sigma)
-        first = register(source, self.map, guess, threshold,
-                         sigma if self._odom_prev is not None else loose)
-        best = first, guess, first.share_within(c.voxel)
+        best = register(source, self.map, guess, threshold,
+                        sigma if self._odom_prev is not None else loose), guess
         if self._odom_prev is not None and len(self.poses) >= 2:
             cv = self._constant_velocity()
             apart = invert(guess) @ cv  # a jump in the odometry's place or its heading
             if (np.linalg.norm(apart[:3, 3]) > threshold
                     or np.linalg.norm(rotation_log(apart[:3, :3])) > SWITCH_TURN):
-                fit = register(source, self.map, cv, threshold, loose)
-                other = fit, cv, fit.share_within(c.voxel)
-                if _better(other, best):
+                other = register(source, self.map, cv, threshold, loose), cv
+                if _better(other[0], best[0], c.voxel):
                     self.prior_switches += 1
                     best = other
-        if best[2] >= SEARCH_BELOW * self.usual_fit():
+        if best[0].share_within(c.voxel) >= SEARCH_BELOW * self.usual_fit():
             return best
         self.searches += 1
         for start in self._heading_search(source, best[1], SEARCH_REACH):
             coarse = register(source, self.map, start, max(threshold, SEARCH_REACH),
                               (np.inf, np.inf))
             fine = register(source, self.map, coarse.pose, threshold, (np.inf, np.inf))
-            candidate = fine, start, fine.share_within(c.voxel)
-            if _better(candidate, best):
-                best = candidate
+            if _better(fine, best[0], c.voxel):
+                best = fine, start
         return best
 
     def usual_fit(self) -> float:
@@ -215,7 +212,8 @@ class LidarOdometry:
             self.last = None
         else:
             threshold = self.threshold()
-            self.last, guess, fit = self._register(cloud.source, guess, threshold)
+            self.last, guess = self._register(cloud.source, guess, threshold)
+            fit = self.last.share_within(c.voxel)
             pose = self.last.pose
             miss = invert(guess) @ pose
             if (not np.isfinite(pose).all() or self.last.inliers < MIN_INLIERS
@@ -242,8 +240,7 @@ class LidarOdometry:
         return pose
 
 
-def _better(a: tuple[Registration, np.ndarray, float],
-            b: tuple[Registration, np.ndarray, float]) -> bool:
-    """Whether fit ``a`` (registration, prior, fit share) holds better than ``b``: a
-    higher fit share, then lower rms."""
-    return (a[2], -a[0].rms) > (b[2], -b[0].rms)
+def _better(a: Registration, b: Registration, reach: float) -> bool:
+    """Whether fit ``a`` holds better than ``b``: a higher share of its points within
+    ``reach`` of the map, then a lower rms."""
+    return (a.share_within(reach), -a.rms) > (b.share_within(reach), -b.rms)

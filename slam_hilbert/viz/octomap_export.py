@@ -15,7 +15,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..errors import InputError
-from ..io.octomap_tree import have_octomap, octomap_module  # noqa: F401 - have_octomap: re-exported
+from ..io.octomap_tree import octomap_module
 
 
 class OctoMapBaseline:
