@@ -20,8 +20,9 @@ from common import machine, save_result, table
 
 from slam_hilbert.config import RunConfig
 from slam_hilbert.io.cloud_log import index_cloud_log, read_clouds
+from slam_hilbert.maps.cloud_mapping import sampling_of
 from slam_hilbert.maps.mapping import make_map
-from slam_hilbert.pipeline.clouds import TRAIN_BATCH, sampling_of, thin_points
+from slam_hilbert.pipeline.clouds import TRAIN_BATCH, thin_points
 from slam_hilbert.sensors.cloud import ray_samples
 from slam_hilbert.sim.world3d import LidarSimConfig, lidar_model, simulate_3d
 

@@ -100,9 +100,9 @@ def same_points_aucs(log: Path, world: VoxelWorld, run: Path,
     from slam_hilbert.evaluation.metrics import roc_auc
     from slam_hilbert.geometry.se3 import make_transform
     from slam_hilbert.io.octomap_tree import have_octomap
+    from slam_hilbert.maps.cloud_mapping import sampling_of
     from slam_hilbert.maps.hilbert_map import load_map
     from slam_hilbert.pipeline.cloud_truth import WorldTests
-    from slam_hilbert.pipeline.clouds import sampling_of
     from slam_hilbert.viz.octomap_export import OctoMapBaseline
 
     sampling = sampling_of(load_run_config(run / "config.toml"))

@@ -154,8 +154,8 @@ def scan_table(quick: bool, tmp: Path) -> tuple[list[dict], dict]:
 
 def sim_table(quick: bool, tmp: Path) -> list[dict]:
     from slam_hilbert.io.cloud_log import WORLD3D_ATTACHMENT, index_cloud_log, read_clouds
+    from slam_hilbert.maps.cloud_mapping import sampling_of
     from slam_hilbert.pipeline.cloud_truth import world_test_points
-    from slam_hilbert.pipeline.clouds import sampling_of
     from slam_hilbert.pipeline.run import run_replay
     from slam_hilbert.sim.world3d import LidarSimConfig, World3D, simulate_3d
 

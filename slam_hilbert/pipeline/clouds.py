@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError, LogFormatError, SlamHilbertError
-from ..geometry.se3 import apply, invert
+from ..geometry.se3 import invert
 from ..io.cloud_log import (
     BASE_FRAME,
     CloudLogIndex,
@@ -30,6 +30,7 @@ from ..io.mcap_records import message_count
 from ..io.prefetch import prefetched
 from ..io.tum import write_tum3d
 from ..io.window import clip_records
+from ..maps.cloud_mapping import sampling_of
 from ..maps.map_thread import MapThread
 from ..maps.mapping import make_map
 from ..sensors.cloud import CloudRecord, CloudSamplingConfig, ray_samples, sweep_undone
@@ -38,7 +39,6 @@ from ..slam.system3d import SlamSystem3D
 from ..telemetry import Skip, Stage
 from ..viz.foxglove import FoxgloveWriter
 from ..viz.render3d import occupied_voxels, save_slices_png, slice_heights, voxel_resolution
-from .cloud_mapping import CloudMapper
 from .cloud_truth import WorldTests, truth_metrics
 from .replay import ReplayPipeline
 
@@ -46,14 +46,6 @@ log = logging.getLogger(__name__)
 
 TRAIN_BATCH = 1 << 16  # samples per partial_fit: clouds are gathered up to this many
 FAILED_SHARE = 0.1  # clouds whose registration failed, as a share, before a warning
-
-
-def sampling_of(cfg) -> CloudSamplingConfig:
-    """The 3D sampling rules of a run configuration."""
-    s = cfg.sampling
-    return CloudSamplingConfig(s.free_per_metre, s.hit_margin, s.no_return_length,
-                               cfg.input.max_range, cfg.input.min_range, voxel=s.voxel,
-                               budget=s.cloud_budget)
 
 
 def budget_index(points: np.ndarray, sampling: CloudSamplingConfig,
@@ -104,10 +96,10 @@ class CloudReplayPipeline(ReplayPipeline):
         self.point_counts: Counter = Counter()
         self._tree_deskews = self._slam_deskews = 0  # counted by each thread apart
         self.n_samples = 0
-        self.slam = (SlamSystem3D.from_config(self.cfg.lidar) if self.cfg.poses == "slam"
+        self.slam = (SlamSystem3D(self.cfg, self.timer) if self.cfg.poses == "slam"
                      else None)
-        self.mapper = CloudMapper(self.cfg) if self.slam is not None else None
         self.system = self.slam  # what ``run_replay``'s on_finish gets in 3D
+        # the log's poses: the pipeline trains the map itself (SLAM's system does so)
         self._map = MapThread(self.timer, self.cfg.map.background)
         self._train_rng = np.random.default_rng([self.cfg.map.seed, 1])
         pending: list[tuple[np.ndarray, np.ndarray]] = []
@@ -229,40 +221,27 @@ class CloudReplayPipeline(ReplayPipeline):
 
     def _slam_step(self, rec: CloudRecord, points: np.ndarray,
                    cloud: FrontEndCloud | None = None) -> None:
-        """One cloud through 3D SLAM; a keyframe's samples (base frame) go to the map at
-        its estimate, and a closure re-presents the keyframes it moved. Map work runs on
-        the map thread (``[map] background``) in the order it is queued, with its inputs
-        fixed when queued (poses copied, marginals read here: iSAM2 is not shared)."""
-        with self.timer.stage(Stage.TRACKING):
-            k = self.slam.step(rec, cloud)
-        if k is None:
-            return
-        X_base, y, counts = ray_samples(points, rec.mount, self.sampling, self.rng)
-        self.point_counts.update(counts)
-        pose = self.slam.graph.pose(k).copy()
-        self._keep_fit_sample(apply(pose, X_base), y, k)
-        self._map.run(Stage.MAPPING, len(y), self.mapper.add, X_base, y, pose)
-        if self.slam.closed:
-            poses = self.slam.keyframe_poses()  # a new array: the estimate moves on
-            marginals = ([self.slam.graph.marginal(i) for i in range(len(poses))]
-                         if self.mapper.gaussian else None)
-            self._map.run(Stage.ADAPTATION, 0, self.mapper.adapt, poses,
-                          marginals.__getitem__ if marginals else None)
+        """One cloud through 3D SLAM (which trains the map with a keyframe's rays to
+        ``points``); a keyframe's samples are kept for the pictures and ``check_fit``."""
+        made = self.slam.step(rec, points, cloud)
+        if made.keyframe is not None:
+            self._keep_fit_sample(made.X, made.y, made.keyframe)
 
     def _slam_finish(self, rebuild: bool) -> None:
         """The trajectory at the final estimate; the map rebuilt there when asked."""
         self.times, poses = (list(v) for v in self.slam.trajectory())
         self.base_poses = poses
-        self.hmap = self.mapper.hmap
+        mapper = self.slam.mapper
+        self.point_counts.update(mapper.point_counts)
         with self.step("finishing the map thread's queued work"):
-            self._map.close()
-        if rebuild and self.cfg.adaptation.final_map == "rebuild" and self.mapper.samples:
+            self.slam.close()
+        self.hmap = self.slam.hmap
+        if rebuild and self.cfg.adaptation.final_map == "rebuild" and mapper.samples:
             with self.step(f"rebuilding the map at the final poses of "
-                           f"{len(self.mapper.samples)} keyframes"), \
-                    self.timer.stage(Stage.MAPPING):
-                self.mapper.rebuild(self.slam.keyframe_poses())
-        self.hmap = self.mapper.hmap
-        self.n_samples = self.mapper.n_samples
+                           f"{len(mapper.samples)} keyframes"):
+                self.slam.rebuild_map()
+        self.hmap = self.slam.hmap
+        self.n_samples = mapper.n_samples
 
     def _nothing_to_map(self) -> InputError:
         """The error for a log none of whose clouds gave a training sample."""

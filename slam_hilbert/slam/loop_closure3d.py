@@ -13,12 +13,20 @@ accepts it only when most of the cloud lies on the submap (``min_inliers``) at a
 
 from __future__ import annotations
 
+import logging
+from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry.se3 import adjoint, apply, invert, rotation_exp
+from ..geometry.se3 import adjoint, apply, invert, rotation_exp, rotation_log
 from .icp3d import Registration, VoxelHashMap, register
+from .pose_graph3d import PoseGraph3D
+
+log = logging.getLogger(__name__)
+
+LOOP_ITERATIONS = 3  # iSAM2 updates after a closure (its correction settles)
+CHI2_6_999 = 22.46  # χ² of 6 degrees of freedom at 99.9 %
 
 
 @dataclass
@@ -36,6 +44,7 @@ class LoopClosure3DConfig:
     min_inliers: float = 0.7
     max_rms: float = 0.06
     voxel: float = 0.3
+    every: int = 2  # keyframes searched: every this many
 
 
 @dataclass
@@ -104,3 +113,57 @@ def body_covariance(reg: Registration) -> np.ndarray:
     its result, as a ``BetweenFactorPose3`` wants it."""
     A = adjoint(invert(reg.pose))
     return A @ reg.covariance() @ A.T
+
+
+class LoopCloser3D:
+    """Searches every ``cfg.every``-th new keyframe for a closure with an earlier one and
+    adds the first verified, consistent one to the graph (the 3D ``LoopCloser``).
+
+    ``clouds`` are the keyframes' base-frame points (voxel-thinned), ``travelled`` the
+    path length at each keyframe: both lists grow with the system's keyframes."""
+
+    def __init__(self, cfg: LoopClosure3DConfig, graph: PoseGraph3D,
+                 clouds: list[np.ndarray], travelled: list[float], counts: Counter) -> None:
+        self.cfg = cfg
+        self.graph = graph
+        self.clouds = clouds
+        self.travelled = travelled
+        self.counts = counts
+        self.closures: list[LoopResult] = []
+
+    def search(self, j: int) -> list[LoopResult]:
+        """The closure found for keyframe ``j`` (at most one; already optimised)."""
+        if j % self.cfg.every:
+            return []
+        poses = self.graph.poses()
+        cov = self.graph.marginal(j)
+        sigma_xy = float(np.sqrt(max(cov[3, 3], cov[4, 4])))
+        sigma_yaw = float(np.sqrt(cov[2, 2]))
+        for i in candidates(poses[:, :3, 3], np.asarray(self.travelled), j, sigma_xy,
+                            self.cfg):
+            self.counts["loop_candidates"] += 1
+            guess = invert(poses[i]) @ poses[j]
+            reg = verify(self.clouds[j], submap(self.clouds, poses, i, self.cfg), guess,
+                         sigma_xy, sigma_yaw, self.cfg)
+            if reg is None:
+                self.counts["loop_rejected"] += 1
+                continue
+            loop = LoopResult(i, j, reg.pose, body_covariance(reg), reg)
+            if not self._consistent(loop, guess):
+                self.counts["loop_inconsistent"] += 1
+                continue
+            self.graph.add_loop(i, j, loop.relative, loop.covariance)
+            self.graph.update(LOOP_ITERATIONS)
+            self.closures.append(loop)
+            log.debug("loop %d -> %d: %d%% inliers, rms %.3f m", i, j,
+                      round(100 * reg.inliers), reg.rms)
+            return [loop]  # one closure per keyframe; the estimate has moved
+        return []
+
+    def _consistent(self, loop: LoopResult, estimate: np.ndarray) -> bool:
+        """χ² test (6 dof, 99.9 %) of the closure against the estimate T_i_j under the
+        graph's joint marginal and the registration's own covariance."""
+        cov = self.graph.relative_covariance(loop.i, loop.j) + loop.covariance
+        d = invert(estimate) @ loop.relative
+        r = np.concatenate([rotation_log(d[:3, :3]), d[:3, 3]])
+        return float(r @ np.linalg.solve(cov, r)) <= CHI2_6_999

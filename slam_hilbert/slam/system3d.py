@@ -1,104 +1,132 @@
-"""3D SLAM, one cloud at a time: the lidar front end, keyframes on a Pose3 graph, loop
-closures; the map frame is the odometry frame of the first cloud (the first keyframe is
-anchored at its odometry pose, as in 2D).
+"""``SlamSystem3D``: one call per cloud; composes the lidar front end, the Pose3 graph, the
+loop closer and the map updater (the 3D ``SlamSystem``). The map frame is the odometry
+frame of the first cloud (the first keyframe is anchored at its odometry pose, as in 2D).
 
-``step`` returns the new keyframe's index when the cloud became one (the caller maps it),
-else None; ``closed`` says whether that step closed a loop (the keyframes moved).
-Between keyframes a cloud's pose is its keyframe's estimate composed with the front-end
-motion since, so every cloud follows a correction.
+Keyframes are made every ``keyframe_distance`` m or ``keyframe_rotation`` rad of
+front-end motion; each trains the map at its estimate (on the map thread with
+``[map] background``), and a closure re-presents the keyframes it moved. Between
+keyframes a cloud's pose is its keyframe's estimate composed with the front-end motion
+since, so every cloud follows a correction.
+
+The parts side by side (2D → 3D): ``frontend.FrontEnd`` → ``lidar_odometry.LidarOdometry``
+(on ``icp3d``), ``pose_graph.PoseGraph`` → ``pose_graph3d.PoseGraph3D``,
+``loop_closure.LoopCloser`` → ``loop_closure3d.LoopCloser3D``, ``maps.mapping.MapUpdater``
+→ ``maps.cloud_mapping.CloudMapUpdater``.
 """
 
 from __future__ import annotations
 
-import logging
 from collections import Counter
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..config import Lidar3DConfig
-from ..geometry.se3 import invert, rotation_log
+from ..config import RunConfig
+from ..geometry.se3 import apply, invert, rotation_log
+from ..maps.cloud_mapping import CloudMapUpdater
+from ..maps.hilbert_map import HilbertMap
 from ..sensors.cloud import CloudRecord
+from ..telemetry import Stage, StageTimer
 from .icp3d import first_per_voxel
 from .lidar_odometry import FrontEndCloud, LidarOdometry, LidarOdometryConfig
-from .loop_closure3d import (
-    LoopClosure3DConfig,
-    LoopResult,
-    body_covariance,
-    candidates,
-    submap,
-    verify,
-)
+from .loop_closure3d import LoopCloser3D, LoopClosure3DConfig, LoopResult
 from .pose_graph3d import PoseGraph3D
 
-log = logging.getLogger(__name__)
-
-LOOP_ITERATIONS = 3  # iSAM2 updates after a closure (its correction settles)
-CHI2_6_999 = 22.46  # χ² of 6 degrees of freedom at 99.9 %
 ODOM_WINDOW = 50  # keyframes whose odometry disagreement sets its spread
 ODOM_MIN_KEYFRAMES = 10  # before this many, the odometry is not trusted at all
 ODOM_FLOOR = np.array([1e-4, 1e-4, 1e-4, 5e-4, 5e-4, 5e-4])  # rad, m
 ODOM_ADVANTAGE = 4.0  # variance ratio to the front end's below which an axis is used
 UNINFORMATIVE = 1e6  # variance of an axis the odometry factor leaves to the others
+TRANS_SIGMA_PER_M = 0.005  # front-end factor's spread per metre between keyframes
+ROT_SIGMA_PER_M = 0.0005  # rad per metre
+
+
+@dataclass
+class CloudStep:
+    """What one cloud did: the keyframe it became (None: only tracked), the closure it
+    made, and (a keyframe) its map samples in the map frame at its estimate then."""
+
+    keyframe: int | None = None
+    closures: list[LoopResult] = field(default_factory=list)
+    X: np.ndarray | None = None  # (M, 3) samples, map frame
+    y: np.ndarray | None = None  # (M,) labels (1 occupied, 0 free)
 
 
 class SlamSystem3D:
-    """Keyframes every ``kf_distance`` m or ``kf_rotation`` rad of front-end motion."""
+    """The stepper: ``step(record, points)`` per cloud in stamp order; ``close`` at the
+    end (and ``rebuild_map`` for ``final_map = "rebuild"``)."""
 
-    def __init__(self, frontend: LidarOdometryConfig | None = None,
-                 loops: LoopClosure3DConfig | None = None, kf_distance: float = 1.0,
-                 kf_rotation: float = 0.35, trans_sigma_per_m: float = 0.005,
-                 rot_sigma_per_m: float = 0.0005, loop_every: int = 2,
-                 odometry_factors: bool = False) -> None:
-        self.frontend = LidarOdometry(frontend)
-        self.loops = loops or LoopClosure3DConfig()
-        self.kf_distance, self.kf_rotation = kf_distance, kf_rotation
-        self.trans_sigma_per_m, self.rot_sigma_per_m = trans_sigma_per_m, rot_sigma_per_m
-        self.loop_every = loop_every
-        self.odometry_factors = odometry_factors
+    def __init__(self, cfg: RunConfig, timer: StageTimer | None = None) -> None:
+        lc = cfg.lidar
+        self.cfg = cfg
+        self.timer = timer or StageTimer()
+        self.frontend = LidarOdometry(LidarOdometryConfig(
+            voxel=lc.voxel, max_range=lc.map_radius, min_range=lc.min_range,
+            max_per_voxel=lc.max_per_voxel, initial_threshold=lc.initial_threshold,
+            max_threshold=lc.max_threshold, prior_rot_sigma=lc.odom_prior_rot,
+            prior_trans_sigma=lc.odom_prior_trans))
+        self.kf_distance, self.kf_rotation = lc.keyframe_distance, lc.keyframe_rotation
+        self.odometry_factors = lc.odometry_factors
         self.graph = PoseGraph3D()
+        self.counts: Counter = Counter()
         self.kf_front: list[np.ndarray] = []  # front-end pose of each keyframe
         self.kf_odom: list[np.ndarray | None] = []  # the log's odometry at each keyframe
         self._odom_disagreement: list[np.ndarray] = []
         self._odom_pending: list[tuple[int, int, np.ndarray]] = []
         self.kf_clouds: list[np.ndarray] = []  # base-frame points for loop closure
         self.travelled: list[float] = []
+        self.loop_closer = LoopCloser3D(
+            LoopClosure3DConfig(min_travel=lc.loop_min_travel, radius=lc.loop_radius,
+                                min_inliers=lc.loop_min_inliers, max_rms=lc.loop_max_rms,
+                                voxel=lc.voxel),
+            self.graph, self.kf_clouds, self.travelled, self.counts)
+        self.mapper = CloudMapUpdater(cfg, self.timer)
         self.stamps: list[float] = []
         self.cloud_kf: list[int] = []  # per cloud: its keyframe
         self.cloud_front: list[np.ndarray] = []
-        self.closures: list[LoopResult] = []
-        self.counts: Counter = Counter()
-        self.closed = False
         self._anchor: np.ndarray | None = None  # odometry pose of the first cloud
         self._front0 = np.eye(4)  # the front end's pose of the first cloud
 
-    @classmethod
-    def from_config(cls, cfg: Lidar3DConfig) -> SlamSystem3D:
-        fe = LidarOdometryConfig(voxel=cfg.voxel, max_range=cfg.map_radius,
-                                 min_range=cfg.min_range, max_per_voxel=cfg.max_per_voxel,
-                                 initial_threshold=cfg.initial_threshold,
-                                 max_threshold=cfg.max_threshold,
-                                 prior_rot_sigma=cfg.odom_prior_rot,
-                                 prior_trans_sigma=cfg.odom_prior_trans)
-        loops = LoopClosure3DConfig(min_travel=cfg.loop_min_travel, radius=cfg.loop_radius,
-                                    min_inliers=cfg.loop_min_inliers,
-                                    max_rms=cfg.loop_max_rms, voxel=cfg.voxel)
-        return cls(fe, loops, cfg.keyframe_distance, cfg.keyframe_rotation,
-                   odometry_factors=cfg.odometry_factors)
+    @property
+    def closures(self) -> list[LoopResult]:
+        return self.loop_closer.closures
 
-    def step(self, rec: CloudRecord, prepared: FrontEndCloud | None = None) -> int | None:
-        """One cloud (``prepared``: its ``frontend.prepare`` form, when made already)."""
-        self.closed = False
-        front = self.frontend.step(rec.points, rec.mount, rec.odom_pose, prepared)
-        if self._anchor is None:
-            self._anchor = rec.odom_pose.copy() if rec.odom_pose is not None else np.eye(4)
-            self._front0 = front.copy()
-        made = None
-        if self._is_keyframe(front):
-            made = self._add_keyframe(rec, front)
-        self.stamps.append(rec.stamp)
-        self.cloud_kf.append(len(self.kf_front) - 1)
-        self.cloud_front.append(front)
-        return made
+    @property
+    def hmap(self) -> HilbertMap:
+        """The map, once the map thread's queued work has run."""
+        return self.mapper.hmap
+
+    def step(self, rec: CloudRecord, points: np.ndarray | None = None,
+             prepared: FrontEndCloud | None = None) -> CloudStep:
+        """One cloud in stamp order: tracked by the front end (``prepared``: its
+        ``frontend.prepare`` form, when made already); a keyframe also joins the graph,
+        may close a loop, and trains the map with the rays to ``points`` (sensor frame;
+        default all of the cloud's, fewer within a sample budget)."""
+        with self.timer.stage(Stage.TRACKING):
+            front = self.frontend.step(rec.points, rec.mount, rec.odom_pose, prepared)
+            if self._anchor is None:
+                self._anchor = (rec.odom_pose.copy() if rec.odom_pose is not None
+                                else np.eye(4))
+                self._front0 = front.copy()
+            made = self._is_keyframe(front)
+            if made:
+                closures = self._add_keyframe(rec, front)
+            self.stamps.append(rec.stamp)
+            self.cloud_kf.append(len(self.kf_front) - 1)
+            self.cloud_front.append(front)
+        if not made:
+            return CloudStep()
+        k = len(self.kf_front) - 1
+        X_base, y = self.mapper.ray_samples(rec.points if points is None else points,
+                                            rec.mount)
+        pose = self.graph.pose(k)
+        self.mapper.train(X_base, y, pose)
+        if closures:
+            poses = self.graph.poses()  # a new array: the estimate moves on
+            marginals = ([self.graph.marginal(i) for i in range(len(poses))]
+                         if self.mapper.gaussian else None)  # iSAM2 is not shared
+            self.mapper.on_closure(poses, marginals.__getitem__ if marginals else None)
+        return CloudStep(k, closures, apply(pose, X_base), y)
 
     def motion(self) -> tuple[np.ndarray, float] | None:
         """base_link's last motion between clouds (4×4, in its own frame) and the seconds
@@ -119,8 +147,10 @@ class SlamSystem3D:
         """A front-end pose in the map frame, before any correction."""
         return self._anchor @ invert(self._front0) @ front
 
-    def _add_keyframe(self, rec: CloudRecord, front: np.ndarray) -> int:
-        self.kf_clouds.append(first_per_voxel(self.frontend.last_cloud, self.loops.voxel))
+    def _add_keyframe(self, rec: CloudRecord, front: np.ndarray) -> list[LoopResult]:
+        """A keyframe at front-end pose ``front``: its factors, then a loop search."""
+        self.kf_clouds.append(first_per_voxel(self.frontend.last_cloud,
+                                              self.loop_closer.cfg.voxel))
         if not self.kf_front:
             self.graph.add_first(self._in_map(front))
             self.travelled.append(0.0)
@@ -128,8 +158,8 @@ class SlamSystem3D:
             rel = invert(self.kf_front[-1]) @ front
             dist = float(np.linalg.norm(rel[:3, 3]))
             self.travelled.append(self.travelled[-1] + dist)
-            st = 0.001 + self.trans_sigma_per_m * dist
-            sr = 0.0002 + self.rot_sigma_per_m * dist
+            st = 0.001 + TRANS_SIGMA_PER_M * dist
+            sr = 0.0002 + ROT_SIGMA_PER_M * dist
             cov = np.diag([sr**2] * 3 + [st**2] * 3)
             guess = self.graph.pose(len(self.graph) - 1) @ rel
             self.graph.add_keyframe(guess, rel, cov)
@@ -137,10 +167,7 @@ class SlamSystem3D:
         self.kf_front.append(front)
         self.kf_odom.append(rec.odom_pose)
         self.graph.update()
-        k = len(self.kf_front) - 1
-        if k % self.loop_every == 0:
-            self._close_loops(k)
-        return k
+        return self.loop_closer.search(len(self.kf_front) - 1)
 
     def _add_odometry_factor(self, odom: np.ndarray | None, front_rel: np.ndarray,
                              front_cov: np.ndarray) -> None:
@@ -171,39 +198,14 @@ class SlamSystem3D:
                 self.counts["odometry_factors"] += 1
         self._odom_pending.clear()
 
-    def _close_loops(self, j: int) -> None:
-        poses = self.graph.poses()
-        cov = self.graph.marginal(j)
-        sigma_xy = float(np.sqrt(max(cov[3, 3], cov[4, 4])))
-        sigma_yaw = float(np.sqrt(cov[2, 2]))
-        for i in candidates(poses[:, :3, 3], np.asarray(self.travelled), j, sigma_xy,
-                            self.loops):
-            self.counts["loop_candidates"] += 1
-            guess = invert(poses[i]) @ poses[j]
-            reg = verify(self.kf_clouds[j], submap(self.kf_clouds, poses, i, self.loops),
-                         guess, sigma_xy, sigma_yaw, self.loops)
-            if reg is None:
-                self.counts["loop_rejected"] += 1
-                continue
-            loop = LoopResult(i, j, reg.pose, body_covariance(reg), reg)
-            if not self._consistent(loop, guess):
-                self.counts["loop_inconsistent"] += 1
-                continue
-            self.graph.add_loop(i, j, loop.relative, loop.covariance)
-            self.graph.update(LOOP_ITERATIONS)
-            self.closures.append(loop)
-            self.closed = True
-            log.debug("loop %d -> %d: %d%% inliers, rms %.3f m", i, j,
-                      round(100 * reg.inliers), reg.rms)
-            return  # one closure per keyframe; the estimate has moved
+    def rebuild_map(self) -> None:
+        """The map learnt anew from every keyframe at the final estimate."""
+        with self.timer.stage(Stage.MAPPING):
+            self.mapper.rebuild(self.keyframe_poses())
 
-    def _consistent(self, loop: LoopResult, estimate: np.ndarray) -> bool:
-        """χ² test (6 dof, 99.9 %) of the closure against the estimate T_i_j under the
-        graph's joint marginal and the registration's own covariance."""
-        cov = self.graph.relative_covariance(loop.i, loop.j) + loop.covariance
-        d = invert(estimate) @ loop.relative
-        r = np.concatenate([rotation_log(d[:3, :3]), d[:3, 3]])
-        return float(r @ np.linalg.solve(cov, r)) <= CHI2_6_999
+    def close(self) -> None:
+        """Wait for the map thread's queued work and stop it; raises its first error."""
+        self.mapper.close()
 
     # ---- poses ---------------------------------------------------------------------------
     def keyframe_poses(self) -> np.ndarray:

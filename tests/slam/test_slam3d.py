@@ -17,7 +17,7 @@ from slam_hilbert.geometry.se3 import (
     rotation_log,
     transform_error,
 )
-from slam_hilbert.pipeline.cloud_mapping import point_covariances
+from slam_hilbert.maps.cloud_mapping import point_covariances
 from slam_hilbert.sim.world3d import LidarSimConfig, aisles_world, lidar_directions, lidar_points
 from slam_hilbert.slam.icp3d import (
     GrowingRows,
