@@ -256,6 +256,9 @@ class Lidar3DConfig:
     odom_prior_rot: float = setting(0.3, positive, "rad: how firmly a registration is held "
                                     "to the odometry's turn where the geometry says little")
     odom_prior_trans: float = setting(1.0, positive, "m: ... and to its translation")
+    point_to_point: float = setting(0.0, non_negative, "weight of point-to-point terms for "
+                                    "correspondences on non-planar neighbourhoods, against "
+                                    "the planar ones (GenZ-ICP's mix; 0: planes only)")
     keyframe_distance: float = setting(1.0, positive, "m travelled between keyframes")
     odometry_factors: bool = setting(False, None, "the log's odometry as graph factors on "
                                      "the axes where it beats the front end")

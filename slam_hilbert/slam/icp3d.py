@@ -24,7 +24,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .._jit import HAVE_NUMBA
-from ..geometry.se3 import apply, increment, invert
+from ..geometry.se3 import apply, increment, invert, skew
 from .icp3d_kernels import plane_fits, point_to_plane_system
 
 NORMAL_NEIGHBOURS = 16
@@ -289,15 +289,17 @@ class Registration:
 
 def register(source: np.ndarray, target: VoxelHashMap, guess: np.ndarray,
              threshold: float, prior_sigma: tuple[float, float] = (0.05, 0.5),
-             max_iterations: int = 30, tol: float = 1e-4, compiled: bool | None = None
-             ) -> Registration:
+             max_iterations: int = 30, tol: float = 1e-4, compiled: bool | None = None,
+             point_weight: float = 0.0) -> Registration:
     """Point-to-plane ICP of ``source`` points ``(N, 3)`` (their own frame) onto
     ``target`` from ``guess`` (4×4); correspondences farther than ``threshold`` (m) are
     ignored. ``prior_sigma`` (rad, m) holds the result near the guess where the data say
     nothing (none: ``(inf, inf)``). A step under ``tol`` (rad and m) ends it: KISS-ICP's
     criterion, 0.1 mm (a tenth of that took 8.4 iterations a cloud instead of 6.0 on the
-    64-beam log, for the same track). Each iteration's system is summed by a compiled
-    loop when numba is there (``compiled`` None), else by NumPy."""
+    64-beam log, for the same track). ``point_weight`` > 0 adds point-to-point terms
+    for the correspondences whose neighbourhood is not planar (GenZ-ICP's idea: edges and
+    clutter pin the directions a corridor's planes leave open). Each iteration's system
+    is summed by a compiled loop when numba is there (``compiled`` None), else by NumPy."""
     T = guess.copy()
     compiled = HAVE_NUMBA if compiled is None else compiled
     prior = np.diag([prior_sigma[0] ** -2] * 3 + [prior_sigma[1] ** -2] * 3)
@@ -312,9 +314,11 @@ def register(source: np.ndarray, target: VoxelHashMap, guess: np.ndarray,
         dist, idx = target.nearest(P, distance_upper_bound=threshold)
         if compiled:
             H_it, g, rms_it, matched = point_to_plane_system(
-                P, dist, idx, target.points, target.normals, target.planarity, scale2)
+                P, dist, idx, target.points, target.normals, target.planarity, scale2,
+                point_weight)
         else:
-            H_it, g, rms_it, matched = _point_to_plane_system(P, dist, idx, target, scale2)
+            H_it, g, rms_it, matched = _point_to_plane_system(P, dist, idx, target, scale2,
+                                                              point_weight)
         share = matched / len(P)
         if matched < 6:
             break
@@ -338,7 +342,7 @@ def register(source: np.ndarray, target: VoxelHashMap, guess: np.ndarray,
 
 
 def _point_to_plane_system(P: np.ndarray, dist: np.ndarray, idx: np.ndarray,
-                           target: VoxelHashMap, scale2: float
+                           target: VoxelHashMap, scale2: float, point_weight: float = 0.0
                            ) -> tuple[np.ndarray, np.ndarray, float, int]:
     """``icp3d_kernels.point_to_plane_system`` in NumPy (the interpreted path)."""
     ok = np.isfinite(dist)
@@ -350,7 +354,17 @@ def _point_to_plane_system(P: np.ndarray, dist: np.ndarray, idx: np.ndarray,
     J = np.hstack([np.cross(P, n), n])  # d r / d(ω, v) for p → exp(ω) p + v
     w = scale2 / (scale2 + r * r) ** 2 * target.planarity[idx]
     rms = float(np.sqrt(np.average(r * r, weights=w + 1e-12)))
-    return J.T @ (J * w[:, None]), J.T @ (w * r), rms, int(ok.sum())
+    H, g = J.T @ (J * w[:, None]), J.T @ (w * r)
+    if point_weight > 0:
+        planarity = target.planarity[idx]
+        alpha = max(planarity.mean(), 1e-3)
+        e = P - target.points[idx]
+        wp = (point_weight * (1 - alpha) / alpha * scale2
+              / (scale2 + np.einsum("ij,ij->i", e, e)) ** 2 * (1 - planarity))
+        Jp = np.concatenate([-skew(P), np.broadcast_to(np.eye(3), (len(P), 3, 3))], axis=2)
+        H = H + np.einsum("n,nki,nkj->ij", wp, Jp, Jp)
+        g = g + np.einsum("n,nki,nk->i", wp, Jp, e)
+    return H, g, rms, int(ok.sum())
 
 
 def _vee(R: np.ndarray) -> np.ndarray:

@@ -69,23 +69,28 @@ def plane_fits(points, neighbours):  # pragma: no cover - compiled
 
 
 @jit
-def point_to_plane_system(P, dist, idx, points, normals, planarity,
-                          scale2):  # pragma: no cover - compiled
-    """The Gauss–Newton system of one point-to-plane ICP iteration (as ``icp3d.register``'s
-    NumPy path): for the matched points (finite ``dist``) the residual r = (p − q)·n, its
-    row J = [p × n, n], the Geman–McClure weight times the target's planarity; returns
-    (H = Σ w JᵀJ, g = Σ w r J, the weighted rms of r, the number matched)."""
+def point_to_plane_system(P, dist, idx, points, normals, planarity, scale2,
+                          point_weight):  # pragma: no cover - compiled
+    """The Gauss–Newton system of one ICP iteration (as ``icp3d.register``'s NumPy path):
+    for the matched points (finite ``dist``) the point-to-plane residual r = (p − q)·n,
+    its row J = [p × n, n], weighted by Geman–McClure times the target's planarity; and,
+    with ``point_weight`` > 0, the point-to-point residual e = p − q, rows [−[p]ₓ, I],
+    weighted by Geman–McClure on |e| times (1 − planarity) times ``point_weight`` ×
+    (1 − α) / α, α the matched points' mean planarity (GenZ-ICP's share of planar
+    correspondences). Returns (H, g, the weighted rms of r, the number matched)."""
     H = np.zeros((6, 6))
     g = np.zeros(6)
     J = np.empty(6)
     wsum = 0.0
     wr2 = 0.0
     matched = 0
+    planar = 0.0
     for i in range(P.shape[0]):
         if not np.isfinite(dist[i]):
             continue
         matched += 1
         q = idx[i]
+        planar += planarity[q]
         nx, ny, nz = normals[q, 0], normals[q, 1], normals[q, 2]
         px, py, pz = P[i, 0], P[i, 1], P[i, 2]
         r = (px - points[q, 0]) * nx + (py - points[q, 1]) * ny + (pz - points[q, 2]) * nz
@@ -99,6 +104,43 @@ def point_to_plane_system(P, dist, idx, points, normals, planarity,
                 H[a, b] += wa * J[b]
         wsum += w + 1e-12
         wr2 += (w + 1e-12) * r * r
+    if point_weight > 0.0 and matched:
+        alpha = max(planar / matched, 1e-3)
+        scale = point_weight * (1.0 - alpha) / alpha
+        for i in range(P.shape[0]):
+            if not np.isfinite(dist[i]):
+                continue
+            q = idx[i]
+            px, py, pz = P[i, 0], P[i, 1], P[i, 2]
+            ex, ey, ez = px - points[q, 0], py - points[q, 1], pz - points[q, 2]
+            e2 = ex * ex + ey * ey + ez * ez
+            w = scale * scale2 / (scale2 + e2) ** 2 * (1.0 - planarity[q])
+            if w <= 0.0:
+                continue
+            # Jᵀ J = [[|p|²I − p pᵀ, [p]ₓ], [−[p]ₓ, I]], Jᵀ e = [p × e, e]
+            pp = px * px + py * py + pz * pz
+            H[0, 0] += w * (pp - px * px)
+            H[0, 1] -= w * px * py
+            H[0, 2] -= w * px * pz
+            H[1, 1] += w * (pp - py * py)
+            H[1, 2] -= w * py * pz
+            H[2, 2] += w * (pp - pz * pz)
+            # [p]ₓ = [[0, −pz, py], [pz, 0, −px], [−py, px, 0]] (rows ω, columns v)
+            H[0, 4] -= w * pz
+            H[0, 5] += w * py
+            H[1, 3] += w * pz
+            H[1, 5] -= w * px
+            H[2, 3] -= w * py
+            H[2, 4] += w * px
+            H[3, 3] += w
+            H[4, 4] += w
+            H[5, 5] += w
+            g[0] += w * (py * ez - pz * ey)
+            g[1] += w * (pz * ex - px * ez)
+            g[2] += w * (px * ey - py * ex)
+            g[3] += w * ex
+            g[4] += w * ey
+            g[5] += w * ez
     for a in range(6):
         for b in range(a):
             H[a, b] = H[b, a]

@@ -66,6 +66,7 @@ class LidarOdometryConfig:
     prior_trans_sigma: float = 1.0
     cv_rot_sigma: float = 0.3  # the constant-velocity prior's (rad, m)
     cv_trans_sigma: float = 1.0
+    point_weight: float = 0.0  # point-to-point terms where planes are few (``register``)
 
 
 class LidarOdometry:
@@ -129,14 +130,17 @@ class LidarOdometry:
         sigma = (c.prior_rot_sigma, c.prior_trans_sigma)
         # constant velocity is a guess, not a measurement: held far more loosely
         loose = (c.cv_rot_sigma, c.cv_trans_sigma)
+        pw = c.point_weight
         best = register(source, self.map, guess, threshold,
-                        sigma if self._odom_prev is not None else loose), guess
+                        sigma if self._odom_prev is not None else loose,
+                        point_weight=pw), guess
         if self._odom_prev is not None and len(self.poses) >= 2:
             cv = self._constant_velocity()
             apart = invert(guess) @ cv  # a jump in the odometry's place or its heading
             if (np.linalg.norm(apart[:3, 3]) > threshold
                     or np.linalg.norm(rotation_log(apart[:3, :3])) > SWITCH_TURN):
-                other = register(source, self.map, cv, threshold, loose), cv
+                other = register(source, self.map, cv, threshold, loose,
+                                 point_weight=pw), cv
                 if _better(other[0], best[0], c.voxel):
                     self.prior_switches += 1
                     best = other
@@ -145,8 +149,9 @@ class LidarOdometry:
         self.searches += 1
         for start in self._heading_search(source, best[1], SEARCH_REACH):
             coarse = register(source, self.map, start, max(threshold, SEARCH_REACH),
-                              (np.inf, np.inf))
-            fine = register(source, self.map, coarse.pose, threshold, (np.inf, np.inf))
+                              (np.inf, np.inf), point_weight=pw)
+            fine = register(source, self.map, coarse.pose, threshold, (np.inf, np.inf),
+                            point_weight=pw)
             if _better(fine, best[0], c.voxel):
                 best = fine, start
         return best

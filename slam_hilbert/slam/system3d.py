@@ -64,7 +64,7 @@ class SlamSystem3D:
             voxel=lc.voxel, max_range=lc.map_radius, min_range=lc.min_range,
             max_per_voxel=lc.max_per_voxel, initial_threshold=lc.initial_threshold,
             max_threshold=lc.max_threshold, prior_rot_sigma=lc.odom_prior_rot,
-            prior_trans_sigma=lc.odom_prior_trans))
+            prior_trans_sigma=lc.odom_prior_trans, point_weight=lc.point_to_point))
         self.kf_distance, self.kf_rotation = lc.keyframe_distance, lc.keyframe_rotation
         self.odometry_factors = lc.odometry_factors
         self.graph = PoseGraph3D()

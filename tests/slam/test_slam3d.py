@@ -136,6 +136,50 @@ def test_point_to_plane_icp_recovers_a_known_motion():
     assert np.allclose(numpy_reg.hessian, reg.hessian, rtol=1e-9, atol=1e-9)
 
 
+BLOBS = np.random.default_rng(9).uniform([-14, -1, 0.2], [14, 1, 2.3], (40, 3))
+
+
+def _corridor(rng: np.random.Generator, blobs: int) -> np.ndarray:
+    """A corridor along x (walls at y = ±1.2 and a floor, 30 m long: no plane of it says
+    where along x one is) with ``blobs`` of the fixed clutter (5 cm spheres of points:
+    no plane at all); a new draw of points on the same geometry each call, 5 mm noise."""
+    n = 6000
+    walls = np.c_[rng.uniform(-15, 15, n), np.where(rng.random(n) < 0.5, -1.2, 1.2),
+                  rng.uniform(0, 2.5, n)]
+    floor = np.c_[rng.uniform(-15, 15, n), rng.uniform(-1.2, 1.2, n), np.zeros(n)]
+    clutter = [c + rng.normal(scale=0.05, size=(150, 3)) for c in BLOBS[:blobs]]
+    pts = np.vstack([walls, floor, *clutter])
+    return pts + rng.normal(scale=0.005, size=pts.shape)
+
+
+def _corridor_fit(blobs: int, **kwargs):
+    rng = np.random.default_rng(3)
+    vm = VoxelHashMap(0.3)
+    vm.add(_corridor(rng, blobs), np.zeros(3))
+    truth = make_transform(np.array([0.25, 0.03, 0.0]), euler_to_quaternion(0, 0, 0.01))
+    source = apply(invert(truth), _corridor(rng, blobs)[::3])
+    return truth, source, vm, register(source, vm, np.eye(4), 0.5, (np.inf, np.inf),
+                                       **kwargs)
+
+
+def test_point_to_point_terms_add_the_clutter_s_information_along_the_corridor():
+    """GenZ-ICP's mix (``point_weight``): the non-planar correspondences' point-to-point
+    terms double the information along the corridor's axis in a cluttered corridor
+    (planes alone weight clutter by its small planarity) and the fit still lands on the
+    true motion; the compiled and NumPy systems agree with the terms on."""
+    truth, source, vm, planes = _corridor_fit(40)
+    _, _, _, mixed = _corridor_fit(40, point_weight=1.0)
+    assert mixed.hessian[3, 3] > 1.5 * planes.hessian[3, 3], (mixed.hessian[3, 3],
+                                                               planes.hessian[3, 3])
+    err = invert(truth) @ mixed.pose
+    assert np.abs(err[:3, 3]).max() < 0.02, err[:3, 3]
+    assert np.degrees(np.linalg.norm(rotation_log(err[:3, :3]))) < 0.2
+    numpy_mixed = register(source, vm, np.eye(4), 0.5, (np.inf, np.inf), point_weight=1.0,
+                           compiled=False)
+    assert np.abs(numpy_mixed.pose - mixed.pose).max() < 1e-9
+    assert np.allclose(numpy_mixed.hessian, mixed.hessian, rtol=1e-9, atol=1e-9)
+
+
 def test_voxel_map_neighbours_are_those_of_one_tree_over_all_its_points():
     """The settled and recent trees answer as one k-d tree over the map's points would,
     with recent points waiting, across rebuilds and a prune of points out of range."""
