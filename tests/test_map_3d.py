@@ -97,3 +97,31 @@ def test_default_alpha_follows_the_dimension():
     assert m2.effective_alpha == default_alpha(True, 2) == 1e-3
     assert m3.effective_alpha == default_alpha(True, 3) == 1e-4
     assert HilbertMap(SparseFeatures(), alpha=5e-3).fit(X2, y2).effective_alpha == 5e-3
+
+
+def test_the_3d_rebuild_presents_one_shuffle_of_every_keyframe_without_stacking_them():
+    """The rebuild gathers each chunk from the keyframes' base-frame samples: the same
+    rows, in the same order, at the same map-frame positions as the shuffle of all the
+    keyframes' samples placed at their poses and stacked (which held them all at once)."""
+    from slam_hilbert.config import RunConfig
+    from slam_hilbert.geometry.se3 import apply, euler_to_quaternion, make_transform
+    from slam_hilbert.maps.cloud_mapping import CloudMapUpdater
+
+    rng = np.random.default_rng(0)
+    mapper = CloudMapUpdater(RunConfig())
+    poses = []
+    for _ in range(7):
+        n = int(rng.integers(1, 500))
+        mapper.samples.append((rng.normal(size=(n, 3)).astype(np.float32),
+                               rng.integers(0, 2, n).astype(np.uint8)))
+        poses.append(make_transform(rng.normal(size=3),
+                                    euler_to_quaternion(*rng.normal(size=3))))
+    poses = np.array(poses)
+    X = np.vstack([apply(poses[k], s[0]) for k, s in enumerate(mapper.samples)])
+    y = np.concatenate([s[1] for s in mapper.samples])
+    starts = np.cumsum([0] + [len(s[1]) for s in mapper.samples])
+    order = rng.permutation(len(y))
+    for chunk in (order[:700], order[700:]):
+        X_chunk, y_chunk = mapper._gathered(chunk, starts, poses)
+        assert np.array_equal(X_chunk, X[chunk]) and np.array_equal(y_chunk, y[chunk])
+    mapper.close()

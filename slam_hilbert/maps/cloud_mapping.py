@@ -130,16 +130,34 @@ class CloudMapUpdater:
         return len(moved)
 
     def rebuild(self, poses: np.ndarray) -> None:
-        """A new map from every keyframe at ``poses``, in shuffled chunks (after the
-        queued work)."""
+        """A new map from every keyframe at ``poses``, in chunks of one shuffle of all
+        their samples (after the queued work). Each chunk is gathered from the keyframes
+        and placed when its turn comes, so the rebuild holds one chunk of map-frame
+        samples, not all of them (26 M samples of a 10-minute 64-beam log: 0.6 GB)."""
         self._worker.sync()
         self._hmap = make_map(self.cfg)
-        X = np.vstack([apply(poses[k], s[0]) for k, s in enumerate(self.samples)])
-        y = np.concatenate([s[1] for s in self.samples])
-        order = self.rng.permutation(len(y))
-        for s in range(0, len(y), CHUNK):
-            idx = order[s : s + CHUNK]
-            self._hmap.partial_fit(X[idx], y[idx])
+        starts = np.cumsum([0] + [len(s[1]) for s in self.samples])
+        order = self.rng.permutation(int(starts[-1]))
+        for s in range(0, len(order), CHUNK):
+            X, y = self._gathered(order[s : s + CHUNK], starts, poses)
+            self._hmap.partial_fit(X, y)
+
+    def _gathered(self, idx: np.ndarray, starts: np.ndarray, poses: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """Samples ``idx`` (positions in all keyframes' samples laid end to end, ``starts``
+        the first of each keyframe) in the map frame at ``poses``, in the order given."""
+        k = np.searchsorted(starts, idx, side="right") - 1
+        local = idx - starts[k]
+        X = np.empty((len(idx), 3))
+        y = np.empty(len(idx), np.uint8)
+        by_keyframe = np.argsort(k, kind="stable")
+        bounds = np.flatnonzero(np.diff(k[by_keyframe])) + 1
+        for rows in np.split(by_keyframe, bounds):
+            kf = int(k[rows[0]])
+            X_base, labels = self.samples[kf]
+            X[rows] = apply(poses[kf], X_base[local[rows]])
+            y[rows] = labels[local[rows]]
+        return X, y
 
     def close(self) -> None:
         """Finish the queued work and stop the map thread; raises its first error."""
