@@ -6,7 +6,7 @@ withheld as test data at their corrected poses. Maps: the one built before the c
 that map plus 1/2/3/5 passes over the corrected data (point or Gaussian inputs from the
 marginals), and a map from the corrected data only (5 passes).
 
-    python experiments/table4_adaptation.py [--quick] [--kind nystroem_tiled]
+    python experiments/table4_adaptation.py [--quick] [--kind nystroem_tiled] [--rewarm-clock T]
 
 ``--kind`` maps with another feature kind (the SLAM runs are the same): with tiled
 Nyström the Gaussian column uses the closed-form mean map instead of quadrature.
@@ -57,6 +57,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--kind", default="sparse", choices=CONFIGURABLE_KINDS,
                     help="feature kind of the maps (default: the library's, sparse)")
+    ap.add_argument("--rewarm-clock", type=float, default=None,
+                    help="[adaptation] rewarm_clock of the passes (default: the library's)")
     args = ap.parse_args()
     clf = require("intel/intel.clf.bz2")
     with tempfile.TemporaryDirectory() as tmp:
@@ -81,6 +83,8 @@ def main() -> None:
     yt = np.concatenate([kfs[k].samples.labels for k in np.flatnonzero(test)])
     cfg = RunConfig()
     cfg.features.kind = args.kind
+    if args.rewarm_clock is not None:
+        cfg.adaptation.rewarm_clock = args.rewarm_clock
     stale = make_map(cfg)
     for k in train:
         stale.partial_fit(pts(k, kb), kfs[k].samples.labels)
@@ -111,7 +115,8 @@ def main() -> None:
     print(f"{len(kfs)} keyframes, {len(after.closures)} loop closures; test: "
           f"{test.sum()} keyframes, {len(yt)} samples")
     print(table(rows, ["map", "auc", "paper", "seconds"]))
-    name = "table4_adaptation" + ("" if args.kind == "sparse" else f"_{args.kind}")
+    name = ("table4_adaptation" + ("" if args.kind == "sparse" else f"_{args.kind}")
+            + ("" if args.rewarm_clock is None else f"_rewarm{args.rewarm_clock:g}"))
     save_result(result_paths(name, args.quick).name,
                 {"seed": args.seed, "kind": args.kind, "rows": rows, "keyframes": len(kfs),
                  "closures": len(after.closures)})
