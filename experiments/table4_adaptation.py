@@ -7,6 +7,7 @@ that map plus 1/2/3/5 passes over the corrected data (point or Gaussian inputs f
 marginals), and a map from the corrected data only (5 passes).
 
     python experiments/table4_adaptation.py [--quick] [--kind nystroem_tiled] [--rewarm-clock T]
+                                            [--rewarm-scale S]
 
 ``--kind`` maps with another feature kind (the SLAM runs are the same): with tiled
 Nyström the Gaussian column uses the closed-form mean map instead of quadrature.
@@ -26,10 +27,10 @@ from common import figure, require, result_paths, save_result, table
 from slam_hilbert.config import RunConfig
 from slam_hilbert.evaluation.metrics import roc_auc
 from slam_hilbert.features import CONFIGURABLE_KINDS
-from slam_hilbert.geometry.se2 import compose, transform_points
+from slam_hilbert.geometry.se2 import between, compose, transform_points
 from slam_hilbert.io import read_log
 from slam_hilbert.io.convert import carmen_to_mcap
-from slam_hilbert.maps.mapping import make_map
+from slam_hilbert.maps.mapping import make_map, rewarm_clocks
 from slam_hilbert.sensors.uncertainty import sample_covariances
 from slam_hilbert.slam.system import SlamSystem
 
@@ -59,6 +60,8 @@ def main() -> None:
                     help="feature kind of the maps (default: the library's, sparse)")
     ap.add_argument("--rewarm-clock", type=float, default=None,
                     help="[adaptation] rewarm_clock of the passes (default: the library's)")
+    ap.add_argument("--rewarm-scale", type=float, default=None,
+                    help="[adaptation] rewarm_scale (m; default: the library's)")
     args = ap.parse_args()
     clf = require("intel/intel.clf.bz2")
     with tempfile.TemporaryDirectory() as tmp:
@@ -85,6 +88,8 @@ def main() -> None:
     cfg.features.kind = args.kind
     if args.rewarm_clock is not None:
         cfg.adaptation.rewarm_clock = args.rewarm_clock
+    if args.rewarm_scale is not None:
+        cfg.adaptation.rewarm_scale = args.rewarm_scale
     stale = make_map(cfg)
     for k in train:
         stale.partial_fit(pts(k, kb), kfs[k].samples.labels)
@@ -92,6 +97,13 @@ def main() -> None:
     y = np.concatenate([kfs[k].samples.labels for k in train])
     C = np.concatenate([sample_covariances(ka[k], covs[k], kfs[k].mount, kfs[k].samples,
                                            cfg.adaptation.range_sigma)[1] for k in train])
+    # each keyframe's samples restart their weights' clocks by how far it moved
+    d = between(kb[train], ka[train])
+    reach = np.array([kfs[k].samples.range.mean() for k in train])
+    clocks = np.repeat(rewarm_clocks(cfg.adaptation.rewarm_clock,
+                                     np.hypot(d[:, 0], d[:, 1]) + np.abs(d[:, 2]) * reach,
+                                     cfg.adaptation.rewarm_scale),
+                       [len(kfs[k].samples) for k in train])
     rows = [{"map": "before", "auc": roc_auc(yt, stale.occupancy(Xt)), "paper": 0.54}]
     for inputs in ("point", "gaussian"):
         probe = copy.deepcopy(stale)
@@ -103,7 +115,7 @@ def main() -> None:
                               (5, "5 passes")):
             t = time.perf_counter()
             if done == 0:
-                probe.rewarm(phi, cfg.adaptation.rewarm_clock)
+                probe.rewarm(phi, clocks)
             probe.partial_fit_features(phi, y, np.ones(len(y)), passes=passes - done)
             done = passes
             rows.append({"map": f"before + corrected, {label} ({inputs})",
@@ -116,7 +128,8 @@ def main() -> None:
           f"{test.sum()} keyframes, {len(yt)} samples")
     print(table(rows, ["map", "auc", "paper", "seconds"]))
     name = ("table4_adaptation" + ("" if args.kind == "sparse" else f"_{args.kind}")
-            + ("" if args.rewarm_clock is None else f"_rewarm{args.rewarm_clock:g}"))
+            + ("" if args.rewarm_clock is None else f"_rewarm{args.rewarm_clock:g}")
+            + ("" if args.rewarm_scale is None else f"_scale{args.rewarm_scale:g}"))
     save_result(result_paths(name, args.quick).name,
                 {"seed": args.seed, "kind": args.kind, "rows": rows, "keyframes": len(kfs),
                  "closures": len(after.closures)})

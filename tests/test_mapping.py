@@ -141,3 +141,35 @@ def test_auto_distribution_uses_gaussian_inputs_only_with_closed_form_features(
     assert backend.mapper.adapt(passes=1, min_shift=-1.0) > 0
     backend.mapper.sync()
     assert any(seen) is gaussian
+
+
+def test_rewarm_restarts_each_touched_weight_at_the_smallest_clock_of_its_rows():
+    """Per-row clocks (``[adaptation] rewarm_scale``): a weight touched by rows asking 5
+    and 400 restarts at 5, one touched only by the 400-row at 400 (if it was later),
+    untouched weights keep theirs; one clock for all is the old scalar rewarm exactly;
+    and the rule gives the full rewarm to a keyframe that moved far against the kernel,
+    almost none to one nudged by centimetres."""
+    import scipy.sparse as sp
+
+    from slam_hilbert.maps.mapping import rewarm_clocks
+
+    cfg = RunConfig()
+    hmap = make_map(cfg)
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-3, 3, (2000, 2))
+    hmap.partial_fit(X, (np.hypot(*X.T) < 2).astype(float))
+    st = hmap.sgd_
+    st.clock[:] = 1000.0
+    phi = sp.csr_matrix(([1.0, 1.0, 1.0], ([0, 1, 1], [3, 3, 7])), shape=(2, len(st.clock)))
+    hmap.rewarm(phi, np.array([5.0, 400.0]))
+    assert st.clock[3] == 5.0 and st.clock[7] == 400.0
+    assert (np.delete(st.clock, [3, 7]) == 1000.0).all()
+    same = make_map(cfg)
+    same.partial_fit(X, (np.hypot(*X.T) < 2).astype(float))
+    other = copy.deepcopy(same)
+    same.rewarm(phi, 20.0)
+    other.rewarm(phi, np.array([20.0, 20.0]))
+    assert np.array_equal(same.sgd_.clock, other.sgd_.clock)
+    clocks = rewarm_clocks(20.0, np.array([5.0, 0.5, 0.05]), 0.5)
+    assert clocks[0] < 20.3 and clocks[1] == 40.0 and clocks[2] > 2000.0
+    assert (rewarm_clocks(20.0, np.array([5.0, 0.05]), 0.0) == 20.0).all()

@@ -129,6 +129,10 @@ class AdaptationConfig:
         "form (Fourier, Nyström, tiled Nyström), points for sparse features")
     min_shift: float = setting(0.05, non_negative, "m (or rad): keyframes that moved less stay")
     rewarm_clock: float = setting(20.0, non_negative, "touched weights restart their clock here")
+    rewarm_scale: float = setting(0.0, non_negative,
+                             "m: with > 0, a keyframe that moved by s restarts its weights' "
+                             "clock at rewarm_clock x (1 + (rewarm_scale / s)^2), so small "
+                             "corrections keep what was learnt; 0 = rewarm_clock for all")
     max_sigma: float = setting(0.3, positive, "m: wider Gaussian inputs are presented as points")
     budget: float = setting(1.0, non_negative,
                        "a pass re-presents at most this many times the samples mapped since "

@@ -240,19 +240,27 @@ class HilbertMap(ParamsMixin):
             self._run(phi, y, sample_weight, order)
         return self
 
-    def rewarm(self, phi: np.ndarray | sp.csr_matrix, clock: float) -> None:
+    def rewarm(self, phi: np.ndarray | sp.csr_matrix, clock: float | np.ndarray) -> None:
         """Restart the learning-rate clock of the weights ``phi`` touches at most at
-        ``clock`` (local schedule), so corrected data can move weights learnt long ago;
-        with the global schedule the shared clock is wound back the same way."""
+        ``clock`` (local schedule; one per row of ``phi`` or one for all: a weight takes
+        the smallest of the rows that touch it), so corrected data can move weights
+        learnt long ago; with the global schedule the shared clock is wound back to the
+        smallest the same way."""
         if not self.is_fitted:
             return
         self._ensure_state(phi.shape[1])  # corrected data may reach new lattice cells
         st = self.sgd_
         if self.uses_local_clock and sp.issparse(phi):
-            cols = np.unique(phi.indices)
-            st.clock[cols] = np.minimum(st.clock[cols], clock)
+            clock = np.asarray(clock, np.float64)
+            if clock.ndim == 0 or (len(clock) and (clock == clock[0]).all()):
+                clock = float(clock) if clock.ndim == 0 else float(clock[0])
+                cols = np.unique(phi.indices)
+                st.clock[cols] = np.minimum(st.clock[cols], clock)
+                return
+            rows = np.repeat(np.arange(phi.shape[0]), np.diff(phi.indptr))
+            np.minimum.at(st.clock, phi.indices, clock[rows])
         else:
-            st.counters[0] = min(st.counters[0], clock)
+            st.counters[0] = min(st.counters[0], float(np.min(clock)))
 
     @property
     def _t0(self) -> float | None:

@@ -42,22 +42,34 @@ GAUSSIAN_ADAPT_CHUNK = 1 << 15
 
 
 def _chunked(parts, size: int):
-    """Rows of the ``(X, y)`` pairs of ``parts`` regrouped into consecutive chunks of
-    ``size`` rows (the last one shorter): the chunks a single stacked array would be cut
-    into, without ever stacking it."""
-    xs: list[np.ndarray] = []
-    ys: list[np.ndarray] = []
-    held = 0
-    for X, y in parts:
-        xs.append(X)
-        ys.append(y)
-        held += len(X)
-        while held >= size:
-            X_all, y_all = np.concatenate(xs), np.concatenate(ys)
-            yield X_all[:size], y_all[:size]
-            xs, ys, held = [X_all[size:]], [y_all[size:]], held - size
-    if held:
-        yield np.concatenate(xs), np.concatenate(ys)
+    """Rows of the tuples of aligned arrays in ``parts`` (e.g. ``(X, y)``) regrouped into
+    consecutive chunks of ``size`` rows (the last one shorter): the chunks a single
+    stacked array would be cut into, without ever stacking it."""
+    held: list[list[np.ndarray]] = []
+    n = 0
+    for arrays in parts:
+        held = held or [[] for _ in arrays]
+        for h, a in zip(held, arrays, strict=True):
+            h.append(a)
+        n += len(arrays[0])
+        while n >= size:
+            whole = [np.concatenate(h) for h in held]
+            yield tuple(a[:size] for a in whole)
+            held, n = [[a[size:]] for a in whole], n - size
+    if n:
+        yield tuple(np.concatenate(h) for h in held)
+
+
+def rewarm_clocks(clock: float, shifts: np.ndarray, scale: float) -> np.ndarray:
+    """The learning-rate clock to restart each keyframe's touched weights at: ``clock``
+    when its samples moved far against the kernel ``scale`` (m; the old weights are wrong
+    there), growing as (1 + (scale / shift)²) for smaller ``shifts`` (m), so a closure
+    that nudges keyframes by centimetres re-presents them without undoing what the weights
+    learnt; ``scale`` 0: ``clock`` for every keyframe."""
+    shifts = np.asarray(shifts, dtype=np.float64)
+    if scale <= 0:
+        return np.full(len(shifts), float(clock))
+    return clock * (1.0 + (scale / np.maximum(shifts, 1e-9)) ** 2)
 
 
 def wide_inputs(covs: np.ndarray, max_sigma: float) -> np.ndarray:
@@ -187,32 +199,35 @@ class MapUpdater:
             for k in moved:
                 self._trained_at[k] = poses[k].copy()
             self.counts[Count.ADAPTED_KEYFRAMES] += len(moved)
+            clocks = rewarm_clocks(c.rewarm_clock, self._shifts(moved, d), c.rewarm_scale)
+            sizes = [len(self.keyframes[k].samples) for k in moved]
             if distribution:
-                inputs = self._gaussian_inputs(moved, poses)
+                inputs = (*self._gaussian_inputs(moved, poses), np.repeat(clocks, sizes))
                 n_inputs = len(inputs[0])
             else:  # points: built chunk by chunk on the map thread (bounded memory)
-                frozen = [(k, poses[k].copy()) for k in moved]
-                n_inputs = sum(len(self.keyframes[k].samples) for k in moved)
+                frozen = [(k, poses[k].copy(), t) for k, t in zip(moved, clocks, strict=True)]
+                n_inputs = sum(sizes)
 
         def chunks():
             if distribution:
-                X, C, y, wide = inputs
-                for s in range(0, len(X), GAUSSIAN_ADAPT_CHUNK):
-                    yield (a[s : s + GAUSSIAN_ADAPT_CHUNK] for a in (X, C, y, wide))
+                for s in range(0, n_inputs, GAUSSIAN_ADAPT_CHUNK):
+                    yield (a[s : s + GAUSSIAN_ADAPT_CHUNK] for a in inputs)
                 return
-            for xs, ys in _chunked(((self._points_at(k, pose), self.keyframes[k].samples.labels)
-                                    for k, pose in frozen), ADAPT_CHUNK):
-                yield xs, None, ys, np.ones(len(xs), bool)
+            for xs, ys, ts in _chunked(
+                    ((self._points_at(k, pose), self.keyframes[k].samples.labels,
+                      np.full(len(self.keyframes[k].samples), t)) for k, pose, t in frozen),
+                    ADAPT_CHUNK):
+                yield xs, None, ys, np.ones(len(xs), bool), ts
 
         def present(hmap: HilbertMap) -> None:
             # in chunks of inputs (each shuffled), so memory stays bounded on long logs
-            for xs, cs, ys, points in chunks():
+            for xs, cs, ys, points, ts in chunks():
                 rows = [hmap.featurize(xs[points])] if points.any() else []
                 if not points.all():
                     rows.append(hmap.featurize(xs[~points], cs[~points]))
                 phi = stack_rows(rows, hmap.features.n_features_)
                 labels = np.concatenate([ys[points], ys[~points]])
-                hmap.rewarm(phi, c.rewarm_clock)
+                hmap.rewarm(phi, np.concatenate([ts[points], ts[~points]]))
                 hmap.partial_fit_features(phi, labels, np.ones(len(labels)), passes=passes)
 
         self._run(Stage.ADAPTATION, present, n_inputs)
@@ -244,6 +259,13 @@ class MapUpdater:
             self.counts[Count.ADAPTATION_INPUTS_AS_POINTS] += int(wide.sum())
         return X, C, y, wide
 
+    def _shifts(self, moved: list[int], d: np.ndarray) -> np.ndarray:
+        """How far each keyframe of ``moved``'s samples moved (m): its translation plus
+        its rotation × its samples' mean range, from the pose changes ``d`` ``(K, 3)``."""
+        d = d[moved]
+        reach = np.array([self.keyframes[k].samples.range.mean() for k in moved])
+        return np.hypot(d[:, 0], d[:, 1]) + np.abs(d[:, 2]) * reach
+
     def _within_budget(self, moved: list[int], shifts: np.ndarray, allowance: float
                        ) -> list[int]:
         """The keyframes of ``moved`` that moved most (mean displacement of their samples:
@@ -252,10 +274,7 @@ class MapUpdater:
         sizes = np.array([len(self.keyframes[k].samples) for k in moved], dtype=np.int64)
         if sizes.sum() <= allowance:
             return moved
-        d = shifts[moved]
-        reach = np.array([self.keyframes[k].samples.range.mean() for k in moved])
-        by_shift = np.argsort(-(np.hypot(d[:, 0], d[:, 1]) + np.abs(d[:, 2]) * reach),
-                              kind="stable")
+        by_shift = np.argsort(-self._shifts(moved, shifts), kind="stable")
         n = max(1, int(np.searchsorted(np.cumsum(sizes[by_shift]), allowance, side="right")))
         self.counts[Count.ADAPTATION_KEYFRAMES_DEFERRED] += len(moved) - n
         return [moved[i] for i in np.sort(by_shift[:n])]
