@@ -30,7 +30,7 @@ from slam_hilbert.features import CONFIGURABLE_KINDS
 from slam_hilbert.geometry.se2 import between, compose, transform_points
 from slam_hilbert.io import read_log
 from slam_hilbert.io.convert import carmen_to_mcap
-from slam_hilbert.maps.mapping import make_map, rewarm_clocks
+from slam_hilbert.maps.mapping import make_map, rewarm_clocks, sample_shifts
 from slam_hilbert.sensors.uncertainty import sample_covariances
 from slam_hilbert.slam.system import SlamSystem
 
@@ -98,10 +98,9 @@ def main() -> None:
     C = np.concatenate([sample_covariances(ka[k], covs[k], kfs[k].mount, kfs[k].samples,
                                            cfg.adaptation.range_sigma)[1] for k in train])
     # each keyframe's samples restart their weights' clocks by how far it moved
-    d = between(kb[train], ka[train])
     reach = np.array([kfs[k].samples.range.mean() for k in train])
-    clocks = np.repeat(rewarm_clocks(cfg.adaptation.rewarm_clock,
-                                     np.hypot(d[:, 0], d[:, 1]) + np.abs(d[:, 2]) * reach,
+    shifts = sample_shifts(between(kb[train], ka[train]), reach)
+    clocks = np.repeat(rewarm_clocks(cfg.adaptation.rewarm_clock, shifts,
                                      cfg.adaptation.rewarm_scale),
                        [len(kfs[k].samples) for k in train])
     rows = [{"map": "before", "auc": roc_auc(yt, stale.occupancy(Xt)), "paper": 0.54}]

@@ -60,6 +60,13 @@ def _chunked(parts, size: int):
         yield tuple(np.concatenate(h) for h in held)
 
 
+def sample_shifts(d: np.ndarray, reach: np.ndarray) -> np.ndarray:
+    """How far keyframes' samples moved (m): the translation of each pose change ``d``
+    ``(K, 3)`` (a keyframe's frame) plus its rotation × the samples' mean range
+    ``reach`` ``(K,)``."""
+    return np.hypot(d[:, 0], d[:, 1]) + np.abs(d[:, 2]) * reach
+
+
 def rewarm_clocks(clock: float, shifts: np.ndarray, scale: float) -> np.ndarray:
     """The learning-rate clock to restart each keyframe's touched weights at: ``clock``
     when its samples moved far against the kernel ``scale`` (m; the old weights are wrong
@@ -260,11 +267,9 @@ class MapUpdater:
         return X, C, y, wide
 
     def _shifts(self, moved: list[int], d: np.ndarray) -> np.ndarray:
-        """How far each keyframe of ``moved``'s samples moved (m): its translation plus
-        its rotation × its samples' mean range, from the pose changes ``d`` ``(K, 3)``."""
-        d = d[moved]
+        """``sample_shifts`` of the keyframes ``moved``, from all pose changes ``d``."""
         reach = np.array([self.keyframes[k].samples.range.mean() for k in moved])
-        return np.hypot(d[:, 0], d[:, 1]) + np.abs(d[:, 2]) * reach
+        return sample_shifts(d[moved], reach)
 
     def _within_budget(self, moved: list[int], shifts: np.ndarray, allowance: float
                        ) -> list[int]:
