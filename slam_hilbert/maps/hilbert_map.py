@@ -252,13 +252,9 @@ class HilbertMap(ParamsMixin):
         st = self.sgd_
         if self.uses_local_clock and sp.issparse(phi):
             clock = np.asarray(clock, np.float64)
-            if clock.ndim == 0 or (len(clock) and (clock == clock[0]).all()):
-                clock = float(clock) if clock.ndim == 0 else float(clock[0])
-                cols = np.unique(phi.indices)
-                st.clock[cols] = np.minimum(st.clock[cols], clock)
-                return
-            rows = np.repeat(np.arange(phi.shape[0]), np.diff(phi.indptr))
-            np.minimum.at(st.clock, phi.indices, clock[rows])
+            if clock.ndim:  # each stored entry takes its row's clock
+                clock = clock[np.repeat(np.arange(phi.shape[0]), np.diff(phi.indptr))]
+            np.minimum.at(st.clock, phi.indices, clock)
         else:
             st.counters[0] = min(st.counters[0], float(np.min(clock)))
 

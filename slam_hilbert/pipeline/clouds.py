@@ -235,7 +235,7 @@ class CloudReplayPipeline(ReplayPipeline):
         self.point_counts.update(mapper.point_counts)
         with self.step("finishing the map thread's queued work"):
             self.slam.close()
-        self.hmap = self.slam.hmap
+        self.hmap = self.slam.hmap  # the online map, kept should the rebuild fail
         if rebuild and self.cfg.adaptation.final_map == "rebuild" and mapper.samples:
             with self.step(f"rebuilding the map at the final poses of "
                            f"{len(mapper.samples)} keyframes"):

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
@@ -130,17 +131,14 @@ class LidarOdometry:
         sigma = (c.prior_rot_sigma, c.prior_trans_sigma)
         # constant velocity is a guess, not a measurement: held far more loosely
         loose = (c.cv_rot_sigma, c.cv_trans_sigma)
-        pw = c.point_weight
-        best = register(source, self.map, guess, threshold,
-                        sigma if self._odom_prev is not None else loose,
-                        point_weight=pw), guess
+        icp = partial(register, source, self.map, point_weight=c.point_weight)
+        best = icp(guess, threshold, sigma if self._odom_prev is not None else loose), guess
         if self._odom_prev is not None and len(self.poses) >= 2:
             cv = self._constant_velocity()
             apart = invert(guess) @ cv  # a jump in the odometry's place or its heading
             if (np.linalg.norm(apart[:3, 3]) > threshold
                     or np.linalg.norm(rotation_log(apart[:3, :3])) > SWITCH_TURN):
-                other = register(source, self.map, cv, threshold, loose,
-                                 point_weight=pw), cv
+                other = icp(cv, threshold, loose), cv
                 if _better(other[0], best[0], c.voxel):
                     self.prior_switches += 1
                     best = other
@@ -148,10 +146,8 @@ class LidarOdometry:
             return best
         self.searches += 1
         for start in self._heading_search(source, best[1], SEARCH_REACH):
-            coarse = register(source, self.map, start, max(threshold, SEARCH_REACH),
-                              (np.inf, np.inf), point_weight=pw)
-            fine = register(source, self.map, coarse.pose, threshold, (np.inf, np.inf),
-                            point_weight=pw)
+            coarse = icp(start, max(threshold, SEARCH_REACH), (np.inf, np.inf))
+            fine = icp(coarse.pose, threshold, (np.inf, np.inf))
             if _better(fine, best[0], c.voxel):
                 best = fine, start
         return best
