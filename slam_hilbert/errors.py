@@ -23,3 +23,7 @@ class TopicError(SlamHilbertError):
 
 class ConfigError(SlamHilbertError):
     """A configuration file or field is invalid."""
+
+
+class PlacementError(InputError):
+    """A log found no place in the prior map it was to be localized in or continue."""

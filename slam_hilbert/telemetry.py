@@ -29,6 +29,8 @@ class Stage:
     MAPPING = "mapping"  # online training and the final rebuild
     ADAPTATION = "adaptation"  # re-presenting moved keyframes after a closure
     MAP_WAIT = "map_wait"  # waiting for the map thread (see ``MAP_THREAD``)
+    PLACEMENT = "placement"  # the global search placing a log in a prior map
+    LOCALIZATION = "localization"  # scans registered to a prior map (--localize)
 
 
 # With the map trained on its own thread (``[map] background``), these stages run beside
@@ -58,6 +60,11 @@ class Count:
     ADAPTED_KEYFRAMES = "adapted_keyframes"
     ADAPTATION_INPUTS_AS_POINTS = "adaptation_inputs_wider_than_max_sigma_as_points"
     ADAPTATION_KEYFRAMES_DEFERRED = "adaptation_keyframes_deferred_by_budget"
+    PLACEMENT_SEARCHES = "prior_map_placement_searches"
+    NOT_PLACED = "scans_dropped_before_the_log_was_placed_in_the_prior_map"
+    LOCALIZED_SCANS = "scans_registered_to_the_prior"
+    LOCALIZATION_SEARCHES = "localization_searches"  # a correlative search before ICP
+    LOCALIZED_BY_ODOMETRY = "scans_carried_by_odometry_match_failed"
 
 
 class Skip:

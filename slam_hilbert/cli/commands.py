@@ -97,7 +97,9 @@ def _replay(log_path: Path, args: argparse.Namespace) -> int:
     try:
         with _progress("replay", finished=(ReplayInterrupted,)) as progress:
             metrics = run_replay(log_path, args.out, cfg, progress,
-                                 overwrite=args.overwrite, notify=progress.note)
+                                 overwrite=args.overwrite, notify=progress.note,
+                                 prior=getattr(args, "prior", None),
+                                 localize=getattr(args, "localize", False))
     except ReplayInterrupted as stop:
         print(summary(stop.metrics, args.out))
         print(f"slam-hilbert: {stop}; partial outputs in {args.out}/", file=sys.stderr)
@@ -133,7 +135,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         return 0
     info = simulate(args.out, SimConfig(world=args.world or "office", seed=args.seed,
                                         duration=args.duration if args.duration is not None
-                                        else 180.0))
+                                        else 180.0, odom_origin=args.odom_origin))
     print(f"wrote {args.out}: {info['scans']} scans in world {info['world']}")
     return 0
 

@@ -4,6 +4,7 @@ argument types that reject bad numbers with a one-line message."""
 from __future__ import annotations
 
 import argparse
+import math
 
 from .commands import (
     MAX_POSITION_SIGMA,
@@ -90,12 +91,24 @@ EXAMPLES = """examples:
   slam-hilbert info intel.mcap                        # topics, counts, duration
   slam-hilbert replay intel.mcap --out runs/intel
   slam-hilbert replay intel.mcap --out runs/first --duration 120
+  slam-hilbert replay intel.mcap --out runs/loc --start 120 --prior runs/first --localize
   slam-hilbert evaluate runs/intel --relations intel.relations
   slam-hilbert render runs/intel/map.npz --out map_2cm.png --resolution 0.02
   slam-hilbert export runs/intel/map.npz --pgm map.pgm      # map_server / nav2
   slam-hilbert batch logs/*.mcap --out runs/batch --workers 2
 
 slam-hilbert COMMAND --help describes each command's options."""
+
+
+def _odom_origin(text: str) -> tuple[float, float, float]:
+    """``X,Y,DEG`` → (x, y, θ rad)."""
+    try:
+        x, y, deg = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give X,Y,DEG, e.g. 3,-2,30") from None
+    if not all(math.isfinite(v) for v in (x, y, deg)):
+        raise argparse.ArgumentTypeError(f"{text!r}: must be finite")
+    return (x, y, math.radians(deg))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -159,6 +172,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a 3D world and a lidar at 10 Hz: PointCloud2 + TF + odometry")
     p.add_argument("--lidar", default="vlp16", choices=["vlp16", "os1-64"],
                    help="with --3d: 16 rings x 360 beams (vlp16) or 64 x 1024 (os1-64)")
+    p.add_argument("--odom-origin", type=_odom_origin, default="0,0,0",
+                   metavar="X,Y,DEG",
+                   help="2D: the odometry frame's offset from the world (m, m, degrees), "
+                        "as a second robot or a restarted driver has it (default: 0,0,0)")
 
     p = command("convert", "convert a CARMEN log or a ROS bag to the project's MCAP "
                            "layout, or cut a part of any log (--start / --duration / "
@@ -179,7 +196,10 @@ def build_parser() -> argparse.ArgumentParser:
                 "  slam-hilbert replay intel.mcap --out runs/intel\n"
                 "  slam-hilbert replay corrected.mcap --out runs/c --poses given\n"
                 "  slam-hilbert replay log.bag --out runs/b --scan-topic /front/scan\n"
-                "  slam-hilbert replay intel.mcap --out runs/i --start 60 --max-scans 500",
+                "  slam-hilbert replay intel.mcap --out runs/i --start 60 --max-scans 500\n"
+                "  slam-hilbert replay second.mcap --out runs/loc --prior runs/first "
+                "--localize\n"
+                "  slam-hilbert replay second.mcap --out runs/both --prior runs/first",
                 cmd_replay)
     p.add_argument("log", help="MCAP file, ROS 1 .bag, or ROS 2 bag folder")
     p.add_argument("--out", required=True, metavar="DIR", help="run folder to write")
@@ -191,6 +211,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scan or cloud topic (default: /scan or /points, else the only one)")
     p.add_argument("--odom-topic", default=None, metavar="TOPIC",
                    help="odometry topic (default: /odom, else the only one, else /tf)")
+    p.add_argument("--prior", default=None, metavar="RUN_DIR",
+                   help="a previous 2D run to start from: the session goes on (its graph "
+                        "and map extended, loops closed between the logs), or with "
+                        "--localize the log is tracked in its map; its files stay untouched")
+    p.add_argument("--localize", action="store_true",
+                   help="with --prior: poses in the prior's map frame, the map left as it is")
     window(p)
     p.add_argument("--overwrite", **overwrite)
 

@@ -11,6 +11,7 @@ from .sections import (
     InputConfig,
     KeyframeConfig,
     Lidar3DConfig,
+    LocalizationConfig,
     LoopClosureConfig,
     MapConfig,
     OutputConfig,
@@ -20,6 +21,7 @@ from .sections import (
 
 __all__ = [
     "AdaptationConfig", "FeatureConfig", "FrontendConfig", "GraphConfig", "InputConfig",
-    "KeyframeConfig", "Lidar3DConfig", "LoopClosureConfig", "MapConfig", "OutputConfig",
-    "RunConfig", "SamplesConfig", "config_from_dict", "load_config", "to_toml",
+    "KeyframeConfig", "Lidar3DConfig", "LocalizationConfig", "LoopClosureConfig",
+    "MapConfig", "OutputConfig", "RunConfig", "SamplesConfig", "config_from_dict",
+    "load_config", "to_toml",
 ]

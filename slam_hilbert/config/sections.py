@@ -296,6 +296,20 @@ class OutputConfig:
 
 
 @dataclass
+class LocalizationConfig:
+    """Runs against a prior map (``replay --prior``): placing the log in it."""
+
+    place_min_score: float = setting(0.55, ratio, "likelihood score a scan needs to be "
+                                     "placed in the prior map by the global search")
+    place_scans: int = setting(300, at_least(1), "scans tried for a place in the prior "
+                               "map before the run is refused")
+    place_min_inliers: float = setting(0.9, ratio, "share of a placed scan's returns ICP "
+                                       "must match (a corridor of another building fits "
+                                       "at 0.8–0.87)")
+    place_resolution: float = setting(0.1, positive, "m: cell of the global search")
+
+
+@dataclass
 class RunConfig:
     poses: str = setting("slam", one_of("slam", "given"))
     input: InputConfig = field(default_factory=InputConfig)
@@ -308,6 +322,7 @@ class RunConfig:
     loop_closure: LoopClosureConfig = field(default_factory=LoopClosureConfig)
     graph: GraphConfig = field(default_factory=GraphConfig)
     lidar: Lidar3DConfig = field(default_factory=Lidar3DConfig)
+    localization: LocalizationConfig = field(default_factory=LocalizationConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
 
     def to_dict(self) -> dict[str, Any]:

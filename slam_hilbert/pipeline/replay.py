@@ -87,6 +87,7 @@ class ReplayPipeline:
         self._started = time.perf_counter()
         if not self.log_path.exists():  # before the run folder: nothing to leave behind
             raise InputError(f"{self.log_path}: no such file or folder")
+        self.check_inputs()  # before the run folder: a refused run writes nothing
         with self._stop_on_signals(), self.compile:
             with self.timer.stage(Stage.IO):  # what no inner stage claims: reading, writing
                 self.prepare_outputs()
@@ -139,6 +140,9 @@ class ReplayPipeline:
         write_text_atomic(self.out / "config.toml", to_toml(self.cfg.to_dict()))
 
     # ---- the sensor model's stages (ScanReplayPipeline: 2D, CloudReplayPipeline: 3D) ---
+    def check_inputs(self) -> None:
+        """What must hold before anything is written (a prior run); raises ``InputError``."""
+
     def index_log(self) -> None:
         """Topics and the small tracks of the log (``self.index``, ``expected_scans``)."""
         raise NotImplementedError

@@ -19,7 +19,8 @@ log = logging.getLogger(__name__)
 
 MANIFEST = "manifest.json"
 RUN_FILES = ("config.toml", "map.npz", "map.png", "map.mcap", "trajectory.tum",
-             "keyframes.tum", "ground_truth.tum", "metrics.json")
+             "keyframes.tum", "ground_truth.tum", "graph.g2o", "keyframes.npz",
+             "metrics.json")
 
 
 def _previous_files(out: Path) -> list[str] | None:

@@ -4,16 +4,18 @@ pose graph, loop closure, map updates), and their outputs."""
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..errors import SlamHilbertError
+from ..errors import PlacementError, SlamHilbertError
 from ..evaluation.protocols import ate_rms, world_auc
 from ..geometry.se2 import compose, interpolate_poses, inverse, transform_points
 from ..io.mcap_index import LogIndex, index_log, read_world
 from ..io.mcap_reader import read_log
 from ..io.mcap_records import message_count
+from ..io.session_file import Session, write_session
 from ..io.window import clip_records
 from ..maps.mapping import make_map
 from ..sim.world2d import World
@@ -21,6 +23,7 @@ from ..slam.odom_lag import resolve_odom_time_offset
 from ..slam.system import SlamSystem
 from ..telemetry import Skip, Stage
 from .outputs import write_ground_truth, write_map_files, write_trajectories
+from .prior import SESSION_FILE, PriorRun, load_prior
 from .replay import ReplayPipeline
 
 log = logging.getLogger(__name__)
@@ -28,10 +31,30 @@ log = logging.getLogger(__name__)
 
 class ScanReplayPipeline(ReplayPipeline):
     """A LaserScan log replayed through ``SlamSystem``: poses from SLAM, odometry or the
-    log (``cfg.poses``)."""
+    log (``cfg.poses``); with ``prior`` (a run folder) the prior session goes on."""
 
     index: LogIndex | None
     system: SlamSystem | None
+
+    def __init__(self, *args: Any, prior: str | Path | None = None, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.prior_dir = prior
+        self.prior: PriorRun | None = None
+
+    def check_inputs(self) -> None:
+        if self.prior_dir is not None:
+            self.prior = load_prior(self.prior_dir, self.out)
+
+    def make_system(self) -> SlamSystem:
+        """The stepper of the log's scans (``replay_scans``)."""
+        if self.prior is None:
+            return SlamSystem(self.cfg, make_map(self.cfg), self.timer)
+        return SlamSystem(self.cfg, self.prior.hmap, self.timer, prior=self.prior.session)
+
+    @property
+    def first_scan_row(self) -> int:
+        """The row of this log's first scan in the trajectory (after a prior's scans)."""
+        return len(self.prior.session.track_stamps) if self.prior is not None else 0
 
     def index_log(self) -> None:
         inp = self.cfg.input
@@ -51,7 +74,7 @@ class ScanReplayPipeline(ReplayPipeline):
         (no final rebuild); any other error is kept in ``failure`` for after the partial
         outputs are written."""
         inp = self.cfg.input
-        self.system = SlamSystem(self.cfg, make_map(self.cfg), self.timer)
+        self.system = self.make_system()
         records = clip_records(read_log(self.log_path, reorder_window=inp.reorder_window,
                                         max_odom_gap=inp.max_odom_gap, stats=self.stats,
                                         index=self.index, odom_time_offset=self.offset,
@@ -68,6 +91,8 @@ class ScanReplayPipeline(ReplayPipeline):
                 self.failure = self._unusable_scans()
                 if self.failure is None:
                     self.system.finish()
+        except PlacementError as exc:  # nothing of this log was placed: a user error
+            self.failure = exc
         except SlamHilbertError as exc:
             log.error("replay stopped early: %s; writing what was computed", exc)
             self.stats.skipped[Skip.STOPPED_EARLY] += 1
@@ -90,11 +115,15 @@ class ScanReplayPipeline(ReplayPipeline):
         write_trajectories(self.out, times, poses,
                            np.array([kf.stamp for kf in system.keyframes]), key_poses)
         self.write_graph(system.graph)
+        if system.graph is not None:
+            self._write_session(system)
         if system.hmap.is_fitted:
             self.check_fit(system.hmap.occupancy, *self._training_sample(key_poses))
-            truth = self._truth_metrics(times, poses, keyscans)
+            new = slice(self.first_scan_row, None)  # this log's scans and keyframes
+            truth = self._truth_metrics(times[new], poses[new],
+                                        keyscans[system.session_start:])
             if truth:  # a simulated log: its true poses beside the trajectory, for evo
-                write_ground_truth(self.out, times, self.index.ground_truth_times,
+                write_ground_truth(self.out, times[new], self.index.ground_truth_times,
                                    self.index.ground_truth_poses)
             self.metrics.update(truth)
             self.metrics["map_picture_resolution_m"] = write_map_files(
@@ -102,6 +131,21 @@ class ScanReplayPipeline(ReplayPipeline):
                 f"Hilbert map ({cfg.features.kind}, poses: {cfg.poses})",
                 cfg.output.render_resolution, times, poses, key_poses, keyscans)
         self.metrics["odom_time_offset_s"] = self.offset
+
+    def _write_session(self, system: SlamSystem) -> None:
+        """``keyframes.npz``: what a later ``--prior`` run needs besides the graph."""
+        stamps, keys, deltas = system.scan_track_arrays()
+        parts = list(self.prior.session.parts) if self.prior is not None else []
+        parts.append({"log": str(self.log_path), "scans": len(stamps) - self.first_scan_row,
+                      "first_keyframe": system.session_start})
+        write_session(self.out / SESSION_FILE,
+                      Session([kf.record for kf in system.keyframes], stamps, keys, deltas,
+                              parts))
+        if self.prior is not None:
+            start = system.session_start
+            self.metrics["prior"] = {"run": str(self.prior.folder), "keyframes": start,
+                                     "scans": self.first_scan_row}
+            self.metrics["closures_to_prior"] = sum(c.j < start for c in system.closures)
 
     def _training_sample(self, key_poses: np.ndarray, target: int = 20000
                          ) -> tuple[np.ndarray, np.ndarray]:

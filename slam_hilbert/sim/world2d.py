@@ -260,6 +260,7 @@ class SimConfig:
     heading_bias: float = 0.0015  # rad per metre, systematic
     wheel_radius_bias: float = 0.0  # fraction: odometry reports (1 + b) × the distance
     mount: tuple[float, float, float] = (0.1, 0.0, 0.0)
+    odom_origin: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the world in the odometry frame
     seed: int = 0
     smoothing: float = 1.0  # metres: corner rounding of the route
     extra: dict = field(default_factory=dict)
@@ -334,7 +335,7 @@ def simulate(out: str | Path, cfg: SimConfig | None = None) -> dict:
     rng = np.random.default_rng(cfg.seed)
     t_odom = np.arange(0, cfg.duration, 1.0 / cfg.odom_rate)
     truth = route_poses(world, cfg, t_odom)
-    odom = drifting_odometry(truth, cfg, rng)
+    odom = compose(np.asarray(cfg.odom_origin, float), drifting_odometry(truth, cfg, rng))
     per = round(cfg.odom_rate / cfg.scan_rate)
     mount = np.asarray(cfg.mount, float)
     inc = cfg.fov / (cfg.beams - 1)

@@ -73,12 +73,20 @@ def branch_and_bound(source: np.ndarray, grids: PooledGrids, center: np.ndarray,
 
 @jit
 def _bound(levels, cells, r, level, a, b):  # pragma: no cover - compiled
-    """Mean over the points of rotation ``r`` of ``levels[level]`` at offset (a, b)."""
+    """Mean over the points of rotation ``r`` of ``levels[level]`` at offset (a, b). A
+    point left of (or below) the grid whose block reaches into it takes the block's part
+    inside, the grid's first cell, so the bound holds for windows wider than the grid's
+    margin (a global search)."""
     grid = levels[level]
     nx, ny = grid.shape
+    size = 1 << level
     total = 0.0
     for i in range(cells.shape[1]):
         cx, cy = cells[r, i, 0] + a, cells[r, i, 1] + b
+        if cx < 0 < cx + size:
+            cx = 0
+        if cy < 0 < cy + size:
+            cy = 0
         if 0 <= cx < nx and 0 <= cy < ny:
             total += grid[cx, cy]
     return total / cells.shape[1]

@@ -18,6 +18,7 @@ from .pose_graph import PoseGraph
 from .scan_matching import MIN_MATCH_POINTS, MatchResult, PointMap, correlative_match, icp
 
 TRACKING_MAX_DISTANCE = 0.3  # m: ICP gate for tracked scans (close to their keyframe)
+ANCHOR_COVARIANCE = np.diag([1e-6, 1e-6, 1e-8])  # the first keyframe's prior
 
 
 class FrontEnd:
@@ -45,10 +46,11 @@ class FrontEnd:
         self._issued = (1.0, 0.0)  # calibration the odometry factors were issued with
         self._thread = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="tracking")
                         if cfg.background else None)
+        self.session_start = 0  # the first keyframe of this log (after a prior's)
 
     def is_keyframe(self, rec: ScanRecord) -> bool:
         """Whether ``rec`` moved, turned or waited enough since the last keyframe."""
-        if not self.keyframes:
+        if len(self.keyframes) <= self.session_start:
             return True
         last = self.keyframes[-1]
         d = between(last.odom_pose, rec.odom_pose)
@@ -118,7 +120,7 @@ class FrontEnd:
         poses (None below ``MIN_MATCH_POINTS``), cached per (last, graph revision)."""
         key = (last, self.graph.revision)
         if self._local is None or self._local[0] != key:
-            ids = range(max(0, last - self.cfg.local_window + 1), last + 1)
+            ids = range(max(self.session_start, last - self.cfg.local_window + 1), last + 1)
             pts = points_in_map(self.keyframes, ids, self.graph.poses())
             self._local = (key, PointMap(pts) if len(pts) >= MIN_MATCH_POINTS else None)
         return self._local[1]
@@ -165,7 +167,7 @@ class FrontEnd:
         g = self.graph
         kf = self.keyframes[k]
         if k == 0:
-            g.add_keyframe(0, kf.odom_pose, np.diag([1e-6, 1e-6, 1e-8]))
+            g.add_keyframe(0, kf.odom_pose, ANCHOR_COVARIANCE)
             g.update()
             return
         prev = self.keyframes[k - 1]

@@ -16,6 +16,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 
+from ..errors import InputError
 from ..io.files import atomic_open
 
 # GTSAM's Pose3 tangent order is (rotation, translation); g2o's is (translation, rotation)
@@ -82,3 +83,25 @@ def _value(values: gtsam.Values, key: int):
         return values.atPose2(key)
     except RuntimeError:
         return values.atPose3(key)
+
+
+def read_g2o_2d(path: str | Path) -> tuple[gtsam.NonlinearFactorGraph, np.ndarray]:
+    """A planar graph written by ``write_g2o`` (or any g2o file of ``VERTEX_SE2`` /
+    ``EDGE_SE2`` with vertices 0 … K−1): its factors (as GTSAM reads them, Gaussian) and
+    the vertices' poses ``(K, 3)``. A 3D, damaged or gappy file is an ``InputError``."""
+    text = Path(path).read_text(errors="replace")
+    if "VERTEX_SE3" in text or "EDGE_SE3" in text:
+        raise InputError(f"{path}: a 3D pose graph, not a planar one")
+    try:
+        graph, values = gtsam.readG2o(str(path), False)
+    except RuntimeError as exc:
+        raise InputError(f"{path}: damaged pose graph ({exc})") from exc
+    keys = sorted(values.keys())
+    if not keys or keys != list(range(len(keys))):
+        raise InputError(f"{path}: the pose graph's vertices must be 0 … K-1 "
+                         f"({len(keys)} vertices)")
+    poses = np.array([[p.x(), p.y(), p.theta()] for p in (values.atPose2(k) for k in keys)])
+    for i in range(graph.size()):
+        if max(graph.at(i).keys()) >= len(keys):
+            raise InputError(f"{path}: an edge names a vertex the graph does not have")
+    return graph, poses

@@ -92,6 +92,32 @@ class PoseGraph:
             self._pending_keys.append((k,))
             self.n_factors += 1
 
+    def seed(self, factors: gtsam.NonlinearFactorGraph, poses: np.ndarray,
+             anchor_cov: np.ndarray) -> None:
+        """Start from a saved graph (``graph_file.read_g2o_2d``): keyframes 0 … K−1 at
+        ``poses``, the first anchored with ``anchor_cov``, every factor as saved; one
+        update."""
+        if self.size or self._values.size():
+            raise SlamHilbertError("a pose graph is seeded before its first keyframe")
+        for k, p in enumerate(poses):
+            self.add_keyframe(k, p, anchor_cov if k == 0 else None)
+        for i in range(factors.size()):
+            f = factors.at(i)
+            self._graph.add(f)
+            self._pending_tags.append(None)
+            self._pending_keys.append(tuple(int(k) for k in f.keys()))
+            self.n_factors += 1
+        self.update()
+
+    def pin(self, poses: np.ndarray, cov: np.ndarray) -> None:
+        """Start from keyframes 0 … K−1 held at ``poses`` (each by a prior of ``cov``): a
+        map to localize in, which the new keyframes' factors cannot move; one update."""
+        if self.size or self._values.size():
+            raise SlamHilbertError("a pose graph is pinned before its first keyframe")
+        for k, p in enumerate(poses):
+            self.add_keyframe(k, p, cov)
+        self.update()
+
     def add_between(self, i: int, j: int, measured: np.ndarray, cov: np.ndarray,
                     robust: bool = False, tag: object = None) -> None:
         """A relative-pose factor: the pose of ``j`` in ``i``'s frame is ``measured``.

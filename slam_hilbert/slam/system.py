@@ -16,17 +16,22 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import RunConfig
-from ..geometry.se2 import compose, transform_points
+from ..errors import InputError
+from ..geometry.se2 import between, compose, transform_points
 from ..maps.hilbert_map import HilbertMap
 from ..maps.mapping import MapUpdater
 from ..sensors.keyframes import Keyframe
-from ..sensors.scan import ScanRecord
+from ..sensors.scan import BeamSamples, ScanRecord
 from ..telemetry import Stage, StageTimer
-from .frontend import FrontEnd
+from .frontend import ANCHOR_COVARIANCE, FrontEnd
 from .loop_closure import LoopCloser, LoopClosure
+from .placement import Placement, prior_returns
 from .pose_graph import PoseGraph
+from .prior import PriorSession
+from .scan_matching import PointMap
 
 MAX_QUEUED_TRACKS = 64  # tracked scans waiting for the tracking thread at most
+NO_SAMPLES = BeamSamples(np.zeros(0), np.zeros(0), np.zeros(0, bool), np.zeros(0, np.int32))
 
 
 @dataclass
@@ -38,8 +43,8 @@ class StepResult:
 class SlamSystem:
     """The stepper: ``step(record)`` per scan in stamp order, ``finish()`` at the end."""
 
-    def __init__(self, cfg: RunConfig, hmap: HilbertMap, timer: StageTimer | None = None
-                 ) -> None:
+    def __init__(self, cfg: RunConfig, hmap: HilbertMap, timer: StageTimer | None = None,
+                 prior: PriorSession | None = None, localize: bool = False) -> None:
         cfg.validate()
         self.cfg = cfg
         self.timer = timer or StageTimer()
@@ -58,6 +63,49 @@ class SlamSystem:
                                  self.keyframes, self.keyframe_poses,
                                  self.keyframe_covariances if slam else None, self.counts,
                                  self.timer, background=cfg.map.background)
+        self.session_start = 0  # keyframes before it come from the prior session
+        self.localize = localize  # the prior's keyframes pinned, its map not trained
+        self._placement: Placement | None = None
+        if prior is not None:
+            self._start_from(prior)
+
+    def _start_from(self, prior: PriorSession) -> None:
+        """Start from the prior session: its keyframes, and the map it made (``hmap``).
+        Continued, its graph and scan track go on and the map keeps training; localized
+        (``localize``), its keyframes are pinned where they are and only this log's scans
+        are tracked, closing loops against them like SLAM (slam_toolbox's localization
+        mode). Either way this log's first keyframe is placed by the global search."""
+        if self.graph is None:
+            raise InputError("--prior tracks or continues with SLAM; it cannot map with "
+                             "--poses given")
+        for rec in prior.records:
+            self.keyframes.append(self._keyframe(
+                rec, transform_points(rec.mount, rec.scan.endpoints())))
+        if self.localize:
+            self.graph.pin(prior.poses, ANCHOR_COVARIANCE)
+        else:
+            self.graph.seed(prior.factors, prior.poses, ANCHOR_COVARIANCE)
+            self.mapper.adopt(prior.poses)
+            self.scan_track = [(float(t), int(k), np.asarray(d, float)) for t, k, d in zip(
+                prior.track_stamps, prior.track_keyframes, prior.track_deltas, strict=True)]
+        self.session_start = self.frontend.session_start = prior.size
+        returns = prior_returns(prior)
+        self._placement = Placement(returns, PointMap(returns), self.cfg.localization,
+                                    self.counts, self.timer)
+
+    def _keyframe(self, rec: ScanRecord, points: np.ndarray) -> Keyframe:
+        """A keyframe of ``rec`` with its returns (base frame) and training samples (none
+        when localizing: the map is not trained)."""
+        samples = NO_SAMPLES if self.localize else self.mapper.samples(rec.scan)
+        return Keyframe(rec.scan.stamp, rec.odom_pose.copy(), rec.mount, points, samples, rec)
+
+    def _train(self, k: int, closed: bool = False) -> None:
+        """Keyframe ``k`` into the map (and adaptation after a closure), unless localizing."""
+        if self.localize:
+            return
+        self.mapper.train(k)
+        if closed:
+            self.mapper.on_closure()
 
     @property
     def hmap(self) -> HilbertMap:
@@ -88,19 +136,26 @@ class SlamSystem:
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
         """Every scan's pose: its keyframe's current pose ⊕ the tracked (or odometry)
         increment since it."""
+        t, k, d = self.scan_track_arrays()
+        if not len(t):
+            return t, np.empty((0, 3))
+        return t, compose(self.keyframe_poses()[k], d)
+
+    def scan_track_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every scan's stamp ``(S,)``, keyframe ``(S,)`` and increment from it ``(S, 3)``
+        (the session file's scan track)."""
         self._collect_tracks(0)
-        if not self.scan_track:
-            return np.empty(0), np.empty((0, 3))
-        kp = self.keyframe_poses()
-        t = np.array([s[0] for s in self.scan_track])
-        k = np.array([s[1] for s in self.scan_track])
-        d = np.array([s[2] for s in self.scan_track])
-        return t, compose(kp[k], d)
+        rows = self.scan_track
+        return (np.array([r[0] for r in rows], float), np.array([r[1] for r in rows], int),
+                np.array([r[2] for r in rows], float).reshape(-1, 3))
 
     # ---- stepping ----------------------------------------------------------------------
     def step(self, rec: ScanRecord) -> StepResult:
         """Add one scan (stamp order): tracked against the latest keyframe, or a new
-        keyframe that joins the graph, may close a loop and trains the map."""
+        keyframe that joins the graph, may close a loop and trains the map. After a prior
+        session, scans are dropped (counted) until one is placed in its map."""
+        if self._placement is not None:
+            return self._first_of_session(rec)
         if not self.frontend.is_keyframe(rec):
             last = len(self.keyframes) - 1
             delta = self.frontend.odometry_increment(self.keyframes[last].odom_pose,
@@ -114,9 +169,7 @@ class SlamSystem:
             return StepResult(None)
         k = len(self.keyframes)
         pts = transform_points(rec.mount, rec.scan.endpoints())
-        kf = Keyframe(rec.scan.stamp, rec.odom_pose.copy(), rec.mount, pts,
-                      self.mapper.samples(rec.scan), rec)
-        self.keyframes.append(kf)
+        self.keyframes.append(self._keyframe(rec, pts))
         closures: list[LoopClosure] = []
         if self.graph is None:
             self._given.append(rec.odom_pose.copy())
@@ -129,11 +182,30 @@ class SlamSystem:
                 raise
             closures = self._search_loops(k)
         self.scan_track.append((rec.scan.stamp, k, np.zeros(3)))
-        self.mapper.train(k)
         if closures:
             self.frontend.loop_closed()
-            self.mapper.on_closure()
+        self._train(k, closed=bool(closures))
         return StepResult(k, closures)
+
+    def _first_of_session(self, rec: ScanRecord) -> StepResult:
+        """This log's first keyframe, once the global search places it in the prior's
+        map: joined to the nearest prior keyframe by the placement's match."""
+        pts = transform_points(rec.mount, rec.scan.endpoints())
+        res = self._placement.place_next(pts, rec.odom_pose)
+        if res is None:
+            return StepResult(None)
+        self._placement = None
+        k = len(self.keyframes)
+        self.keyframes.append(self._keyframe(rec, pts))
+        poses = self.graph.poses()
+        j = int(np.argmin(np.hypot(*(poses[:, :2] - res.pose[:2]).T)))
+        with self.timer.stage(Stage.GRAPH):
+            self.graph.add_keyframe(k, res.pose)
+            self.graph.add_match(j, k, between(poses[j], res.pose), res.covariance)
+            self.graph.update()
+        self.scan_track.append((rec.scan.stamp, k, np.zeros(3)))
+        self._train(k)
+        return StepResult(k)
 
     def _search_loops(self, k: int) -> list[LoopClosure]:
         with self.timer.stage(Stage.GRAPH):
@@ -152,10 +224,14 @@ class SlamSystem:
             self.scan_track[row] = (stamp, k, delta)
 
     def finish(self) -> None:
-        """End of log: the exact final estimate, then ``MapUpdater.finish``, then ``close``."""
+        """End of log: the exact final estimate, then ``MapUpdater.finish``, then ``close``;
+        a ``PlacementError`` when the log found no place in its prior."""
+        if self._placement is not None:
+            raise self._placement.refusal()
         if self.graph is not None:
             self.graph.refresh()
-        self.mapper.finish(slam=self.graph is not None)
+        if not self.localize:
+            self.mapper.finish(slam=self.graph is not None)
         self.close()
 
     def close(self) -> None:

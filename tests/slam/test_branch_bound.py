@@ -6,6 +6,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pytest
 
 from slam_hilbert.geometry.se2 import compose, transform_points
 from slam_hilbert.sim.world2d import WORLDS, SimConfig, laser_ranges
@@ -25,14 +26,17 @@ def _submap(world, poses, rng):
     return np.vstack([transform_points(p, _scan(world, p, rng)) for p in poses])
 
 
-def test_branch_and_bound_is_the_exhaustive_optimum():
+@pytest.mark.parametrize("margin", [2.0, 0.0])
+def test_branch_and_bound_is_the_exhaustive_optimum(margin):
+    """Also when the window is wider than the grid's margin (a global search over a whole
+    prior map): points left of the grid at a block's corner still bound the block."""
     rng = np.random.default_rng(0)
     world = WORLDS["office"]()
     truth = np.array([12.0, 6.0, 0.4])
     target = _submap(world, [truth + np.array([0.5, 0.2, 0.1]),
                              truth - np.array([0.4, 0.3, 0.2])], rng)
     source = _scan(world, truth, rng)[::4]
-    grids = PooledGrids(target, 0.05, 2.0, 5)
+    grids = PooledGrids(target, 0.05, margin, 5)
     center = truth + np.array([0.3, -0.2, 0.05])
     pose, score = branch_and_bound(source, grids, center, 0.6, 0.1, theta_step=0.02)
     # the same poses, every one scored
