@@ -33,6 +33,7 @@ def loop_runs(tmp_path_factory) -> tuple[dict, dict]:
             _replay(tmp / "loop.mcap", tmp / "given", "--poses", "given"))
 
 
+@pytest.mark.long  # ~35 s with the next; verify and the Pose3 graph are in tests/slam
 def test_3d_slam_closes_the_loop_without_false_closures_and_tracks_the_truth(loop_runs):
     slam, _given = loop_runs
     assert slam["poses"] == "slam" and slam["dimension"] == 3
@@ -41,6 +42,7 @@ def test_3d_slam_closes_the_loop_without_false_closures_and_tracks_the_truth(loo
     assert slam["frontend_failures"] == 0
 
 
+@pytest.mark.long
 def test_3d_slam_map_is_within_a_hair_of_the_true_poses_map(loop_runs):
     slam, given = loop_runs
     assert given["ate_rms_m"] < 1e-6  # the log's TF is the truth

@@ -24,6 +24,9 @@ from ..geometry.se2 import transform_points
 from .hilbert_map import HilbertMap
 
 P_FLOOR = 1e-6  # probabilities are clipped here: a point in a wall's shadow stays finite
+# a step's largest move: along a corridor the likelihood is flat and Gauss-Newton's step
+# unbounded (one office scan of 120 ran 0.58 m off without it); the basin is a kernel wide
+MAX_STEP_M, MAX_STEP_RAD = 0.1, 0.05
 
 
 @dataclass
@@ -74,6 +77,8 @@ def register_to_map(hmap: HilbertMap, pts: np.ndarray, labels: np.ndarray,
         g = (s * np.where(s > 0, 1 - p, p)) @ J
         H = (J * w[:, None]).T @ J
         step = np.linalg.solve(H + damping * np.eye(3) * max(np.trace(H) / 3, 1e-9), g)
+        step *= min(1.0, MAX_STEP_M / max(float(np.hypot(step[0], step[1])), 1e-12),
+                    MAX_STEP_RAD / max(abs(float(step[2])), 1e-12))  # a trust region
         for _ in range(6):  # halve until the likelihood rises
             cand = pose + step
             Xc, pc, llc = _terms(hmap, cand, pts, labels)
