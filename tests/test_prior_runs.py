@@ -182,6 +182,8 @@ def test_priors_of_the_wrong_kind_are_refused_and_nothing_is_written(tmp_path, p
     (damaged / "graph.g2o").unlink()
     assert "graph.g2o" in _refused(capsys, [*args, str(damaged), "--localize"], out)
     assert "run folder" in _refused(capsys, [*args, str(tmp_path / "nowhere")], out)
+    assert "--poses given" in _refused(capsys, [*args, str(tmp / "prior"), "--poses",
+                                                "given"], out)
     frames = tmp_path / "frames"  # a 3D log (a KITTI frame folder) with a 2D prior
     frames.mkdir()
     np.zeros((100, 4), np.float32).tofile(frames / "000000.bin")
@@ -216,3 +218,16 @@ def test_odometry_origin_of_a_simulated_log(tmp_path):
     np.testing.assert_allclose(first.odom_pose, compose(np.array(MOVED), truth), atol=1e-6)
     with pytest.raises(SystemExit):
         main(["simulate", "--out", str(tmp_path / "x.mcap"), "--odom-origin", "3,-2"])
+
+
+def test_a_run_from_a_prior_goes_on_with_the_prior_map_s_settings(prior_pair):
+    """The map of a prior was made with its [features] and [map]: a run from it says so
+    in its config.toml, whatever the run's own configuration asked for."""
+    from slam_hilbert.pipeline.prior import with_prior_map_settings
+
+    tmp, _ = prior_pair
+    cfg = RunConfig()
+    cfg.features.radius, cfg.map.seed, cfg.keyframes.distance = 0.3, 7, 0.4
+    used = with_prior_map_settings(cfg, load_prior(tmp / "prior", tmp / "elsewhere"))
+    assert used.features.radius == RunConfig().features.radius and used.map.seed == 0
+    assert used.keyframes.distance == 0.4  # everything else as configured

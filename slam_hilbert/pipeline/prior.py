@@ -5,15 +5,19 @@ line naming the file and what is wrong with it."""
 from __future__ import annotations
 
 import json
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..config import RunConfig, config_from_dict
 from ..errors import InputError, SlamHilbertError
 from ..io.session_file import read_session
 from ..maps.hilbert_map import HilbertMap, load_map
 from ..slam.graph_file import read_g2o_2d
 from ..slam.prior import PriorSession
 from .run_folder import MANIFEST
+
+log = logging.getLogger(__name__)
 
 SESSION_FILE = "keyframes.npz"
 GRAPH_FILE = "graph.g2o"
@@ -52,7 +56,7 @@ def load_prior(folder: str | Path, out: str | Path) -> PriorRun:
     if hmap.features.dim_ != 2:
         raise InputError(f"{folder / 'map.npz'}: a {hmap.features.dim_}D map; a 2D log "
                          "needs a 2D prior")
-    for name, why in ((GRAPH_FILE, "a run with --poses given keeps no pose graph"),
+    for name, why in ((GRAPH_FILE, "runs with --poses given or --localize keep none"),
                       (SESSION_FILE, "a run written before sessions were kept")):
         if not (folder / name).exists():
             raise InputError(f"{folder}: no {name}; a prior needs it ({why})")
@@ -64,3 +68,19 @@ def load_prior(folder: str | Path, out: str | Path) -> PriorRun:
     return PriorRun(folder, PriorSession(session.records, poses, factors,
                                          session.track_stamps, session.track_keyframes,
                                          session.track_deltas, session.parts), hmap)
+
+
+def with_prior_map_settings(cfg: RunConfig, prior: PriorRun) -> RunConfig:
+    """``cfg`` with the ``[features]`` and ``[map]`` the prior's map was made with: a run
+    from a prior goes on with that map, so its ``config.toml`` says so (a different
+    choice in ``cfg`` is logged and replaced)."""
+    made_with = prior.hmap.map_metadata_.get("config") or {}
+    if not all(isinstance(made_with.get(k), dict) for k in ("features", "map")):
+        return cfg
+    ours = cfg.to_dict()
+    for section in ("features", "map"):
+        if ours[section] != made_with[section]:
+            log.warning("%s: [%s] as the prior's map was made, not as configured",
+                        prior.folder, section)
+    return config_from_dict({**ours, "features": made_with["features"],
+                             "map": made_with["map"]}, where=str(prior.folder / "map.npz"))

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import PlacementError, SlamHilbertError
+from ..errors import InputError, PlacementError, SlamHilbertError
 from ..evaluation.protocols import ate_rms, world_auc
 from ..geometry.se2 import compose, interpolate_poses, inverse, transform_points
 from ..io.mcap_index import LogIndex, index_log, read_world
@@ -23,7 +23,7 @@ from ..slam.odom_lag import resolve_odom_time_offset
 from ..slam.system import SlamSystem
 from ..telemetry import Skip, Stage
 from .outputs import write_ground_truth, write_map_files, write_trajectories
-from .prior import SESSION_FILE, PriorRun, load_prior
+from .prior import SESSION_FILE, PriorRun, load_prior, with_prior_map_settings
 from .replay import ReplayPipeline
 
 log = logging.getLogger(__name__)
@@ -42,8 +42,13 @@ class ScanReplayPipeline(ReplayPipeline):
         self.prior: PriorRun | None = None
 
     def check_inputs(self) -> None:
-        if self.prior_dir is not None:
-            self.prior = load_prior(self.prior_dir, self.out)
+        if self.prior_dir is None:
+            return
+        if self.cfg.poses != "slam":
+            raise InputError("--prior tracks or continues a log with SLAM; it cannot map "
+                             "with --poses given")
+        self.prior = load_prior(self.prior_dir, self.out)
+        self.cfg = with_prior_map_settings(self.cfg, self.prior)
 
     def make_system(self) -> SlamSystem:
         """The stepper of the log's scans (``replay_scans``)."""
