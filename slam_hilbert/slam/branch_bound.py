@@ -27,20 +27,24 @@ class PooledGrids:
                  levels: int) -> None:
         base = LikelihoodGrid(points, resolution, 1.5 * resolution, margin)
         self.origin, self.res = base.origin, resolution
-        stack = [base.grid]
+        # (levels + 1, nx, ny), each level pooled in place from the one below: a wide
+        # search over a long-range laser's submap makes levels of ~100 MB each
+        self.levels = np.empty((levels + 1, *base.grid.shape))
+        self.levels[0] = base.grid
+        del base
         for level in range(1, levels + 1):
-            stack.append(_pool(stack[-1], 1 << (level - 1)))
-        self.levels = np.stack(stack)  # (levels + 1, nx, ny)
+            _pool_into(self.levels[level - 1], 1 << (level - 1), self.levels[level])
 
 
-def _pool(grid: np.ndarray, step: int) -> np.ndarray:
-    """Largest of ``grid`` at (i, j), (i + step, j), (i, j + step), (i + step, j + step);
-    cells past the edge count 0 (the likelihood of open space)."""
-    padded = np.zeros((grid.shape[0] + step, grid.shape[1] + step))
-    padded[: grid.shape[0], : grid.shape[1]] = grid
-    a = np.maximum(padded[:-step, :-step], padded[step:, :-step])
-    b = np.maximum(padded[:-step, step:], padded[step:, step:])
-    return np.maximum(a, b)
+def _pool_into(grid: np.ndarray, step: int, out: np.ndarray) -> None:
+    """``out`` = the largest of ``grid`` at (i, j), (i + step, j), (i, j + step),
+    (i + step, j + step); cells past the edge count 0 (the likelihood of open space)."""
+    nx, ny = grid.shape
+    out[:] = grid
+    if step < nx:
+        np.maximum(out[: nx - step], grid[step:], out=out[: nx - step])
+    if step < ny:
+        np.maximum(out[:, : ny - step], out[:, step:].copy(), out=out[:, : ny - step])
 
 
 def branch_and_bound(source: np.ndarray, grids: PooledGrids, center: np.ndarray,

@@ -348,9 +348,10 @@ class LoopCloser:
                 self.counts[Count.LOOP_CANDIDATES] += 1
                 if len(sub) < MIN_MATCH_POINTS or len(source) < MIN_MATCH_POINTS:
                     continue
-                grids = PooledGrids(sub, 0.05, window + 1.0, 7)
-                start, score = branch_and_bound(source, grids, poses[k], window, theta,
+                pooled = PooledGrids(sub, 0.05, window + 1.0, 7)
+                start, score = branch_and_bound(source, pooled, poses[k], window, theta,
                                                 min_score=s.min_score)
+                del pooled  # up to 360 MB on a campus submap: one alive at a time
                 if score < s.min_score or (best is not None and score <= best.score):
                     continue
                 res = icp(source, PointMap(sub), start, max_distance=0.3,
