@@ -44,7 +44,7 @@ def test_branch_and_bound_is_the_exhaustive_optimum(margin):
     width = int(np.floor(1.2 / 0.05)) + 1
     corner = center[:2] - 0.6
     cells = np.floor((_rotated(source, thetas) + corner - grids.origin) / 0.05).astype(int)
-    base = grids.levels[0]
+    base = grids.base
     best = -1.0
     for r in range(len(thetas)):
         for a in range(width):
