@@ -37,13 +37,12 @@ import numpy as np
 from common import require, save_result, table
 
 from slam_hilbert.evaluation.protocols import evaluate_run
-from slam_hilbert.geometry.se2 import between, interpolate_poses, transform_points
+from slam_hilbert.geometry.se2 import between, compose, interpolate_poses, transform_points
 from slam_hilbert.io.convert import carmen_to_mcap
 from slam_hilbert.io.mcap_index import index_log
 from slam_hilbert.io.mcap_reader import read_log
 from slam_hilbert.maps.registration import register_scan
 from slam_hilbert.pipeline.prior import load_prior
-from slam_hilbert.slam.placement import prior_returns
 from slam_hilbert.slam.scan_matching import PointMap, icp
 
 INTEL_SPLIT = 1345.0  # s from the first scan: the raw Intel log cut in two halves
@@ -102,7 +101,10 @@ def simulated_pair(world: str, duration: float, out: Path) -> dict:
 def matchers(prior_dir: Path, log: Path, every: int = 10) -> list[dict]:
     """ICP on the prior's returns, the Hilbert-map registration and both, per scan."""
     prior = load_prior(prior_dir, prior_dir.parent / "elsewhere")
-    target = PointMap(prior_returns(prior.session))
+    session = prior.session  # the prior keyframes' returns at their poses, map frame
+    target = PointMap(np.vstack([transform_points(compose(pose, r.mount), r.scan.endpoints())
+                                 for r, pose in zip(session.saved.records, session.poses,
+                                                    strict=True)]))
     idx = index_log(log)
     rows = {name: {"matcher": name, "errors": [], "seconds": 0.0}
             for name in ("keyframe ICP", "Hilbert map", "map, then ICP")}

@@ -366,16 +366,18 @@ class HilbertMap(ParamsMixin):
 
     def gradient(self, X: np.ndarray) -> np.ndarray:
         """∂p/∂x, the spatial gradient of the occupancy probability: ``(N, D)`` per metre."""
-        w = self.coef_
+        p = self.occupancy(X)
+        return (p * (1 - p))[:, None] * self.log_odds_gradient(X)
+
+    def log_odds_gradient(self, X: np.ndarray) -> np.ndarray:
+        """∂f/∂x, the spatial gradient of the log-odds: ``(N, D)`` per metre (the
+        intercept is constant, so it does not enter)."""
         X = as_points(X, self.features.dim_)
+        ww = self.coef_[: self.features.n_features_]
         out = np.empty_like(X)
         step = self._batch_rows()
         for s in range(0, len(X), step):
-            xb = X[s : s + step]
-            p = self.occupancy(xb)
-            ww = w[: self.features.n_features_]
-            out[s : s + step] = (p * (1 - p))[:, None] * self.features.gradient_dot(
-                self._local(xb), ww)
+            out[s : s + step] = self.features.gradient_dot(self._local(X[s : s + step]), ww)
         return out
 
     def objective(self, X: np.ndarray, y: np.ndarray) -> float:

@@ -159,7 +159,6 @@ class MapUpdater:
         """Keyframes 0 … K−1 trained the (prior) map already, at ``poses`` ``(K, 3)``: a
         continued session adapts them when their poses move, as its own."""
         self._trained_at.extend(np.array(poses, float).reshape(-1, 3))
-        self._fitted = self._hmap.is_fitted
 
     def train(self, k: int) -> None:
         """One SGD pass over keyframe ``k``'s samples at its current pose."""

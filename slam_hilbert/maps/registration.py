@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry.se2 import transform_points
+from ..geometry.se2 import transform_points, wrap_angle
 from .hilbert_map import HilbertMap
 
 P_FLOOR = 1e-6  # probabilities are clipped here: a point in a wall's shadow stays finite
@@ -70,7 +70,7 @@ def register_to_map(hmap: HilbertMap, pts: np.ndarray, labels: np.ndarray,
     H = np.eye(3) * damping
     it = 0
     for it in range(1, iterations + 1):  # noqa: B007 - the count is reported
-        gf = hmap.gradient(X) / (p * (1 - p))[:, None]  # ∇f from ∇p
+        gf = hmap.log_odds_gradient(X)
         d = X - pose[:2]  # lever arms in the map frame
         J = np.column_stack([gf[:, 0], gf[:, 1], gf[:, 1] * d[:, 0] - gf[:, 0] * d[:, 1]])
         w = p * (1 - p)
@@ -91,7 +91,7 @@ def register_to_map(hmap: HilbertMap, pts: np.ndarray, labels: np.ndarray,
         pose, X, p, ll = cand, Xc, pc, llc
         if moved < tol:
             break
-    pose[2] = (pose[2] + np.pi) % (2 * np.pi) - np.pi
+    pose[2] = wrap_angle(pose[2])
     return MapFit(pose, H, ll, it)
 
 

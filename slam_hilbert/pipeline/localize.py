@@ -53,7 +53,7 @@ class LocalizeReplayPipeline(ScanReplayPipeline):
         return {"scans": int(stats.scans), "localized_scans": len(system.scan_track),
                 "keyframes": len(system.keyframes) - start,
                 "loop_closures": len(system.closures),
-                "closures_to_prior": sum(c.j < start for c in system.closures),
+                "closures_to_prior": system.closures_to_prior,
                 "poses": "localized", "prior": {"run": str(self.prior.folder),
                                                 "keyframes": start},
                 "skipped": dict(stats.skipped), "repaired": dict(stats.repaired),

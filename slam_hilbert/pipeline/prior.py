@@ -65,9 +65,7 @@ def load_prior(folder: str | Path, out: str | Path) -> PriorRun:
     if len(poses) != len(session.records):
         raise InputError(f"{folder}: {GRAPH_FILE} has {len(poses)} keyframes, "
                          f"{SESSION_FILE} {len(session.records)}")
-    return PriorRun(folder, PriorSession(session.records, poses, factors,
-                                         session.track_stamps, session.track_keyframes,
-                                         session.track_deltas, session.parts), hmap)
+    return PriorRun(folder, PriorSession(session, poses, factors), hmap)
 
 
 def with_prior_map_settings(cfg: RunConfig, prior: PriorRun) -> RunConfig:

@@ -59,7 +59,7 @@ class ScanReplayPipeline(ReplayPipeline):
     @property
     def first_scan_row(self) -> int:
         """The row of this log's first scan in the trajectory (after a prior's scans)."""
-        return len(self.prior.session.track_stamps) if self.prior is not None else 0
+        return len(self.prior.session.saved.track_stamps) if self.prior is not None else 0
 
     def index_log(self) -> None:
         inp = self.cfg.input
@@ -140,17 +140,12 @@ class ScanReplayPipeline(ReplayPipeline):
     def _write_session(self, system: SlamSystem) -> None:
         """``keyframes.npz``: what a later ``--prior`` run needs besides the graph."""
         stamps, keys, deltas = system.scan_track_arrays()
-        parts = list(self.prior.session.parts) if self.prior is not None else []
+        parts = list(self.prior.session.saved.parts) if self.prior is not None else []
         parts.append({"log": str(self.log_path), "scans": len(stamps) - self.first_scan_row,
                       "first_keyframe": system.session_start})
         write_session(self.out / SESSION_FILE,
                       Session([kf.record for kf in system.keyframes], stamps, keys, deltas,
                               parts))
-        if self.prior is not None:
-            start = system.session_start
-            self.metrics["prior"] = {"run": str(self.prior.folder), "keyframes": start,
-                                     "scans": self.first_scan_row}
-            self.metrics["closures_to_prior"] = sum(c.j < start for c in system.closures)
 
     def _training_sample(self, key_poses: np.ndarray, target: int = 20000
                          ) -> tuple[np.ndarray, np.ndarray]:
@@ -165,7 +160,11 @@ class ScanReplayPipeline(ReplayPipeline):
 
     def _metrics(self) -> dict[str, Any]:
         system, stats = self.system, self.stats
-        return {"scans": int(stats.scans), "keyframes": len(system.keyframes),
+        prior = ({} if self.prior is None else
+                 {"prior": {"run": str(self.prior.folder), "keyframes": system.session_start,
+                            "scans": self.first_scan_row},
+                  "closures_to_prior": system.closures_to_prior})
+        return {**prior, "scans": int(stats.scans), "keyframes": len(system.keyframes),
                 "loop_closures": len(system.closures),
                 "samples": int(sum(len(kf.samples) for kf in system.keyframes)),
                 "skipped": dict(stats.skipped), "repaired": dict(stats.repaired),

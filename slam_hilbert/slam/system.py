@@ -20,15 +20,14 @@ from ..errors import InputError
 from ..geometry.se2 import between, compose, transform_points
 from ..maps.hilbert_map import HilbertMap
 from ..maps.mapping import MapUpdater
-from ..sensors.keyframes import Keyframe
+from ..sensors.keyframes import Keyframe, points_in_map
 from ..sensors.scan import BeamSamples, ScanRecord
 from ..telemetry import Stage, StageTimer
 from .frontend import ANCHOR_COVARIANCE, FrontEnd
 from .loop_closure import LoopCloser, LoopClosure
-from .placement import Placement, prior_returns
+from .placement import Placement
 from .pose_graph import PoseGraph
 from .prior import PriorSession
-from .scan_matching import PointMap
 
 MAX_QUEUED_TRACKS = 64  # tracked scans waiting for the tracking thread at most
 NO_SAMPLES = BeamSamples(np.zeros(0), np.zeros(0), np.zeros(0, bool), np.zeros(0, np.int32))
@@ -78,7 +77,8 @@ class SlamSystem:
         if self.graph is None:
             raise InputError("--prior tracks or continues with SLAM; it cannot map with "
                              "--poses given")
-        for rec in prior.records:
+        saved = prior.saved
+        for rec in saved.records:
             self.keyframes.append(self._keyframe(
                 rec, transform_points(rec.mount, rec.scan.endpoints())))
         if self.localize:
@@ -87,11 +87,11 @@ class SlamSystem:
             self.graph.seed(prior.factors, prior.poses, ANCHOR_COVARIANCE)
             self.mapper.adopt(prior.poses)
             self.scan_track = [(float(t), int(k), np.asarray(d, float)) for t, k, d in zip(
-                prior.track_stamps, prior.track_keyframes, prior.track_deltas, strict=True)]
+                saved.track_stamps, saved.track_keyframes, saved.track_deltas, strict=True)]
         self.session_start = self.frontend.session_start = prior.size
-        returns = prior_returns(prior)
-        self._placement = Placement(returns, PointMap(returns), self.cfg.localization,
-                                    self.counts, self.timer)
+        self._placement = Placement(points_in_map(self.keyframes, range(prior.size),
+                                                  prior.poses),
+                                    self.cfg.localization, self.counts, self.timer)
 
     def _keyframe(self, rec: ScanRecord, points: np.ndarray) -> Keyframe:
         """A keyframe of ``rec`` with its returns (base frame) and training samples (none
@@ -114,6 +114,11 @@ class SlamSystem:
     @hmap.setter
     def hmap(self, value: HilbertMap) -> None:
         self.mapper.hmap = value
+
+    @property
+    def closures_to_prior(self) -> int:
+        """This log's closures that reach a keyframe of the prior session."""
+        return sum(c.j < self.session_start for c in self.closures)
 
     @property
     def closures(self) -> list[LoopClosure]:
