@@ -5,16 +5,34 @@ Poses are ``(x, y, θ)`` arrays (metres, radians); ``(N, 3)`` for batches.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+TWO_PI = 2.0 * math.pi
 
 
 def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
     """Angle(s) wrapped to [−π, π)."""
+    if type(a) is float or type(a) is np.float64:  # one angle: the same arithmetic, no array
+        return np.float64(_wrap(a))
     return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def _wrap(t: float) -> float:
+    return (t + math.pi) % TWO_PI - math.pi
+
+
+def _single(p: object) -> bool:
+    """Whether ``p`` is one pose as a 1-D array (the per-scan calls, taken without the
+    batch's array overhead: the same operations on floats, bit for bit)."""
+    return type(p) is np.ndarray and p.shape == (3,)
 
 
 def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a ⊕ b for poses ``(..., 3)`` (b expressed in a's frame)."""
+    if _single(a) and _single(b):
+        return np.array(_compose(*a.tolist(), *b.tolist()))
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
@@ -23,8 +41,21 @@ def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([x, y, wrap_angle(a[..., 2] + b[..., 2])], axis=-1)
 
 
+def _compose(ax: float, ay: float, at: float, bx: float, by: float, bt: float
+             ) -> tuple[float, float, float]:
+    c, s = math.cos(at), math.sin(at)
+    return ax + c * bx - s * by, ay + s * bx + c * by, _wrap(at + bt)
+
+
+def _inverse(ax: float, ay: float, at: float) -> tuple[float, float, float]:
+    c, s = math.cos(at), math.sin(at)
+    return -c * ax - s * ay, s * ax - c * ay, _wrap(-at)
+
+
 def inverse(a: np.ndarray) -> np.ndarray:
     """⊖a for poses ``(..., 3)``."""
+    if _single(a):
+        return np.array(_inverse(*a.tolist()))
     a = np.asarray(a, dtype=np.float64)
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
     x = -c * a[..., 0] - s * a[..., 1]
@@ -34,12 +65,14 @@ def inverse(a: np.ndarray) -> np.ndarray:
 
 def between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a⁻¹ ⊕ b: the pose of b in a's frame."""
+    if _single(a) and _single(b):
+        return np.array(_compose(*_inverse(*a.tolist()), *b.tolist()))
     return compose(inverse(a), b)
 
 
 def transform_points(pose: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """Points ``(N, 2)`` from the frame of ``pose`` (3,) into the parent frame."""
-    c, s = np.cos(pose[2]), np.sin(pose[2])
+    c, s = math.cos(pose[2]), math.sin(pose[2])
     out = np.empty_like(pts, dtype=np.float64)
     out[:, 0] = pose[0] + c * pts[:, 0] - s * pts[:, 1]
     out[:, 1] = pose[1] + s * pts[:, 0] + c * pts[:, 1]

@@ -8,6 +8,7 @@ odometry does not cover are skipped and counted by reason (``telemetry.Skip``).
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -18,14 +19,60 @@ from ..sensors.scan import LaserScan, ScanRecord
 from ..telemetry import Skip
 from .mcap_index import LogIndex, index_log
 from .mcap_records import ReadStats, in_stamp_order, iter_messages
-from .ros2_msgs import decode_laser_scan
+from .ros2_msgs import ScanMsg, decode_laser_scan
+
+
+class ScanCache:
+    """The decoded scans of one read of a log, kept for a second pass over it (the replay
+    after the odometry offset estimate) so that it neither reads nor decodes the file
+    again. Kept up to ``max_bytes`` of ranges, and only from a read that met no damage
+    and no undecodable scan (whose counts and warning the second pass must give itself);
+    otherwise the second pass reads the file as usual."""
+
+    def __init__(self, max_bytes: float = 256 * 2**20) -> None:
+        self.max_bytes = max_bytes
+        self._messages: list[ScanMsg] | None = []
+        self._bytes = 0
+        self._complete = False
+
+    def fill(self, messages: Iterator[ScanMsg], stats: ReadStats) -> Iterator[ScanMsg]:
+        """Pass ``messages`` (the first read's) through, keeping a compact copy of each."""
+        for msg in messages:
+            if self._messages is not None:
+                self._bytes += msg.ranges.nbytes
+                if self._bytes > self.max_bytes:
+                    self._messages = None
+                else:
+                    self._messages.append(replace(msg, ranges=msg.ranges.copy(),
+                                                  intensities=_NO_INTENSITIES))
+            yield msg
+        self._complete = (self._messages is not None and not stats.truncated
+                          and not stats.skipped[Skip.UNDECODABLE_SCAN])
+
+    def take(self) -> list[ScanMsg] | None:
+        """The kept scans of a whole, clean read (handed over once), else None."""
+        if not self._complete:
+            return None
+        messages, self._messages, self._complete = self._messages, None, False
+        return messages
+
+
+_NO_INTENSITIES = np.zeros(0, dtype=np.float32)
+
+
+def _drain(messages: list[ScanMsg]) -> Iterator[ScanMsg]:
+    """The messages in order, each let go as it is handed on (the records hold their
+    own ranges)."""
+    messages.reverse()
+    while messages:
+        yield messages.pop()
 
 
 def read_log(path: str | Path, scan_topic: str | None = None, odom_topic: str | None = None,
              reorder_window: int = 256, max_odom_gap: float = 5.0,
              stats: ReadStats | None = None, index: LogIndex | None = None,
              odom_time_offset: float = 0.0, max_range: float = 100.0,
-             max_beams: int = 20000) -> Iterator[ScanRecord]:
+             max_beams: int = 20000, cache: ScanCache | None = None) -> Iterator[ScanRecord]:
     """Stream the scans of an MCAP log in stamp order with their odometry poses.
 
     Odometry is interpolated at scan stamp + ``odom_time_offset`` seconds (for logs whose
@@ -36,6 +83,9 @@ def read_log(path: str | Path, scan_topic: str | None = None, odom_topic: str | 
     with more than ``max_beams`` beams, or malformed are skipped and counted in
     ``stats.skipped``. Returns beyond ``max_range`` m (or the scan's own range_max) are
     no-returns, which bounds the free space any beam can add to the map.
+
+    With a ``cache``, the scans come from its earlier whole read when it holds one, and
+    this read fills it otherwise (the records are the same either way).
     """
     path = Path(path)
     stats = stats if stats is not None else ReadStats()
@@ -68,7 +118,14 @@ def read_log(path: str | Path, scan_topic: str | None = None, odom_topic: str | 
             except LogFormatError:
                 stats.skipped[Skip.UNDECODABLE_SCAN] += 1
 
-    for msg in in_stamp_order(decoded(), reorder_window):
+    kept = cache.take() if cache is not None else None
+    if kept is not None:
+        source: Iterator[ScanMsg] = _drain(kept)
+    elif cache is not None:
+        source = cache.fill(decoded(), stats)
+    else:
+        source = decoded()
+    for msg in in_stamp_order(source, reorder_window):
         yield from emit(msg)
 
 

@@ -13,7 +13,7 @@ from ..errors import InputError, PlacementError, SlamHilbertError
 from ..evaluation.protocols import ate_rms, world_auc
 from ..geometry.se2 import compose, interpolate_poses, inverse, transform_points
 from ..io.mcap_index import LogIndex, index_log, read_world
-from ..io.mcap_reader import read_log
+from ..io.mcap_reader import ScanCache, read_log
 from ..io.mcap_records import message_count
 from ..io.session_file import Session, write_session
 from ..io.window import clip_records
@@ -40,6 +40,7 @@ class ScanReplayPipeline(ReplayPipeline):
         super().__init__(*args, **kwargs)
         self.prior_dir = prior
         self.prior: PriorRun | None = None
+        self.scan_cache = ScanCache()  # the offset estimate's read, for the replay's
 
     def check_inputs(self) -> None:
         if self.prior_dir is None:
@@ -71,7 +72,8 @@ class ScanReplayPipeline(ReplayPipeline):
 
     def estimate_odometry_offset(self) -> None:
         with self.timer.stage(Stage.ODOMETRY_OFFSET):
-            self.offset = resolve_odom_time_offset(self.log_path, self.index, self.cfg.input)
+            self.offset = resolve_odom_time_offset(self.log_path, self.index, self.cfg.input,
+                                                   self.scan_cache)
 
     def replay_scans(self) -> None:
         """Step the system through the log, then finish it (final map). A log damaged
@@ -83,7 +85,8 @@ class ScanReplayPipeline(ReplayPipeline):
         records = clip_records(read_log(self.log_path, reorder_window=inp.reorder_window,
                                         max_odom_gap=inp.max_odom_gap, stats=self.stats,
                                         index=self.index, odom_time_offset=self.offset,
-                                        max_range=inp.max_range, max_beams=inp.max_beams),
+                                        max_range=inp.max_range, max_beams=inp.max_beams,
+                                        cache=self.scan_cache),
                                self.window(), self.stats, lambda rec: rec.scan.stamp)
         try:
             for i, rec in enumerate(records):

@@ -41,8 +41,28 @@ class LaserScan:
         """Returns as points ``(K, 2)`` in the laser frame (valid beams only)."""
         m = self.valid()
         r = np.asarray(self.ranges, dtype=np.float64)[m]
-        a = self.angles[m]
-        return np.column_stack([r * np.cos(a), r * np.sin(a)])
+        cos, sin = _beam_directions(self.angle_min, self.angle_increment, len(self.ranges))
+        out = np.empty((len(r), 2))
+        out[:, 0] = r * cos[m]
+        out[:, 1] = r * sin[m]
+        return out
+
+
+_DIRECTIONS: dict[tuple[float, float, int], tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _beam_directions(angle_min: float, angle_increment: float, n: int
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin of a scan's beam angles, kept per beam layout (a log has one or a few:
+    every scan would otherwise take 2n transcendentals)."""
+    key = (angle_min, angle_increment, n)
+    found = _DIRECTIONS.get(key)
+    if found is None:
+        if len(_DIRECTIONS) >= 64:  # layouts that change every scan: keep the cache small
+            _DIRECTIONS.clear()
+        a = angle_min + angle_increment * np.arange(n)
+        found = _DIRECTIONS[key] = (np.cos(a), np.sin(a))
+    return found
 
 
 @dataclass

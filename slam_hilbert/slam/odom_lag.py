@@ -20,7 +20,7 @@ import numpy as np
 from ..config import InputConfig
 from ..geometry.se2 import between, interpolate_poses, transform_points, wrap_angle
 from ..io.mcap_index import LogIndex
-from ..io.mcap_reader import read_log
+from ..io.mcap_reader import ScanCache, read_log
 from ..io.mcap_records import ReadStats
 from ..sensors.scan import ScanRecord
 from .scan_matching import PointMap, icp
@@ -60,16 +60,17 @@ def estimate_odom_time_offset(records: Iterable[ScanRecord], odom_times: np.ndar
     """
     offsets = np.round(np.arange(-max_offset, max_offset + 1e-9, step), 6)
     picker = _PairPicker(offsets, odom_times, odom_poses, min_turn, max_pairs)
-    recent: deque[tuple[float, np.ndarray]] = deque()
+    recent: deque[tuple[float, ScanRecord]] = deque()
     for rec in records:
-        t, cloud = rec.scan.stamp, transform_points(rec.mount, rec.scan.endpoints())
+        t = rec.scan.stamp
         while recent and recent[0][0] + min_gap <= t:
-            t0, c0 = recent.popleft()
-            picker.offer(t0, t, c0, cloud)
-        recent.append((t, cloud))
+            t0, r0 = recent.popleft()
+            picker.offer(t0, t, r0, rec)
+        recent.append((t, rec))
     pairs = picker.pairs()
     measured, turns = [], []
-    for t1, t2, a, b, turn in pairs:
+    for t1, t2, r1, r2, turn in pairs:  # the clouds of the kept pairs only
+        a, b = (transform_points(r.mount, r.scan.endpoints()) for r in (r1, r2))
         if len(a) < 30 or len(b) < 30:
             continue
         guess = between(*interpolate_poses(np.array([t1, t2]), odom_times, odom_poses))
@@ -98,11 +99,11 @@ class _PairPicker:
                  min_turn: float, max_pairs: int, batch: int = 512) -> None:
         self.offsets, self.times, self.poses = offsets, times, poses
         self.min_turn, self.max_pairs, self.batch = min_turn, max_pairs, batch
-        self.pending: list[tuple[float, float, np.ndarray, np.ndarray]] = []
+        self.pending: list[tuple[float, float, ScanRecord, ScanRecord]] = []
         self.kept: list[tuple] = []
         self.stride, self.seen = 1, 0
 
-    def offer(self, t1: float, t2: float, a: np.ndarray, b: np.ndarray) -> None:
+    def offer(self, t1: float, t2: float, a: ScanRecord, b: ScanRecord) -> None:
         self.pending.append((t1, t2, a, b))
         if len(self.pending) >= self.batch:
             self._judge()
@@ -112,8 +113,9 @@ class _PairPicker:
             return
         t1 = np.array([p[0] for p in self.pending])
         t2 = np.array([p[1] for p in self.pending])
-        turn = np.stack([_odometry_rotation(t1 + d, t2 + d, self.times, self.poses)
-                         for d in self.offsets], axis=1)  # (pairs, offsets)
+        d = self.offsets[None, :]
+        turn = _odometry_rotation((t1[:, None] + d).ravel(), (t2[:, None] + d).ravel(),
+                                  self.times, self.poses).reshape(len(t1), -1)  # (pairs, offsets)
         for i in np.flatnonzero(np.abs(turn).max(1) >= self.min_turn):
             if self.seen % self.stride == 0:
                 self.kept.append((*self.pending[i], turn[i]))
@@ -124,7 +126,7 @@ class _PairPicker:
         self.pending = []
 
     def pairs(self) -> list[tuple]:
-        """The kept pairs ``(t1, t2, cloud1, cloud2, turn per offset)``, at most
+        """The kept pairs ``(t1, t2, scan1, scan2, turn per offset)``, at most
         ``max_pairs``, evenly spread."""
         self._judge()
         if len(self.kept) > self.max_pairs:
@@ -140,15 +142,18 @@ def _odometry_rotation(t1: np.ndarray, t2: np.ndarray, times: np.ndarray,
                       - interpolate_poses(t1, times, poses)[:, 2])
 
 
-def resolve_odom_time_offset(log_path: str | Path, idx: LogIndex, cfg: InputConfig) -> float:
+def resolve_odom_time_offset(log_path: str | Path, idx: LogIndex, cfg: InputConfig,
+                             cache: ScanCache | None = None) -> float:
     """``odom_time_offset`` in seconds: the configured number, or with ``"auto"`` the
-    estimate from the log's own scans , zero when it is not reliable."""
+    estimate from the log's own scans, zero when it is not reliable. The estimate's read
+    fills ``cache`` (for the replay's read that follows)."""
     value = cfg.odom_time_offset
     if not isinstance(value, str):
         return float(value)
     records = read_log(log_path, reorder_window=cfg.reorder_window,
                        max_odom_gap=cfg.max_odom_gap, index=idx, max_range=cfg.max_range,
-                       max_beams=cfg.max_beams, stats=ReadStats(report_damage=False))
+                       max_beams=cfg.max_beams, stats=ReadStats(report_damage=False),
+                       cache=cache)
     est = estimate_odom_time_offset(records, idx.odom_times, idx.odom_poses)
     if not est.reliable:
         log.info("odometry time offset: no clear estimate from %d scan pairs; using 0 s",

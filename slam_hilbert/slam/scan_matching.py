@@ -364,12 +364,13 @@ def correlative_match(source: np.ndarray, target_points: np.ndarray, center: np.
     offs = np.arange(-xy_window, xy_window + 1e-12, coarse)
     n = len(offs)
     scores = coarse_grid.window_scores(_rotated(source, ths), center[:2] + offs[0], n)
+    if fine is None:  # the best cell: the first maximum in heading-major order, as below
+        r, i = np.unravel_index(int(scores.argmax()), scores.shape)
+        t = offs[[i // n, i % n]]
+        return np.array([center[0] + t[0], center[1] + t[1], ths[r]]), float(scores[r, i])
     top = scores.argmax(1)
     cands = [(scores[r, i], ths[r], offs[[i // n, i % n]]) for r, i in enumerate(top)]
     cands.sort(key=lambda x: -x[0])
-    if fine is None:
-        sc, th, t = cands[0]
-        return np.array([center[0] + t[0], center[1] + t[1], th]), float(sc)
     fine_grid = _likelihood_grid(target_points, fine, xy_window + 0.5, grids)
     fo = np.arange(-coarse, coarse + 1e-12, fine)
     nf = len(fo)

@@ -130,3 +130,45 @@ def test_the_reorder_buffer_is_bounded_by_bytes_as_well_as_by_messages():
         0.0, 1.0, 2.0, 3.0, 4.0]
     assert [m.stamp for m in in_stamp_order(msgs, 256, 1.5e6, lambda m: 1e6)] == [
         1.0, 0.0, 2.0, 3.0, 4.0]
+
+
+def _records(recs):
+    return [(r.scan.stamp, r.scan.ranges.tolist(), r.odom_pose.tolist()) for r in recs]
+
+
+def test_a_scan_cache_gives_the_second_read_the_same_records_without_the_file(tmp_path):
+    from slam_hilbert.io.mcap_reader import ScanCache
+
+    p = tmp_path / "a.mcap"
+    write_small_log(p, [1.0, 3.0, 2.0, 2.5, 4.0])  # out of order in the file
+    idx = index_log(p)
+    direct = list(read_log(p, odom_time_offset=-0.1, index=idx))
+    cache = ScanCache()
+    first = list(read_log(p, cache=cache, index=idx))  # fills the cache
+    p.unlink()  # the second read cannot touch the file: it must come from the cache
+    second = list(read_log(p, odom_time_offset=-0.1, cache=cache, index=idx))
+    assert _records(second) == _records(direct)
+    assert len(first) == 5
+    assert cache.take() is None  # handed over once
+
+
+def test_a_scan_cache_keeps_nothing_from_a_damaged_read_or_past_its_budget(tmp_path):
+    from slam_hilbert.io.mcap_reader import ScanCache
+
+    p = tmp_path / "c.mcap"
+
+    def bad(w):
+        w.write_raw("/scan", LASER_SCAN, 6.0, encode_laser_scan(6.0, "l", -0.5, 0.1, 0.1, 10.0,
+                                                           np.ones(10))[:-30])  # truncated
+
+    write_small_log(p, [1.0, 2.0], extra=bad)
+    cache = ScanCache()
+    list(read_log(p, cache=cache, stats=ReadStats(report_damage=False)))
+    assert cache.take() is None  # the replay's read must count the undecodable scan itself
+    st = ReadStats()
+    assert len(list(read_log(p, cache=cache, stats=st))) == 2
+    assert st.skipped["undecodable_scan"] == 1
+    small = ScanCache(max_bytes=50)  # two scans of ten float32 ranges: 80 bytes
+    write_small_log(tmp_path / "b.mcap", [1.0, 2.0])
+    list(read_log(tmp_path / "b.mcap", cache=small))
+    assert small.take() is None
