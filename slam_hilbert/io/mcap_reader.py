@@ -7,6 +7,7 @@ odometry does not cover are skipped and counted by reason (``telemetry.Skip``).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
@@ -143,13 +144,13 @@ def _to_record(msg, idx: LogIndex, stats: ReadStats, max_gap: float,
     if abs(expected_max - msg.angle_max) > abs(msg.angle_increment) * 0.5 + 1e-5:
         stats.skipped[Skip.BEAM_COUNT_MISMATCH] += 1
         return None
-    with np.errstate(invalid="ignore"):
-        ranges = msg.ranges.astype(np.float64)
-    range_max = float(np.fmin(msg.range_max, max_range))  # a NaN range_max: the cap
-    with np.errstate(invalid="ignore"):
-        if not (np.isfinite(ranges) & (ranges >= msg.range_min) & (ranges <= range_max)).any():
-            stats.skipped[Skip.NO_VALID_RANGE] += 1
-            return None
+    ranges = msg.ranges.astype(np.float64)
+    rm = float(msg.range_max)
+    range_max = max_range if math.isnan(rm) else min(rm, max_range)  # a NaN range_max: the cap
+    # (comparisons with NaN are False and raise no warning)
+    if not (np.isfinite(ranges) & (ranges >= msg.range_min) & (ranges <= range_max)).any():
+        stats.skipped[Skip.NO_VALID_RANGE] += 1
+        return None
     t = msg.stamp + offset
     ot = idx.odom_times
     if t < ot[0] or t > ot[-1]:

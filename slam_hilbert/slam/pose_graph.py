@@ -4,9 +4,10 @@ Covariances are GTSAM's: body frame, ordered (x, y, θ).
 
 Work per keyframe stays small as the graph grows (a log of hours): an update that only
 extends the graph as a tree (new keyframes hanging off the old ones, each by factors to
-one keyframe) changes neither the old poses nor their marginals, so it reads the
-estimate of the keys its factors touched (in graphs of ``EXACT_BELOW`` keyframes or more)
-and keeps the cached marginals; an update that closes a loop, removes factors or
+one keyframe) changes neither the old poses nor their marginals, so it keeps the cached
+marginals and reads the estimate of the keys its factors touched (in graphs of
+``EXACT_BELOW`` keyframes or more; smaller ones re-read every pose); an update that
+closes a loop, removes factors or
 relinearises older keys (a correction settling) re-reads everything, as does every
 eighth of growth. Relinearisation runs every
 ``relinearize_skip`` updates, and at every update that closes a loop or removes factors.
@@ -168,9 +169,13 @@ class PoseGraph:
         self._pending_tags = []
         self._pending_keys = []
         self._removals = []
-        if not extends_tree or self.size + n_new < self.exact_below:  # small graphs: exact
+        if not extends_tree:
             self.refresh()
             self._marginals.clear()
+        elif self.size + n_new < self.exact_below:  # small graphs: every pose read exactly
+            self.refresh()
+            if not {int(k) for k in result.getMarkedKeys()} <= touched:
+                self._marginals.clear()  # older keys relinearised: their marginals moved
         else:
             self._refresh_touched(n_new, touched, result.getMarkedKeys())
         self.revision += 1

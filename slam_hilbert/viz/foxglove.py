@@ -157,4 +157,4 @@ class FoxgloveWriter(McapFile):
             "timestamp": _time(t), "frame_id": frame, "pose": _pose(np.zeros(3)),
             "start_angle": float(angle_min),
             "end_angle": float(angle_min + angle_increment * (len(r) - 1)),
-            "ranges": [float(x) for x in r], "intensities": []})
+            "ranges": r.tolist(), "intensities": []})

@@ -42,16 +42,17 @@ def _batch(g_factors: list, n: int, initial: np.ndarray):
     return poses, gtsam.Marginals(graph, est)
 
 
-@pytest.mark.parametrize("skip", [1, 10])
-def test_incremental_estimate_and_cached_marginals_match_a_batch_solution(skip):
+@pytest.mark.parametrize(("skip", "exact_below"), [(1, 0), (10, 0), (1, 10_000)])
+def test_incremental_estimate_and_cached_marginals_match_a_batch_solution(skip, exact_below):
     """Chain steps refresh only the touched poses and keep cached marginals; a loop
     closure and a re-issued factor refresh everything (and relinearise, whatever the
     ``relinearize_skip``). At every stage the poses and the marginals equal a batch solve
-    of the same factors (drift kept below a millimetre)."""
+    of the same factors (drift kept below a millimetre). Below ``exact_below`` keyframes
+    every pose is re-read, and the marginals are cached all the same."""
     import gtsam
 
     rng = np.random.default_rng(4)
-    g = PoseGraph(relinearize_skip=skip, exact_below=0)  # the incremental reads from the start
+    g = PoseGraph(relinearize_skip=skip, exact_below=exact_below)  # 0: incremental reads
     refreshes = []
     full = g.refresh
     g.refresh = lambda: (refreshes.append(g.size), full())[1]
@@ -82,5 +83,5 @@ def test_incremental_estimate_and_cached_marginals_match_a_batch_solution(skip):
                 want = marg.marginalCovariance(j)
                 assert np.linalg.norm(g.marginal(j) - want) < 0.01 * np.linalg.norm(want)
     # full refreshes: the closures, the re-issue and a geometric schedule, not one a step
-    assert len(refreshes) < 40, refreshes
+    assert len(refreshes) < 40 if exact_below == 0 else len(refreshes) >= 400, refreshes
     assert isinstance(g.isam, gtsam.ISAM2)
