@@ -21,6 +21,25 @@ def test_raycast_is_exact_on_a_box():
     assert np.isinf(w.raycast(np.array([5.0, 0, 0]), np.array([0.0]), 4.0)).all()
 
 
+def test_the_district_has_a_large_buildings_extent_and_distances_bounded_exactly():
+    from slam_hilbert.sim.world2d import route_poses
+
+    w = WORLDS["district"]()
+    ends = w.segments.reshape(-1, 2)
+    assert np.all(np.ptp(ends, axis=0) >= [500, 250])  # the held-out building log's extent
+    route = route_poses(w, SimConfig(world="district"), np.arange(0.0, 2600.0, 0.5))
+    assert w.distance(route[:, :2]).min() > 3.0  # the streets are clear
+    rng = np.random.default_rng(2)
+    pts = np.vstack([rng.uniform(ends.min(0), ends.max(0), (6000, 2)),  # and near walls
+                     w.segments[rng.integers(0, len(w.segments), 3000), :2]
+                     + rng.normal(0, 0.2, (3000, 2))])
+    full, bounded = w.distance(pts), w.distance(pts, within=0.25)
+    near = full <= 0.25
+    assert 500 < near.sum() < len(pts)
+    np.testing.assert_array_equal(bounded[near], full[near])  # the same walls measured
+    assert np.isinf(bounded[~near]).all()
+
+
 @pytest.mark.parametrize("world", sorted(WORLDS))
 def test_simulated_endpoints_lie_on_the_walls(tmp_path, world):
     cfg = SimConfig(world=world, seed=3, duration=30.0, range_noise=0.01)

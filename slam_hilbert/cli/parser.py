@@ -163,7 +163,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_seed, default=0,
                    help="seed of every random draw (odometry noise, range noise, path)")
     p.add_argument("--world", default=None,
-                   help="office, campus, twin_rooms, distinct_rooms; with --3d: warehouse, "
+                   help="office, campus, twin_rooms, distinct_rooms, ring, plain_ring, "
+                        "excursion, hall, district (540 x 250 m); with --3d: warehouse, "
                         "aisles (200 m loop), offices (a furnished office corridor) "
                         "(default: office, or warehouse with --3d)")
     p.add_argument("--duration", type=_sim_duration, default=None, metavar="S",

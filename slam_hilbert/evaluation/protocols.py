@@ -89,7 +89,7 @@ def world_test_points(world, scans, gt_times: np.ndarray, gt_poses: np.ndarray,
     if not parts:
         raise InputError("no scans to evaluate")
     P = np.vstack([x for x, _ in parts])
-    d = world.distance(P)
+    d = world.distance(P, within=free_beyond)  # beyond it: inf, free all the same
     keep = (d <= occupied_within) | (d > free_beyond)
     return P[keep], (d[keep] <= occupied_within).astype(float)
 

@@ -38,10 +38,31 @@ class World:
         d = json.loads(text) if isinstance(text, str) else text
         return cls(d["name"], np.asarray(d["segments"], float), np.asarray(d["route"], float))
 
-    def distance(self, pts: np.ndarray) -> np.ndarray:
-        """Distance (m) from each point ``(N, 2)`` to the nearest wall."""
-        p0, p1 = self.segments[:, :2], self.segments[:, 2:]
-        d = p1 - p0
+    def distance(self, pts: np.ndarray, within: float = np.inf) -> np.ndarray:
+        """Distance (m) from each point ``(N, 2)`` to the nearest wall; with ``within``,
+        exact up to that distance and inf beyond (in large worlds only the walls near
+        each 32 m block of points are then measured: the labels of a test set need no
+        more)."""
+        pts = np.asarray(pts, dtype=np.float64)
+        if len(self.segments) <= 64 or not np.isfinite(within):
+            out = self._distance_to(self.segments, pts)
+            return np.where(out <= within, out, np.inf)
+        out = np.full(len(pts), np.inf)
+        lo = np.minimum(self.segments[:, :2], self.segments[:, 2:])
+        hi = np.maximum(self.segments[:, :2], self.segments[:, 2:])
+        cells = np.floor(pts / 32.0)
+        order = np.lexsort((cells[:, 1], cells[:, 0]))
+        starts = np.flatnonzero(np.r_[True, (np.diff(cells[order], axis=0) != 0).any(1)])
+        for idx in np.split(order, starts[1:]):
+            q = pts[idx]  # one block: the walls whose box comes within ``within`` of it
+            near = ((lo <= q.max(0) + within) & (hi >= q.min(0) - within)).all(1)
+            if near.any():
+                out[idx] = self._distance_to(self.segments[near], q)
+        return np.where(out <= within, out, np.inf)
+
+    @staticmethod
+    def _distance_to(segments: np.ndarray, pts: np.ndarray) -> np.ndarray:
+        p0, d = segments[:, :2], segments[:, 2:] - segments[:, :2]
         out = np.full(len(pts), np.inf)
         for s in range(0, len(pts), 4096):
             q = pts[s : s + 4096, None, :] - p0[None]
@@ -57,6 +78,10 @@ class World:
         """Exact range to the first wall along each world-frame angle (inf if none)."""
         d = np.column_stack([np.cos(angles), np.sin(angles)])  # (B, 2)
         p0, p1 = self.segments[:, :2], self.segments[:, 2:]
+        if len(p0) > 64:  # large worlds: only the walls whose bounding box is in range
+            gap = np.maximum(np.minimum(p0, p1) - origin[:2], origin[:2] - np.maximum(p0, p1))
+            near = np.hypot(*np.maximum(gap, 0.0).T) <= max_range
+            p0, p1 = p0[near], p1[near]
         e = p1 - p0  # (M, 2)
         w = p0 - origin[:2]  # (M, 2)
         den = d[:, None, 0] * e[None, :, 1] - d[:, None, 1] * e[None, :, 0]  # (B, M)
@@ -64,7 +89,7 @@ class World:
             t = (w[None, :, 0] * e[None, :, 1] - w[None, :, 1] * e[None, :, 0]) / den
             u = (w[None, :, 0] * d[:, None, 1] - w[None, :, 1] * d[:, None, 0]) / den
         ok = (np.abs(den) > 1e-12) & (t > 1e-9) & (u >= 0) & (u <= 1)
-        r = np.where(ok, t, np.inf).min(axis=1)
+        r = np.where(ok, t, np.inf).min(axis=1, initial=np.inf)
         return np.where(r <= max_range, r, np.inf)
 
 
@@ -119,6 +144,36 @@ def campus_world() -> World:
     for c in trees:
         segs += _box(c[0] - 0.2, c[1] - 0.2, c[0] + 0.2, c[1] + 0.2)
     return World("campus", np.asarray(segs, float), route)
+
+
+def district_world() -> World:
+    """A 540 × 250 m campus district (the extent of a large real building log): a grid
+    of streets with buildings in every block and posts along the streets; the route, a
+    2 km lap, runs round the district and back through its middle, so the far side is
+    seen again only after a kilometre."""
+    xs, ys = [8.0, 95.0, 182.0, 270.0, 357.0, 445.0, 532.0], [8.0, 125.0, 242.0]
+    rng = np.random.default_rng(17)
+    segs: list[list[float]] = _box(0, 0, 540, 250)
+    for (x0, x1), (y0, y1) in ((xb, yb) for xb in pairwise(xs) for yb in pairwise(ys)):
+        cx, cy = (x0 + x1) / 2, (y0 + y1) / 2  # each block: four buildings, 7 m back,
+        for west in (True, False):  # of their own depth towards the yard between them
+            for south in (True, False):
+                ix = rng.uniform(2, 0.4 * (x1 - x0))  # the yard side, set back
+                iy = rng.uniform(2, 0.4 * (y1 - y0))
+                bx = (x0 + 7, cx - ix) if west else (cx + ix, x1 - 7)
+                by = (y0 + 7, cy - iy) if south else (cy + iy, y1 - 7)
+                segs += _box(bx[0], by[0], bx[1], by[1])
+    for y in ys:  # posts along the streets, uneven, either side
+        for x in np.arange(20.0, 530.0, 23.0) + rng.uniform(-4, 4, 23):
+            c = (x, y + rng.choice([-1, 1]) * rng.uniform(3.5, 5.0))
+            segs += _box(c[0] - 0.25, c[1] - 0.25, c[0] + 0.25, c[1] + 0.25)
+    for x in xs:
+        for y in np.arange(20.0, 240.0, 23.0) + rng.uniform(-4, 4, 10):
+            c = (x + rng.choice([-1, 1]) * rng.uniform(3.5, 5.0), y)
+            segs += _box(c[0] - 0.25, c[1] - 0.25, c[0] + 0.25, c[1] + 0.25)
+    route = np.array([[8, 8], [532, 8], [532, 242], [8, 242], [8, 125], [270, 125],
+                      [270, 8]], float)
+    return World("district", np.asarray(segs, float), route)
 
 
 def _row_of_rooms(identical: bool) -> World:
@@ -231,6 +286,7 @@ def hall_world() -> World:
 WORLDS = {
     "office": office_world,
     "campus": campus_world,
+    "district": district_world,
     "twin_rooms": lambda: _row_of_rooms(True),
     "distinct_rooms": lambda: _row_of_rooms(False),
     "ring": ring_world,
