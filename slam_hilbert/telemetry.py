@@ -7,6 +7,7 @@ users agree on them.
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from collections import Counter
@@ -136,3 +137,15 @@ class StageTimer:
     def rounded(self, digits: int = 3) -> dict[str, float]:
         with self._lock:
             return {k: round(v, digits) for k, v in self.totals.items()}
+
+
+def peak_rss_bytes() -> int:
+    """The process's peak resident memory so far (bytes; 0 where the platform has no
+    ``resource``)."""
+    try:
+        import resource
+    except ImportError:  # Windows
+        return 0
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return int(peak if sys.platform == "darwin" else peak * 1024)  # macOS: bytes, else KiB
+

@@ -200,6 +200,12 @@ def test_far_returns_and_huge_scans_stay_bounded(tmp_path, small_log):
     assert m["skipped"]["too_many_beams"] == 1 and m["scans"] == 399
     assert m["samples"] < 400 * 180 * 20  # ≤ ~15 m of free space per beam at 1/m
     assert took < 60 and m["auc"] >= 0.99
+    mem = m["memory_mib"]  # samples at 13 bytes (float64 range, int32 beam, a bool label)
+    assert mem["training_samples"] == pytest.approx(13 * m["samples"] / 2**20, abs=0.06)
+    # each keyframe's 180 float64 ranges and at most 180 returns of two float64 coordinates
+    assert 0 < mem["keyframe_scans"] <= m["keyframes"] * 180 * 24 / 2**20 + 0.06
+    assert mem["map_sgd_state"] > 0 and mem["peak_rss"] > sum(
+        v for k, v in mem.items() if k != "peak_rss")
 
 
 # ---- output files and folders ----------------------------------------------------------

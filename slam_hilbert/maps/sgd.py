@@ -74,6 +74,13 @@ class SGDState:
                 buffers[name] = buf
             setattr(self, name, buf[:n_features])
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes held, spare capacity included."""
+        buffers = self.__dict__.get("_buffers", {})
+        return sum(buffers[n].nbytes if n in buffers else getattr(self, n).nbytes
+                   for n in self.per_feature_names())
+
     def copy(self) -> SGDState:
         return SGDState(*(getattr(self, f.name).copy() for f in fields(self)))
 

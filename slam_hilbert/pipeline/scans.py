@@ -21,7 +21,7 @@ from ..maps.mapping import make_map
 from ..sim.world2d import World
 from ..slam.odom_lag import resolve_odom_time_offset
 from ..slam.system import SlamSystem
-from ..telemetry import Skip, Stage
+from ..telemetry import Skip, Stage, peak_rss_bytes
 from .outputs import write_ground_truth, write_map_files, write_trajectories
 from .prior import SESSION_FILE, PriorRun, load_prior, with_prior_map_settings
 from .replay import ReplayPipeline
@@ -172,7 +172,7 @@ class ScanReplayPipeline(ReplayPipeline):
                 "samples": int(sum(len(kf.samples) for kf in system.keyframes)),
                 "skipped": dict(stats.skipped), "repaired": dict(stats.repaired),
                 "log_truncated": stats.truncated, "poses": self.cfg.poses,
-                "slam_counts": dict(system.counts),
+                "slam_counts": dict(system.counts), "memory_mib": _memory_mib(system),
                 "odometry_calibration": system.frontend.calibration_summary(),
                 "closures": [{"from": c.j, "to": c.k, "correction_m": round(c.correction, 4),
                               "score": round(c.score, 3),
@@ -214,3 +214,19 @@ class ScanReplayPipeline(ReplayPipeline):
                                      idx.ground_truth_poses),
                 "ate_unaligned_m": ate_rms(times, poses, idx.ground_truth_times,
                                            idx.ground_truth_poses, align=False)}
+
+
+def _memory_mib(system: SlamSystem) -> dict[str, float]:
+    """What the run holds at its end, by part (MiB), beside the process's peak RSS: the
+    parts that grow with the log, for finding what a long one's memory is made of."""
+    kfs = system.keyframes
+    state = getattr(system.hmap, "sgd_", None)
+    parts = {
+        "keyframe_scans": sum(kf.record.scan.ranges.nbytes + kf.points.nbytes for kf in kfs),
+        "training_samples": sum(kf.samples.nbytes for kf in kfs),
+        "map_sgd_state": state.nbytes if state is not None else 0,
+    }
+    out = {name: round(n / 2**20, 1) for name, n in parts.items()}
+    out["peak_rss"] = round(peak_rss_bytes() / 2**20, 1)
+    return out
+

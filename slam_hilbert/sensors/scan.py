@@ -109,6 +109,12 @@ class BeamSamples:
         self._bearing: np.ndarray | None = np.asarray(bearing, dtype=np.float64)
         self._angles: tuple[float, float] = (0.0, 0.0)
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes the samples hold (their bearings too, when they keep their own)."""
+        own = self._bearing.nbytes if self._bearing is not None else 0
+        return self.range.nbytes + self.beam.nbytes + self._hit.nbytes + own
+
     @classmethod
     def from_beams(cls, range: np.ndarray, beam: np.ndarray, hit: np.ndarray,
                    angle_min: float, angle_increment: float) -> BeamSamples:
