@@ -453,3 +453,26 @@ def test_a_truncated_log_is_named_once_with_where_it_stops(tmp_path, small_log, 
     assert main(["replay", str(head), "--out", str(tmp_path / "h")]) == 1
     err = _error_line(capsys)
     assert "ends early" in err and "before any sensor_msgs/msg/LaserScan channel" in err
+
+
+def test_a_replay_reads_the_scans_of_its_log_once(tmp_path, small_log, monkeypatch):
+    """The odometry offset estimate and the replay share one read of the file (the
+    estimate's scans are kept for the replay): the same outputs as two reads."""
+    import slam_hilbert.io.mcap_reader as reader
+
+    reads = []
+    original = reader.iter_messages
+
+    def counted(*args, **kwargs):
+        reads.append(args[0])
+        yield from original(*args, **kwargs)
+
+    monkeypatch.setattr(reader, "iter_messages", counted)
+    once = run_replay(small_log, tmp_path / "once", RunConfig())
+    assert len(reads) == 1
+    monkeypatch.setattr(reader.ScanCache, "take", lambda self: None)  # no cache: two reads
+    twice = run_replay(small_log, tmp_path / "twice", RunConfig())
+    assert len(reads) == 3
+    assert (tmp_path / "once" / "trajectory.tum").read_bytes() == (
+        tmp_path / "twice" / "trajectory.tum").read_bytes()
+    assert once["odom_time_offset_s"] == twice["odom_time_offset_s"]

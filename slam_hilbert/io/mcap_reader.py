@@ -30,7 +30,7 @@ class ScanCache:
     and no undecodable scan (whose counts and warning the second pass must give itself);
     otherwise the second pass reads the file as usual."""
 
-    def __init__(self, max_bytes: float = 256 * 2**20) -> None:
+    def __init__(self, max_bytes: float = 128 * 2**20) -> None:
         self.max_bytes = max_bytes
         self._messages: list[ScanMsg] | None = []
         self._bytes = 0
@@ -73,7 +73,8 @@ def read_log(path: str | Path, scan_topic: str | None = None, odom_topic: str | 
              reorder_window: int = 256, max_odom_gap: float = 5.0,
              stats: ReadStats | None = None, index: LogIndex | None = None,
              odom_time_offset: float = 0.0, max_range: float = 100.0,
-             max_beams: int = 20000, cache: ScanCache | None = None) -> Iterator[ScanRecord]:
+             max_beams: int = 20000, cache: ScanCache | None = None,
+             scans: list[ScanMsg] | None = None) -> Iterator[ScanRecord]:
     """Stream the scans of an MCAP log in stamp order with their odometry poses.
 
     Odometry is interpolated at scan stamp + ``odom_time_offset`` seconds (for logs whose
@@ -85,8 +86,9 @@ def read_log(path: str | Path, scan_topic: str | None = None, odom_topic: str | 
     ``stats.skipped``. Returns beyond ``max_range`` m (or the scan's own range_max) are
     no-returns, which bounds the free space any beam can add to the map.
 
-    With a ``cache``, the scans come from its earlier whole read when it holds one, and
-    this read fills it otherwise (the records are the same either way).
+    This read keeps its decoded scans in ``cache`` for a second pass, which reads them
+    instead of the file as ``scans`` (``ScanCache.take()``; None: read the file). The
+    records are the same either way.
     """
     path = Path(path)
     stats = stats if stats is not None else ReadStats()
@@ -119,9 +121,8 @@ def read_log(path: str | Path, scan_topic: str | None = None, odom_topic: str | 
             except LogFormatError:
                 stats.skipped[Skip.UNDECODABLE_SCAN] += 1
 
-    kept = cache.take() if cache is not None else None
-    if kept is not None:
-        source: Iterator[ScanMsg] = _drain(kept)
+    if scans is not None:
+        source: Iterator[ScanMsg] = _drain(scans)
     elif cache is not None:
         source = cache.fill(decoded(), stats)
     else:

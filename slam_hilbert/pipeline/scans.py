@@ -86,7 +86,7 @@ class ScanReplayPipeline(ReplayPipeline):
                                         max_odom_gap=inp.max_odom_gap, stats=self.stats,
                                         index=self.index, odom_time_offset=self.offset,
                                         max_range=inp.max_range, max_beams=inp.max_beams,
-                                        cache=self.scan_cache),
+                                        scans=self.scan_cache.take()),
                                self.window(), self.stats, lambda rec: rec.scan.stamp)
         try:
             for i, rec in enumerate(records):

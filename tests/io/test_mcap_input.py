@@ -146,7 +146,7 @@ def test_a_scan_cache_gives_the_second_read_the_same_records_without_the_file(tm
     cache = ScanCache()
     first = list(read_log(p, cache=cache, index=idx))  # fills the cache
     p.unlink()  # the second read cannot touch the file: it must come from the cache
-    second = list(read_log(p, odom_time_offset=-0.1, cache=cache, index=idx))
+    second = list(read_log(p, odom_time_offset=-0.1, scans=cache.take(), index=idx))
     assert _records(second) == _records(direct)
     assert len(first) == 5
     assert cache.take() is None  # handed over once
@@ -166,7 +166,7 @@ def test_a_scan_cache_keeps_nothing_from_a_damaged_read_or_past_its_budget(tmp_p
     list(read_log(p, cache=cache, stats=ReadStats(report_damage=False)))
     assert cache.take() is None  # the replay's read must count the undecodable scan itself
     st = ReadStats()
-    assert len(list(read_log(p, cache=cache, stats=st))) == 2
+    assert len(list(read_log(p, scans=cache.take(), stats=st))) == 2
     assert st.skipped["undecodable_scan"] == 1
     small = ScanCache(max_bytes=50)  # two scans of ten float32 ranges: 80 bytes
     write_small_log(tmp_path / "b.mcap", [1.0, 2.0])
