@@ -8,7 +8,10 @@ driven lap after lap, so a long log is mostly revisits), replays each with the d
 configuration in a new ``slam-hilbert replay`` process, and prints per log: scans,
 keyframes, closures, wall time, ms per scan, peak RSS and every stage in ms per scan.
 Then the log-log slope of each stage's total seconds against the scan count (1.0 is
-linear, 2.0 quadratic) and the ratio of ms/scan at the longest log to the shortest.
+linear, 2.0 quadratic) and the ratio of ms/scan at the longest log to the shortest, and
+the same ratio inside the longest run (its scan loop's own clock: all its scans against
+its first as many as the shortest log has), which the box's speed between runs cannot
+move.
 Results go to ``results/bench_scaling.json`` and ``results/bench_scaling.png``.
 """
 
@@ -53,7 +56,21 @@ def row_of(duration: float, run: dict) -> dict:
             "ms_per_scan": 1e3 * m["wall_time_s"] / n, "peak_rss_mib": run["peak_rss_mib"],
             "ate_rms_m": m.get("ate_rms_m"), "auc": m.get("auc"),
             "stage_ms_per_scan": {s: 1e3 * v / n for s, v in m["stage_s"].items()},
-            "stage_s": m["stage_s"]}
+            "stage_s": m["stage_s"], "scan_clock_s": m.get("scan_clock_s")}
+
+
+def in_run_ratio(clock: dict | None, first: int) -> float | None:
+    """ms/scan of a whole replay's scan loop over that of its first ``first`` scans, from
+    its own wall clock (``scan_clock_s`` of metrics.json): the growth of the cost per scan
+    measured in one process, so that the box's speed, which drifts between runs, cancels.
+    None without the clock or when the log is not longer than ``first``."""
+    if not clock or not clock["seconds"]:
+        return None
+    every, seconds = clock["every"], clock["seconds"]
+    j = first // every - 1
+    if j < 0 or j >= len(seconds) - 1:
+        return None
+    return (seconds[-1] / (len(seconds) * every)) / (seconds[j] / ((j + 1) * every))
 
 
 def summarise(rows: list[dict]) -> dict:
@@ -62,7 +79,8 @@ def summarise(rows: list[dict]) -> dict:
     slopes = {s: slope(scans, [r["stage_s"].get(s, 0.0) for r in rows]) for s in stages}
     slopes["wall"] = slope(scans, [r["wall_s"] for r in rows])
     return {"stage_slopes": slopes,
-            "ms_per_scan_ratio": rows[-1]["ms_per_scan"] / rows[0]["ms_per_scan"]}
+            "ms_per_scan_ratio": rows[-1]["ms_per_scan"] / rows[0]["ms_per_scan"],
+            "in_run_ratio": in_run_ratio(rows[-1].get("scan_clock_s"), scans[0])}
 
 
 def report(rows: list[dict], summary: dict) -> None:
@@ -81,6 +99,9 @@ def report(rows: list[dict], summary: dict) -> None:
         print(f"  {s:<26s} {per}   slope {sl:5.2f}{flag}")
     print(f"  {'wall':<26s} {'':{8 * len(rows)}s}  slope {summary['stage_slopes']['wall']:5.2f}")
     print(f"\nms/scan, longest log / shortest: {summary['ms_per_scan_ratio']:.2f}")
+    if summary["in_run_ratio"] is not None:
+        print(f"the same inside the longest run (its scan loop over all its scans / over its "
+              f"first {rows[0]['scans']}): {summary['in_run_ratio']:.2f}")
 
 
 def plot(rows: list[dict], path: Path) -> None:

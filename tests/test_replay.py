@@ -39,6 +39,10 @@ def test_slam_on_simulated_worlds_beats_raw_odometry(tmp_path, world, duration):
     assert slam["loop_closures"] >= 2  # at least one per loop driven
     assert raw["ate_rms_m"] > 3 * slam["ate_rms_m"]
     assert raw["auc"] < slam["auc"] - 0.05
+    clock = slam["scan_clock_s"]  # the scan loop's wall clock at every 1,000th scan
+    assert clock["every"] == 1000 and len(clock["seconds"]) == slam["scans"] // 1000
+    assert 0 < clock["seconds"][0] and np.all(np.diff(clock["seconds"]) > 0)
+    assert clock["seconds"][-1] <= slam["wall_time_s"]
 
 
 @pytest.mark.slow

@@ -4,6 +4,7 @@ pose graph, loop closure, map updates), and their outputs."""
 from __future__ import annotations
 
 import logging
+import time
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +30,9 @@ from .replay import ReplayPipeline
 log = logging.getLogger(__name__)
 
 
+SCAN_CLOCK_EVERY = 1000  # scans between the wall-clock readings of metrics.json
+
+
 class ScanReplayPipeline(ReplayPipeline):
     """A LaserScan log replayed through ``SlamSystem``: poses from SLAM, odometry or the
     log (``cfg.poses``); with ``prior`` (a run folder) the prior session goes on."""
@@ -41,6 +45,7 @@ class ScanReplayPipeline(ReplayPipeline):
         self.prior_dir = prior
         self.prior: PriorRun | None = None
         self.scan_cache = ScanCache()  # the offset estimate's read, for the replay's
+        self.scan_clock: list[float] = []  # s from the first scan to every 1,000th
 
     def check_inputs(self) -> None:
         if self.prior_dir is None:
@@ -88,9 +93,12 @@ class ScanReplayPipeline(ReplayPipeline):
                                         max_range=inp.max_range, max_beams=inp.max_beams,
                                         scans=self.scan_cache.take()),
                                self.window(), self.stats, lambda rec: rec.scan.stamp)
+        started = time.perf_counter()
         try:
             for i, rec in enumerate(records):
                 self.system.step(rec)
+                if (i + 1) % SCAN_CLOCK_EVERY == 0:
+                    self.scan_clock.append(round(time.perf_counter() - started, 3))
                 if self.progress:
                     self.progress(i + 1, self.expected_scans)
                 if self.stopped_by:
@@ -139,6 +147,7 @@ class ScanReplayPipeline(ReplayPipeline):
                 f"Hilbert map ({cfg.features.kind}, poses: {cfg.poses})",
                 cfg.output.render_resolution, times, poses, key_poses, keyscans)
         self.metrics["odom_time_offset_s"] = self.offset
+        self.metrics["scan_clock_s"] = {"every": SCAN_CLOCK_EVERY, "seconds": self.scan_clock}
 
     def _write_session(self, system: SlamSystem) -> None:
         """``keyframes.npz``: what a later ``--prior`` run needs besides the graph."""
