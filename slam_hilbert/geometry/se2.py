@@ -71,11 +71,16 @@ def between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def transform_points(pose: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Points ``(N, 2)`` from the frame of ``pose`` (3,) into the parent frame."""
-    c, s = math.cos(pose[2]), math.sin(pose[2])
+    """Points ``(N, 2)`` from the frame of ``pose`` (3,) into the parent frame; with
+    poses ``(N, 3)``, each point from its own pose's frame (the same arithmetic)."""
+    pose = np.asarray(pose, dtype=np.float64)
+    if pose.ndim == 2:
+        x, y, c, s = pose[:, 0], pose[:, 1], np.cos(pose[:, 2]), np.sin(pose[:, 2])
+    else:
+        x, y, c, s = pose[0], pose[1], math.cos(pose[2]), math.sin(pose[2])
     out = np.empty_like(pts, dtype=np.float64)
-    out[:, 0] = pose[0] + c * pts[:, 0] - s * pts[:, 1]
-    out[:, 1] = pose[1] + s * pts[:, 0] + c * pts[:, 1]
+    out[:, 0] = x + c * pts[:, 0] - s * pts[:, 1]
+    out[:, 1] = y + s * pts[:, 0] + c * pts[:, 1]
     return out
 
 

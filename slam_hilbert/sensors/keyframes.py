@@ -33,16 +33,11 @@ def points_in_map(keyframes: list[Keyframe], ids: Iterable[int],
                   poses: np.ndarray) -> np.ndarray:
     """The returns of keyframes ``ids`` at map-frame ``poses`` (indexed by keyframe), ``(N, 2)``.
 
-    One transform over all of them (each point by its keyframe's pose: the arithmetic of
-    ``transform_points``, element for element), not one call per keyframe."""
+    One transform over all of them (each point by its keyframe's pose), not one call per
+    keyframe."""
     ids = [i for i in ids if len(keyframes[i].points)]
     if not ids:
         return np.zeros((0, 2))
-    pts = np.vstack([keyframes[i].points for i in ids]).astype(np.float64, copy=False)
     counts = [len(keyframes[i].points) for i in ids]
-    pose = np.repeat(np.asarray(poses, dtype=np.float64)[ids], counts, axis=0)
-    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
-    out = np.empty_like(pts)
-    out[:, 0] = pose[:, 0] + c * pts[:, 0] - s * pts[:, 1]
-    out[:, 1] = pose[:, 1] + s * pts[:, 0] + c * pts[:, 1]
-    return out
+    return transform_points(np.repeat(np.asarray(poses)[ids], counts, axis=0),
+                            np.vstack([keyframes[i].points for i in ids]))

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, field
+from functools import cached_property
 from itertools import pairwise
 from pathlib import Path
 
@@ -48,8 +49,7 @@ class World:
             out = self._distance_to(self.segments, pts)
             return np.where(out <= within, out, np.inf)
         out = np.full(len(pts), np.inf)
-        lo = np.minimum(self.segments[:, :2], self.segments[:, 2:])
-        hi = np.maximum(self.segments[:, :2], self.segments[:, 2:])
+        lo, hi = self._boxes
         cells = np.floor(pts / 32.0)
         order = np.lexsort((cells[:, 1], cells[:, 0]))
         starts = np.flatnonzero(np.r_[True, (np.diff(cells[order], axis=0) != 0).any(1)])
@@ -59,6 +59,12 @@ class World:
             if near.any():
                 out[idx] = self._distance_to(self.segments[near], q)
         return np.where(out <= within, out, np.inf)
+
+    @cached_property
+    def _boxes(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each wall's bounding box, lower and upper corners ``(M, 2)``."""
+        p0, p1 = self.segments[:, :2], self.segments[:, 2:]
+        return np.minimum(p0, p1), np.maximum(p0, p1)
 
     @staticmethod
     def _distance_to(segments: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -79,7 +85,8 @@ class World:
         d = np.column_stack([np.cos(angles), np.sin(angles)])  # (B, 2)
         p0, p1 = self.segments[:, :2], self.segments[:, 2:]
         if len(p0) > 64:  # large worlds: only the walls whose bounding box is in range
-            gap = np.maximum(np.minimum(p0, p1) - origin[:2], origin[:2] - np.maximum(p0, p1))
+            lo, hi = self._boxes
+            gap = np.maximum(lo - origin[:2], origin[:2] - hi)
             near = np.hypot(*np.maximum(gap, 0.0).T) <= max_range
             p0, p1 = p0[near], p1[near]
         e = p1 - p0  # (M, 2)

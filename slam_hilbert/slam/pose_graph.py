@@ -164,6 +164,7 @@ class PoseGraph:
                 self._tagged[tag] = index
         n_new = self._values.size()
         touched = {k for keys in self._pending_keys for k in keys}
+        marked = {int(k) for k in result.getMarkedKeys()}  # relinearised by this update
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         self._pending_tags = []
@@ -174,10 +175,10 @@ class PoseGraph:
             self._marginals.clear()
         elif self.size + n_new < self.exact_below:  # small graphs: every pose read exactly
             self.refresh()
-            if not {int(k) for k in result.getMarkedKeys()} <= touched:
+            if not marked <= touched:
                 self._marginals.clear()  # older keys relinearised: their marginals moved
         else:
-            self._refresh_touched(n_new, touched, result.getMarkedKeys())
+            self._refresh_touched(n_new, touched, marked)
         self.revision += 1
 
     def _extends_tree(self) -> bool:
@@ -202,19 +203,18 @@ class PoseGraph:
             parent[a] = b
         return all(len(keys) == 2 for keys in self._pending_keys)
 
-    def _refresh_touched(self, n_new: int, touched: set[int], marked) -> None:
+    def _refresh_touched(self, n_new: int, touched: set[int], marked: set[int]) -> None:
         """Read the estimate of the new keys and of the keys their factors touched: the
         others stayed where they were. Everything when iSAM2 also relinearised older keys
         (a closure's correction still settling: the keys below them move too, unreported)
         or when the graph has grown an eighth since the last full refresh (bounds what
         moved below iSAM2's wildfire threshold; O(1) amortised per keyframe)."""
         old, size = self.size, self.size + n_new
-        keys = {int(k) for k in marked}
-        if not keys <= touched or size - self._fresh_at > max(32, size // 8):
+        if not marked <= touched or size - self._fresh_at > max(32, size // 8):
             self.refresh()
             return
         est = np.vstack([self._estimate, np.zeros((n_new, 3))])
-        for k in keys | set(range(old, size)):
+        for k in marked | set(range(old, size)):
             p = self.isam.calculateEstimatePose2(k)
             est[k] = (p.x(), p.y(), p.theta())
         self._estimate = est
